@@ -1,0 +1,78 @@
+"""Command line: ``mpcism-mj run CONFIG [--out DIR] [--set KEY=VALUE ...]``.
+
+Exit status 0 on success, 2 on bad input (one line naming the key or file, nothing written),
+1 on an internal failure (a diverged run still writes its folder, for the post-mortem).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import warnings
+from pathlib import Path
+
+from mpcism_mj import config as config_mod
+from mpcism_mj import metrics as metrics_mod
+from mpcism_mj import results
+from mpcism_mj.errors import ConfigError
+from mpcism_mj.loop import simulate
+from mpcism_mj.resources import shipped_names
+from mpcism_mj.stack import build
+
+
+class _Parser(argparse.ArgumentParser):
+    def error(self, message: str) -> None:  # one line, status 2, like every bad input
+        self.exit(2, f"mpcism-mj: error: {message}\n")
+
+
+def _parser() -> argparse.ArgumentParser:
+    parser = _Parser(prog="mpcism-mj", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run one controller file")
+    run.add_argument(
+        "config", help=f"a name in controllers/ {shipped_names('controllers', '.toml')} or a path"
+    )
+    run.add_argument("--out", type=Path, help="run folder (default runs/<config>-<timestamp>)")
+    run.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one dotted key with a TOML value, e.g. sim.x0=[1.2,-2.5]",
+    )
+    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    return parser
+
+
+def _run(args: argparse.Namespace) -> int:
+    cfg = config_mod.load(args.config, args.overrides)
+    out = args.out or results.default_folder(cfg.name)
+    results.check_target(out)
+    stack = build(cfg)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", RuntimeWarning)
+        warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
+        result = simulate(stack, progress=cfg.sim.progress and not args.quiet)
+    metrics = metrics_mod.compute(stack, result)
+    folder = results.write(stack, result, metrics, out)
+    print(f"{cfg.name}: {cfg.sim.duration:g} s simulated, scheme {cfg.scheme}")
+    print(metrics_mod.format_table(metrics))
+    print(f"run folder: {folder}")
+    if result.status != "ok":
+        print(f"mpcism-mj: run {result.status}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        return _run(args)
+    except ConfigError as exc:
+        print(f"mpcism-mj: error: {exc}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,328 @@
+"""Controller files: TOML in, validated frozen dataclasses out.
+
+A controller file describes one controller stack and one scenario. Every key is checked
+where it enters: unknown keys, wrong types and out-of-range values raise ``ConfigError``
+with the dotted key in the message. ``--set KEY=VALUE`` overrides are applied to the raw
+tables before validation, so they are checked exactly like the file.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from mpcism_mj.errors import ConfigError
+from mpcism_mj.resources import controller_path
+
+SCHEMES = ("ism_mpc",)
+ISM_VARIANTS = ("sign", "boundary", "filtered")
+DISTURBANCE_KINDS = ("paper", "friction", "none")
+TERMINAL_SETS = ("polytope", "none")
+QP_SOLVERS = ("qrqp", "osqp", "qpoases", "hpipm", "daqp", "proxqp", "highs")
+
+
+def _positive(key: str, value: float) -> None:
+    if not value > 0:
+        raise ConfigError(f"{key} must be > 0, got {value}")
+
+
+def _nonnegative(key: str, value: float) -> None:
+    if not value >= 0:
+        raise ConfigError(f"{key} must be >= 0, got {value}")
+
+
+def _one_of(key: str, value: str, options: tuple[str, ...]) -> None:
+    if value not in options:
+        raise ConfigError(f"{key} must be one of {list(options)}, got '{value}'")
+
+
+@dataclass(frozen=True)
+class PlantConfig:
+    """The MuJoCo plant: ``model`` is a name in ``models/`` or a path to an MJCF file."""
+
+    model: str = "cart_spring_damper"
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    """Run length [s], random seed, initial state x0 (n,) [m, m/s] and progress display."""
+
+    duration: float = 10.0
+    seed: int = 0
+    x0: tuple[float, ...] = (-2.2, 1.7)
+    progress: bool = True
+
+    def __post_init__(self) -> None:
+        _positive("sim.duration", self.duration)
+        _nonnegative("sim.seed", self.seed)
+
+
+@dataclass(frozen=True)
+class RatesConfig:
+    """Periods [s]. ``ism_period`` 0 means every physics step; the physics step is the MJCF's."""
+
+    ism_period: float = 0.0
+    mpc_period: float = 0.2
+
+    def __post_init__(self) -> None:
+        _nonnegative("rates.ism_period", self.ism_period)
+        _positive("rates.mpc_period", self.mpc_period)
+
+
+@dataclass(frozen=True)
+class ConstraintsConfig:
+    """True constraints (6)-(7): |x_j| <= x_max[j] (box), |u| <= u_max [N]."""
+
+    x_max: tuple[float, ...] = (3.0, 3.0)
+    u_max: float = 2.0
+
+    def __post_init__(self) -> None:
+        for j, bound in enumerate(self.x_max):
+            _positive(f"constraints.x_max[{j}]", bound)
+        _positive("constraints.u_max", self.u_max)
+
+
+@dataclass(frozen=True)
+class MPCConfig:
+    """Discrete FHOCP (28): horizon N, weights Q (n, n) and R (m, m), QP backend, terminal set.
+
+    ``gamma`` is the one-step residual-uncertainty bound used by the tightening (27); a
+    negative value means "derive it from the disturbance section" (see ``mpcism_mj.mpc``).
+    """
+
+    horizon: int = 3
+    Q: tuple[tuple[float, ...], ...] = ((1.0, 0.0), (0.0, 1.0))
+    R: tuple[tuple[float, ...], ...] = ((1.0,),)
+    solver: str = "daqp"
+    terminal: str = "polytope"
+    tighten: bool = True
+    gamma: float = -1.0
+
+    def __post_init__(self) -> None:
+        if self.horizon < 1:
+            raise ConfigError(f"mpc.horizon must be >= 1, got {self.horizon}")
+        _one_of("mpc.solver", self.solver, QP_SOLVERS)
+        _one_of("mpc.terminal", self.terminal, TERMINAL_SETS)
+        for key, matrix in (("mpc.Q", self.Q), ("mpc.R", self.R)):
+            if any(len(row) != len(matrix) for row in matrix):
+                raise ConfigError(f"{key} must be a square matrix (list of rows), got {matrix}")
+
+
+@dataclass(frozen=True)
+class ISMConfig:
+    """Continuous-time ISM (10)-(13): u_ISM = -Umax sgn(Sigma), Sigma = G x - phi.
+
+    ``variant``: 'sign' (13), 'boundary' (sat(Sigma/delta)), 'filtered' (first-order filter
+    of the sign with time constant ``filter_tau`` [s], the equivalent control).
+    """
+
+    enabled: bool = True
+    Umax: float = 1.0
+    G: tuple[float, ...] = (1.0, 1.0)
+    variant: str = "sign"
+    delta: float = 0.01
+    filter_tau: float = 0.005
+
+    def __post_init__(self) -> None:
+        _positive("ism.Umax", self.Umax)
+        _one_of("ism.variant", self.variant, ISM_VARIANTS)
+        _positive("ism.delta", self.delta)
+        _positive("ism.filter_tau", self.filter_tau)
+
+
+@dataclass(frozen=True)
+class DisturbanceConfig:
+    """What the controller does not know.
+
+    'paper': matched w_m = matched_amplitude * sin(x2) [N] as a generalized force, and
+    unmatched |w_u| <= unmatched_bound [m/s] added to the position derivative, uniform
+    random per physics step from ``sim.seed``. 'friction': Coulomb friction
+    (MuJoCo ``frictionloss`` [N]) as the matched disturbance, plus the same unmatched term.
+    'none': the plant is the nominal model.
+    """
+
+    kind: str = "paper"
+    matched_amplitude: float = 1.0
+    unmatched_bound: float = 0.02
+    frictionloss: float = 0.3
+
+    def __post_init__(self) -> None:
+        _one_of("disturbance.kind", self.kind, DISTURBANCE_KINDS)
+        _nonnegative("disturbance.matched_amplitude", self.matched_amplitude)
+        _nonnegative("disturbance.unmatched_bound", self.unmatched_bound)
+        _nonnegative("disturbance.frictionloss", self.frictionloss)
+
+    @property
+    def matched_bound(self) -> float:
+        """Bound of |w_m| [N] for the scenario."""
+        return {"paper": self.matched_amplitude, "friction": self.frictionloss}.get(self.kind, 0.0)
+
+    @property
+    def unmatched(self) -> float:
+        """Bound of |w_u| [m/s] for the scenario."""
+        return 0.0 if self.kind == "none" else self.unmatched_bound
+
+
+@dataclass(frozen=True)
+class Config:
+    """A whole controller file, validated. ``name`` is the file's stem, ``source`` its path."""
+
+    scheme: str = "ism_mpc"
+    plant: PlantConfig = field(default_factory=PlantConfig)
+    sim: SimConfig = field(default_factory=SimConfig)
+    rates: RatesConfig = field(default_factory=RatesConfig)
+    constraints: ConstraintsConfig = field(default_factory=ConstraintsConfig)
+    mpc: MPCConfig = field(default_factory=MPCConfig)
+    ism: ISMConfig = field(default_factory=ISMConfig)
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    name: str = field(default="config", compare=False)
+    source: Path | None = field(default=None, compare=False)
+
+    def __post_init__(self) -> None:
+        _one_of("scheme", self.scheme, SCHEMES)
+        if self.ism.enabled and self.ism.Umax >= self.constraints.u_max:
+            raise ConfigError(
+                f"ism.Umax must be < constraints.u_max ({self.constraints.u_max}), "
+                f"got {self.ism.Umax}: the MPC would have no input left (18)"
+            )
+        n = len(self.constraints.x_max)
+        for key, size in (("sim.x0", len(self.sim.x0)), ("ism.G", len(self.ism.G))):
+            if size != n:
+                raise ConfigError(f"{key} must have {n} entries (one per state), got {size}")
+        if len(self.mpc.Q) != n:
+            raise ConfigError(f"mpc.Q must be {n}x{n}, got {len(self.mpc.Q)} rows")
+
+    def to_dict(self) -> dict[str, Any]:
+        """The resolved configuration as plain TOML-able tables (tuples become lists)."""
+        out: dict[str, Any] = {"scheme": self.scheme}
+        for f in dataclasses.fields(self):
+            value = getattr(self, f.name)
+            if dataclasses.is_dataclass(value):
+                out[f.name] = _plain(dataclasses.asdict(value))
+        return out
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _plain(v) for k, v in value.items()}
+    if isinstance(value, tuple | list):
+        return [_plain(v) for v in value]
+    return value
+
+
+def _section_classes() -> dict[str, type]:
+    hints = typing.get_type_hints(Config)
+    return {name: hints[name] for name in hints if dataclasses.is_dataclass(hints[name])}
+
+
+def _describe(tp: Any) -> str:
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        inner = typing.get_args(tp)[0]
+        return f"a list of {_describe(inner)}" if typing.get_origin(inner) else "a list of numbers"
+    return {float: "a number", int: "an integer", bool: "true or false", str: "a string"}.get(
+        tp, str(tp)
+    )
+
+
+def _coerce(key: str, value: Any, tp: Any) -> Any:
+    """Check ``value`` against the annotated type ``tp``; return it in that type."""
+    origin = typing.get_origin(tp)
+    if origin is tuple:
+        inner = typing.get_args(tp)[0]
+        if not isinstance(value, list):
+            raise ConfigError(f"{key} must be {_describe(tp)}, got {value!r}")
+        return tuple(_coerce(f"{key}[{i}]", v, inner) for i, v in enumerate(value))
+    if origin in (typing.Union, types.UnionType):
+        raise TypeError(f"unsupported annotation for {key}: {tp}")
+    ok = {
+        bool: isinstance(value, bool),
+        int: isinstance(value, int) and not isinstance(value, bool),
+        float: isinstance(value, int | float) and not isinstance(value, bool),
+        str: isinstance(value, str),
+    }[tp]
+    if not ok:
+        raise ConfigError(f"{key} must be {_describe(tp)}, got {value!r}")
+    return float(value) if tp is float else value
+
+
+def _build_section(section: str, cls: type, table: Any) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"[{section}] must be a table, got {table!r}")
+    hints = typing.get_type_hints(cls)
+    unknown = sorted(set(table) - set(hints))
+    if unknown:
+        raise ConfigError(
+            f"unknown key '{section}.{unknown[0]}'. Valid keys in [{section}]: {sorted(hints)}"
+        )
+    kwargs = {k: _coerce(f"{section}.{k}", v, hints[k]) for k, v in table.items()}
+    return cls(**kwargs)
+
+
+def from_dict(raw: dict[str, Any], name: str = "config", source: Path | None = None) -> Config:
+    """Validate raw TOML tables into a ``Config``."""
+    sections = _section_classes()
+    kwargs: dict[str, Any] = {}
+    for key, value in raw.items():
+        if key == "scheme":
+            kwargs["scheme"] = _coerce("scheme", value, str)
+        elif key in sections:
+            kwargs[key] = _build_section(key, sections[key], value)
+        else:
+            valid = ["scheme", *sorted(sections)]
+            raise ConfigError(f"unknown key '{key}'. Valid top-level keys: {valid}")
+    return Config(**kwargs, name=name, source=source)
+
+
+def parse_override(text: str) -> tuple[list[str], Any]:
+    """``KEY=VALUE`` -> (dotted key parts, TOML value). A bare word is taken as a string."""
+    key, sep, value = text.partition("=")
+    key = key.strip()
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise ConfigError(f"--set expects KEY=VALUE with a dotted key, got '{text}'")
+    try:
+        parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        if not value.strip().replace("_", "").replace("-", "").isalnum():
+            raise ConfigError(f"--set {key}: '{value}' is not a TOML value") from None
+        parsed = value.strip()
+    return key.split("."), parsed
+
+
+def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
+    """Return a copy of ``raw`` with each ``KEY=VALUE`` override set (sections created)."""
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in raw.items()}
+    for text in overrides:
+        parts, value = parse_override(text)
+        table = out
+        for part in parts[:-1]:
+            nxt = table.setdefault(part, {})
+            if not isinstance(nxt, dict):
+                raise ConfigError(f"--set {'.'.join(parts)}: '{part}' is not a table")
+            table[part] = nxt = dict(nxt)
+            table = nxt
+        table[parts[-1]] = value
+    return out
+
+
+def read_toml(path: Path) -> dict[str, Any]:
+    """Parse a TOML file; a syntax error becomes a one-line ``ConfigError`` naming the file."""
+    try:
+        with path.open("rb") as fh:
+            return tomllib.load(fh)
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: malformed TOML: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
+
+
+def load(name_or_path: str, overrides: list[str] | None = None) -> Config:
+    """Load a controller file by shipped name or path, apply overrides, validate."""
+    path = controller_path(name_or_path)
+    raw = apply_overrides(read_toml(path), overrides or [])
+    return from_dict(raw, name=path.stem, source=path)

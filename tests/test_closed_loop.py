@@ -1,0 +1,52 @@
+"""Closed-loop claims on the paper's scenario: constraints, determinism, counters."""
+
+import numpy as np
+import pytest
+
+from mpcism_mj import run
+
+TRACE_KEYS = ("t", "x", "x_nom", "u", "u_mpc", "u_ism", "sigma", "update")
+
+
+def test_paper_run_holds_constraints_and_counts_51_updates():
+    _, result, m = run("cart_ism_mpc")
+    assert m["status"] == "ok"
+    assert m["max_state_violation"] == 0.0
+    assert m["max_input_violation"] == 0.0
+    assert m["mpc_fallbacks"] == 0
+    assert m["n_up"] == 51 == m["n_mpc_solves"]  # t = 0, 0.2, ..., 10 inclusive
+    assert len(result.trace["t"]) == 20001
+    assert m["x_rms"] > 0 and m["sigma_rms"] < 1e-2
+
+
+@pytest.mark.parametrize("seed", range(1, 11))
+def test_constraints_hold_over_other_seeds(seed):
+    _, _, m = run("cart_ism_mpc", [f"sim.seed={seed}"])
+    assert m["max_state_violation"] == 0.0
+    assert m["max_input_violation"] == 0.0
+    assert m["mpc_fallbacks"] == 0
+
+
+def test_same_seed_gives_an_identical_trace():
+    _, a, _ = run("cart_ism_mpc", ["sim.seed=5"])
+    _, b, _ = run("cart_ism_mpc", ["sim.seed=5"])
+    _, c, _ = run("cart_ism_mpc", ["sim.seed=6"])
+    for key in TRACE_KEYS:
+        np.testing.assert_array_equal(a.trace[key], b.trace[key])
+    assert not np.array_equal(a.trace["x"], c.trace["x"])
+
+
+def test_friction_scenario_is_rejected_by_the_ism():
+    _, _, with_ism = run("cart_ism_mpc", ["disturbance.kind='friction'"])
+    _, _, without = run("cart_ism_mpc", ["disturbance.kind='friction'", "ism.enabled=false"])
+    assert with_ism["max_dev_nominal"] * 20 < without["max_dev_nominal"]
+    assert with_ism["max_state_violation"] == 0.0
+
+
+def test_an_infeasible_start_falls_back_and_is_counted():
+    # x0 outside the feasible region: the FHOCP is infeasible at t = 0; the run must go on.
+    with pytest.warns(RuntimeWarning, match="MPC solve failed"):
+        _, _, m = run("cart_ism_mpc", ["sim.x0=[2.9, 2.9]", "sim.duration=2.0"])
+    assert m["mpc_fallbacks"] >= 1
+    assert m["status"] == "ok"
+    assert m["n_mpc_solves"] == 11

@@ -1,0 +1,77 @@
+"""The MPC design against the paper's numbers (33)-(34) and the QP's own guarantees."""
+
+import numpy as np
+import pytest
+
+from mpcism_mj.errors import SolverError
+from mpcism_mj.mpc import LinearMPC, design_mpc, maximal_admissible_set, tightening_radii
+from tests.conftest import X0
+
+
+@pytest.fixture(scope="module")
+def design(cart_nominal):
+    return design_mpc(
+        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, 1.0,
+        np.array([3.0, 3.0]), 0.004,
+    )  # fmt: skip
+
+
+def test_dare_and_lqr_reproduce_33_34(design):
+    np.testing.assert_allclose(design.K, [[0.6413, 0.7306]], atol=5e-5)
+    np.testing.assert_allclose(design.P, [[8.7647, 3.6217], [3.6217, 4.6226]], atol=5e-5)
+
+
+def test_first_move_at_x0_is_the_unconstrained_lqr_move(design):
+    plan = LinearMPC(design, "daqp").solve(X0).plan
+    assert plan[0, 0] == pytest.approx(0.1687, abs=1e-4)
+    assert plan[0, 0] == pytest.approx(float((-design.K @ X0)[0]), abs=1e-9)
+
+
+@pytest.mark.parametrize("solver", ["daqp", "qrqp", "osqp", "proxqp"])
+def test_backends_agree_on_an_active_constrained_problem(design, solver):
+    x = np.array([-2.8, 0.5])  # the input bound is active over two steps
+    reference = LinearMPC(design, "daqp").solve(x).plan
+    assert np.abs(reference).max() == pytest.approx(design.u_bar, abs=1e-9)
+    np.testing.assert_allclose(LinearMPC(design, solver).solve(x).plan, reference, atol=1e-5)
+
+
+def test_ellipsoid_level_is_the_specs_value(design):
+    assert design.rho_f == pytest.approx(8.5995, abs=1e-4)
+
+
+def test_tightening_radii_follow_27():
+    np.testing.assert_allclose(tightening_radii(0.1, 2.0, 3), [0, 0.1, 0.3, 0.7])
+
+
+def test_terminal_polytope_is_invariant_and_admissible(design):
+    A_K = design.A_d - design.B_d @ design.K
+    H, h = design.terminal_H, design.terminal_h
+    rng = np.random.default_rng(1)
+    pts = rng.uniform(-3, 3, size=(20000, 2))
+    inside = pts[(pts @ H.T <= h).all(axis=1)]
+    assert len(inside) > 1000
+    nxt = inside @ A_K.T
+    assert (nxt @ H.T <= h + 1e-9).all(), "A_K maps the terminal set into itself"
+    assert (np.abs(inside @ design.K.T) <= design.u_bar + 1e-9).all()
+    assert (np.abs(inside) <= design.x_bound(3) + 1e-9).all()
+
+
+def test_maximal_admissible_set_of_a_contraction_is_the_constraint_set():
+    H = np.vstack([np.eye(2), -np.eye(2)])
+    G, g = maximal_admissible_set(0.5 * np.eye(2), H, np.ones(4))
+    np.testing.assert_array_equal(G, H)  # already invariant: no row is added
+    np.testing.assert_array_equal(g, np.ones(4))
+
+
+def test_infeasible_state_raises_solver_error(design):
+    mpc = LinearMPC(design, "daqp")
+    with pytest.raises(SolverError):
+        mpc.solve(np.array([2.95, 2.95]))
+
+
+def test_shorter_first_step_changes_the_plan(design):
+    mpc = LinearMPC(design, "daqp")
+    full = mpc.solve(X0).plan
+    short = mpc.solve(X0, first_period=0.05).plan
+    assert not np.allclose(full, short)
+    assert np.abs(short).max() <= design.u_bar + 1e-9
