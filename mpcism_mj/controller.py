@@ -1,9 +1,10 @@
 """The hierarchical controller of Sec. 3-4: periodic MPC on top, ISM below, u = u_MPC + u_ISM (9).
 
-The controller is stepped once per physics step and decides from the step count what runs:
-the MPC every ``mpc_every`` steps, the ISM every ``ism_every`` steps. It also carries the
-nominal trajectory the ISM is meant to enforce (the nominal model (2) driven by u_MPC from
-x(t0)), recorded as ``x_nom``.
+A controller is stepped once per physics step (``step(i, x)``) and decides from the step
+count what runs: the MPC every ``mpc_every`` steps, the ISM every ``ism_every`` steps. After
+a step it exposes ``u_mpc``, ``u_ism`` [N], ``sigma`` and ``update`` (1 when a state reached
+the MPC at this step); it writes the trace fields it owns (``x_nom``) itself, a hold
+interval at a time, and reports its own counters through ``counters()``.
 """
 
 from __future__ import annotations
@@ -60,9 +61,42 @@ class MPCSupervisor:
         u_aux = np.clip(-d.K @ x, -d.u_bar, d.u_bar)
         return np.repeat(u_aux[None, :], d.horizon, axis=0)
 
+    def counters(self) -> dict:
+        return {
+            "n_mpc_solves": self.n_solves,
+            "mpc_fallbacks": self.fallbacks,
+            "mpc_fallback_reasons": dict(self.fallback_reasons),
+        }
+
+
+class NominalPropagator:
+    """The nominal model (2) under a held input, over up to ``max_steps`` physics steps.
+
+    x(j) = A_dt^j x_start + (sum_{l<j} A_dt^l) B_dt u for j = 0..max_steps, precomputed so
+    that a whole hold interval costs one vectorised product instead of one per step.
+    """
+
+    def __init__(self, A_c: np.ndarray, B_c: np.ndarray, dt: float, max_steps: int) -> None:
+        A_dt, B_dt = zoh(A_c, B_c, dt)
+        n = A_c.shape[0]
+        self.powers = np.empty((max_steps + 1, n, n))
+        self.inputs = np.empty((max_steps + 1, n))
+        self.powers[0], self.inputs[0] = np.eye(n), 0.0
+        for j in range(1, max_steps + 1):
+            self.powers[j] = A_dt @ self.powers[j - 1]
+            self.inputs[j] = A_dt @ self.inputs[j - 1] + B_dt[:, 0]
+
+    def block(self, x_start: np.ndarray, u: float, steps: int) -> np.ndarray:
+        """States x(0..steps) (steps + 1, n) from x_start (n,) under the held input u."""
+        return self.powers[: steps + 1] @ x_start + self.inputs[: steps + 1] * u
+
 
 class HierarchicalController:
-    """Periodic MPC (28) + continuous-time ISM (10)-(13), stepped per physics step."""
+    """Periodic MPC (28) + continuous-time ISM (10)-(13), stepped per physics step.
+
+    ``x_nom`` is the nominal trajectory the ISM enforces: the nominal model (2) driven by
+    u_MPC from x(t0), never reset.
+    """
 
     def __init__(
         self, mpc: LinearMPC, ism: ContinuousISM | None, schedule: Schedule, n: int
@@ -70,29 +104,40 @@ class HierarchicalController:
         self.supervisor = MPCSupervisor(mpc)
         self.ism = ism
         self.schedule = schedule
-        d = mpc.design
-        self._A_dt, self._B_dt = zoh(d.A_c, d.B_c, schedule.dt)
-        self.x_nom = np.zeros(n)
+        self.nominal = NominalPropagator(
+            mpc.design.A_c, mpc.design.B_c, schedule.dt, schedule.mpc_every
+        )
+        self._x_nom = np.zeros(n)
+        self._trace_nom: np.ndarray | None = None
         self.u_mpc = 0.0
         self.u_ism = 0.0
         self.sigma = 0.0
         self.update = 0
         self.n_up = 0
 
-    def reset(self, x0: np.ndarray) -> None:
-        self.x_nom[:] = x0
+    def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
+        """Start from x0 (n,); ``trace`` holds the run's preallocated per-sample arrays."""
+        self._x_nom[:] = x0
+        self._trace_nom = trace["x_nom"]
         if self.ism is not None:
             self.ism.reset(x0)
 
     def step(self, i: int, x: np.ndarray) -> None:
         """Run what is due at physics step i for the measured x (n,)."""
-        if i:
-            self.x_nom[:] = self._A_dt @ self.x_nom + self._B_dt[:, 0] * self.u_mpc
-        self.update = 0
-        if i % self.schedule.mpc_every == 0:
+        every = self.schedule.mpc_every
+        if i % every == 0:
             self.update = 1
             self.n_up += 1
             self.u_mpc = float(self.supervisor.plan(x)[0, 0])
+            block = self.nominal.block(self._x_nom, self.u_mpc, every)
+            rows = self._trace_nom[i : i + every]
+            rows[:] = block[: len(rows)]
+            self._x_nom = block[every]
+        else:
+            self.update = 0
         if self.ism is not None and i % self.schedule.ism_every == 0:
             self.u_ism = self.ism.update(x, self.u_mpc)
             self.sigma = self.ism.sigma
+
+    def counters(self) -> dict:
+        return {"n_up": self.n_up, **self.supervisor.counters()}

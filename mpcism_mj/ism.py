@@ -19,7 +19,7 @@ from mpcism_mj.errors import ConfigError
 class ContinuousISM:
     """u_ISM for a nominal model with linear drift h(x) = A x and constant B.
 
-    A: (n, n), B: (n, m) with m = 1, G: (n,) sliding row, Umax [N], period [s].
+    A: (n, n), B: (n, 1), G: (n,) sliding row, Umax [N], period [s].
     ``variant``: 'sign' (13); 'boundary' -Umax sat(Sigma / delta); 'filtered' a first-order
     filter (time constant ``filter_tau`` [s]) of the sign: its output is the equivalent
     control, the average of the switching, applied instead of the switching itself.
@@ -37,21 +37,22 @@ class ContinuousISM:
         filter_tau: float = 0.005,
     ) -> None:
         if B.shape[1] != 1:
-            raise ConfigError(
-                f"ism: the continuous ISM handles one input, the model has {B.shape[1]}"
-            )
+            raise ConfigError(f"ism: the continuous ISM handles one input, got {B.shape[1]}")
         GB = float(G @ B[:, 0])
         if abs(GB) < 1e-9 * max(1.0, float(np.linalg.norm(G)) * float(np.linalg.norm(B))):
             raise ConfigError(
                 f"ism.G: G B = {GB:.3g} is not invertible; choose G with G B != 0 (e.g. G = B')"
             )
         self.G = np.asarray(G, dtype=float)
-        self.GA = self.G @ A  # (n,) so that G h(x) = GA x
+        # One product gives both G x and the phi increment period * G A x (12).
+        self._rows = np.vstack([self.G, period * (self.G @ A)])
+        self._phi_input = period * GB
         self.GB = GB
         self.Umax = Umax
         self.period = period
         self.variant = variant
-        self.delta = delta
+        # The law acts on (G B)^-1 Sigma: fold the sign of G B and the layer width in once.
+        self._scale = 1.0 / GB if variant != "boundary" else 1.0 / (GB * delta)
         self.alpha = 1.0 - math.exp(-period / filter_tau)
         self.phi = 0.0
         self.sigma = 0.0
@@ -59,22 +60,23 @@ class ContinuousISM:
 
     def reset(self, x0: np.ndarray) -> None:
         """phi(t0) = G x(t0), hence Sigma(t0) = 0 (12)."""
-        self.phi = float(self.G @ x0)
+        self.phi = float(self.G.dot(x0))
         self.sigma = 0.0
         self.u_ism = 0.0
 
     def update(self, x: np.ndarray, u_mpc: float) -> float:
         """One ISM period at measured x (n,) with the held u_MPC [N]; returns u_ISM [N]."""
-        Gx = float(self.G @ x)
-        self.sigma = Gx - self.phi
-        direction = self.sigma / self.GB
+        Gx, phi_rate = self._rows.dot(x).tolist()
+        sigma = Gx - self.phi
+        z = sigma * self._scale
         if self.variant == "sign":
-            u = -self.Umax * (direction > 0) + self.Umax * (direction < 0)
+            u = -self.Umax if z > 0.0 else (self.Umax if z < 0.0 else 0.0)
         elif self.variant == "boundary":
-            u = -self.Umax * max(-1.0, min(1.0, direction / self.delta))
+            u = -self.Umax * (1.0 if z > 1.0 else (-1.0 if z < -1.0 else z))
         else:
-            switching = -self.Umax * math.copysign(1.0, direction) if direction else 0.0
+            switching = -self.Umax if z > 0.0 else (self.Umax if z < 0.0 else 0.0)
             u = self.u_ism + self.alpha * (switching - self.u_ism)
-        self.u_ism = float(u)
-        self.phi += self.period * (float(self.GA @ x) + self.GB * u_mpc)
-        return self.u_ism
+        self.sigma = sigma
+        self.u_ism = u
+        self.phi += phi_rate + self._phi_input * u_mpc
+        return u

@@ -4,6 +4,8 @@ x' = h(x) + B u + w with w = B w_m + B_perp w_u (14). The matched part is a gene
 force written to ``qfrc_applied`` before each step (or MuJoCo's own Coulomb friction,
 ``frictionloss``); the unmatched part is a velocity |w_u| <= bound added to the position
 derivative, uniform random per physics step, drawn up front from the run's seed.
+
+Single-input plants (nu = 1); the step is on the hot path, so MjData views are cached.
 """
 
 from __future__ import annotations
@@ -15,6 +17,7 @@ import mujoco
 import numpy as np
 
 from mpcism_mj.config import DisturbanceConfig
+from mpcism_mj.errors import ConfigError
 from mpcism_mj.mjcf import load_mujoco
 
 
@@ -25,6 +28,8 @@ class Plant:
         self.model = load_mujoco(path)
         self.data = mujoco.MjData(self.model)
         self.nq, self.nv, self.nu = self.model.nq, self.model.nv, self.model.nu
+        if self.nu != 1:
+            raise ConfigError(f"plant.model: {path.name} has {self.nu} actuators; one is supported")
         self.n = self.nq + self.nv
         self.dt = float(self.model.opt.timestep)
         self.kind = disturbance.kind
@@ -35,7 +40,11 @@ class Plant:
         bound = disturbance.unmatched
         # Position increments dt * w_u, one row per physics step.
         self.unmatched_steps = self.dt * rng.uniform(-bound, bound, size=(n_steps + 1, self.nq))
-        self.w_m = np.zeros(self.nv)
+        self._scalar_steps = self.unmatched_steps[:, 0].tolist() if self.nq == 1 else None
+        d = self.data
+        self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
+        self._qfrc_applied, self._qfrc_constraint = d.qfrc_applied, d.qfrc_constraint
+        self._friction_trace = np.zeros(n_steps + 1) if self.kind == "friction" else None
         self._step_index = 0
 
     def reset(self, x0: np.ndarray) -> None:
@@ -48,23 +57,41 @@ class Plant:
 
     def read(self, out: np.ndarray) -> None:
         """Write the measured state x = [q, v] into ``out`` (n,)."""
-        out[: self.nq] = self.data.qpos
-        out[self.nq :] = self.data.qvel
+        out[: self.nq] = self._qpos
+        out[self.nq :] = self._qvel
 
-    def step(self, u: np.ndarray) -> None:
-        """Apply u (nu,) for one physics step with the scenario's disturbances."""
-        d = self.data
+    def step(self, u: float) -> None:
+        """Apply the force u [N] for one physics step with the scenario's disturbances."""
         if self.matched_amplitude:
             if self.nv == 1:
-                d.qfrc_applied[0] = self.matched_amplitude * math.sin(d.qvel[0])
+                self._qfrc_applied[0] = self.matched_amplitude * math.sin(self._qvel[0])
             else:
-                d.qfrc_applied[:] = self.matched_amplitude * np.sin(d.qvel)
-        d.ctrl[:] = u
-        mujoco.mj_step(self.model, d)
-        d.qpos[:] += self.unmatched_steps[self._step_index]
-        self._step_index += 1
-        # Matched disturbance actually felt in this step: injected force plus friction.
-        if self.kind == "friction":
-            self.w_m[:] = d.qfrc_constraint
+                self._qfrc_applied[:] = self.matched_amplitude * np.sin(self._qvel)
+        self._ctrl[0] = u
+        mujoco.mj_step(self.model, self.data)
+        if self._scalar_steps is not None:
+            self._qpos[0] += self._scalar_steps[self._step_index]
         else:
-            self.w_m[:] = d.qfrc_applied
+            self._qpos[:] += self.unmatched_steps[self._step_index]
+        if self._friction_trace is not None:
+            self._friction_trace[self._step_index] = self._qfrc_constraint[0]
+        self._step_index += 1
+
+    def matched_trace(self, x: np.ndarray) -> np.ndarray:
+        """w_m felt over each physics step [N] (first dof), given the state trace x (rows, n).
+
+        'paper': W_m sin(x2) at the start of the step, i.e. from the recorded state;
+        'friction': MuJoCo's friction force, recorded during the steps.
+        """
+        if self._friction_trace is not None:
+            return self._friction_trace[: len(x)].copy()
+        return self.matched_amplitude * np.sin(x[:, self.nq])
+
+    def unstable(self) -> bool:
+        """True once MuJoCo has flagged a bad state (NaN or huge qacc; it then resets itself)."""
+        warning = self.data.warning
+        return any(
+            warning[w].number > 0
+            for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
+                      mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADCTRL)
+        )  # fmt: skip

@@ -6,7 +6,10 @@ This is the one place where configuration turns into objects; everything downstr
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -30,7 +33,7 @@ class Stack:
     plant: Plant
     nominal: NominalModel
     design: MPCDesign
-    controller: HierarchicalController
+    controller: Any  # HierarchicalController or another scheme's controller (same protocol)
     schedule: Schedule
     x0: np.ndarray  # (n,) initial state [m, m/s]
     x_max: np.ndarray  # (n,) true state bounds
@@ -60,8 +63,44 @@ def design_gamma(config: Config, nominal: NominalModel, period: float) -> float:
     return residual_bound(nominal.A, rate, period)
 
 
-def build(config: Config) -> Stack:
-    """Turn a validated config into a ready-to-run stack (raises ConfigError on bad input)."""
+@dataclass(frozen=True)
+class Parts:
+    """What every scheme shares, built from the common sections before the controller."""
+
+    path: Path  # the MJCF file
+    schedule: Schedule
+    nominal: NominalModel
+    Q: np.ndarray  # (n, n) MPC state weight
+    R: np.ndarray  # (1, 1) MPC input weight
+    x_max: np.ndarray  # (n,) true state bounds
+
+
+def _build_ism_mpc(config: Config, parts: Parts) -> tuple[HierarchicalController, MPCDesign]:
+    """Sec. 4: periodic robust MPC with u_bar_MPC = u_bar - U_max (18) + continuous ISM."""
+    nominal, schedule = parts.nominal, parts.schedule
+    Umax = config.ism.Umax if config.ism.enabled else 0.0
+    design = design_mpc(
+        nominal.A, nominal.B0, schedule.mpc_period, parts.Q, parts.R, config.mpc.horizon,
+        config.constraints.u_max - Umax, parts.x_max,
+        design_gamma(config, nominal, schedule.mpc_period), config.mpc.terminal,
+    )  # fmt: skip
+    ism = None
+    if config.ism.enabled:
+        ism = ContinuousISM(
+            nominal.A, nominal.B0, np.array(config.ism.G), config.ism.Umax, schedule.ism_period,
+            config.ism.variant, config.ism.delta, config.ism.filter_tau,
+        )  # fmt: skip
+    mpc = LinearMPC(design, config.mpc.solver)
+    return HierarchicalController(mpc, ism, schedule, nominal.n), design
+
+
+# scheme name (config key ``scheme``) -> builder of (controller, MPC design)
+SCHEME_BUILDERS: dict[str, Callable[[Config, Parts], tuple[Any, MPCDesign]]] = {
+    "ism_mpc": _build_ism_mpc,
+}
+
+
+def _parts(config: Config) -> Parts:
     relative = config.source.parent if config.source else None
     path = model_path(config.plant.model, relative_to=relative)
     mj = load_mujoco(path)
@@ -92,23 +131,16 @@ def build(config: Config) -> Stack:
         if not np.allclose(W, W.T) or np.min(np.linalg.eigvalsh(W)) <= 0:
             raise ConfigError(f"{key} must be symmetric positive definite, got {W.tolist()}")
     x_max = np.array(config.constraints.x_max, dtype=float)
-    Umax = config.ism.Umax if config.ism.enabled else 0.0
-    u_bar = config.constraints.u_max - Umax
-    design = design_mpc(
-        nominal.A, nominal.B0, schedule.mpc_period, Q, R, config.mpc.horizon, u_bar, x_max,
-        design_gamma(config, nominal, schedule.mpc_period), config.mpc.terminal,
-    )  # fmt: skip
-    mpc = LinearMPC(design, config.mpc.solver)
-    ism = None
-    if config.ism.enabled:
-        ism = ContinuousISM(
-            nominal.A, nominal.B0, np.array(config.ism.G), config.ism.Umax, schedule.ism_period,
-            config.ism.variant, config.ism.delta, config.ism.filter_tau,
-        )  # fmt: skip
-    plant = Plant(path, config.disturbance, schedule.n_steps, config.sim.seed)
-    controller = HierarchicalController(mpc, ism, schedule, n)
+    return Parts(path=path, schedule=schedule, nominal=nominal, Q=Q, R=R, x_max=x_max)
+
+
+def build(config: Config) -> Stack:
+    """Turn a validated config into a ready-to-run stack (raises ConfigError on bad input)."""
+    parts = _parts(config)
+    controller, design = SCHEME_BUILDERS[config.scheme](config, parts)
+    plant = Plant(parts.path, config.disturbance, parts.schedule.n_steps, config.sim.seed)
     return Stack(
-        config=config, plant=plant, nominal=nominal, design=design, controller=controller,
-        schedule=schedule, x0=np.array(config.sim.x0, dtype=float), x_max=x_max,
+        config=config, plant=plant, nominal=parts.nominal, design=design, controller=controller,
+        schedule=parts.schedule, x0=np.array(config.sim.x0, dtype=float), x_max=parts.x_max,
         u_max=config.constraints.u_max,
     )  # fmt: skip

@@ -1,0 +1,134 @@
+"""The CLI contract: run folder contents, and every documented bad input -> one line, exit 2,
+nothing written."""
+
+import json
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from mpcism_mj.cli import main
+
+METRIC_KEYS = {
+    "x_rms", "sigma_rms", "n_up", "n_mpc_solves", "mpc_fallbacks", "max_state_violation",
+    "max_input_violation", "mpc_solve_us", "wall_s", "sim_s", "rtf",
+}  # fmt: skip
+TRACE_KEYS = {"t", "x", "x_nom", "u", "u_mpc", "u_ism", "sigma", "update"}
+
+
+def test_run_writes_the_run_folder(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["run", "cart_ism_mpc", "--out", str(out), "--quiet", "--set", "sim.duration=1.0"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "x_rms" in printed and "n_mpc_solves" in printed and "mpc_solve_us" in printed
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) >= METRIC_KEYS
+    assert set(metrics["mpc_solve_us"]) == {"median", "p99", "max"}
+    assert metrics["n_up"] == 6  # t = 0, 0.2, ..., 1.0
+    resolved = tomllib.loads((out / "config.toml").read_text())
+    assert resolved["sim"]["duration"] == 1.0  # the override is in the resolved config
+    with np.load(out / "trace.npz") as trace:
+        assert set(trace.files) >= TRACE_KEYS
+        assert trace["x"].shape == (2001, 2)
+    for figure in ("states.png", "input.png", "updates.png", "sliding.png"):
+        assert (out / figure).stat().st_size > 10_000
+
+
+BROKEN_MJCF = "<mujoco><worldbody><body><joint type='slide'/></body></worldbody"
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--set", "mpc.foo=1"], "unknown key 'mpc.foo'"),
+        (["--set", "bogus.x=1"], "unknown key 'bogus'"),
+        (["--set", "sim.duration='ten'"], "sim.duration must be a number, got 'ten'"),
+        (["--set", "sim.seed=1.5"], "sim.seed must be an integer"),
+        (["--set", "ism.enabled=1"], "ism.enabled must be true or false"),
+        (["--set", "rates.mpc_period=-0.2"], "rates.mpc_period must be > 0"),
+        (["--set", "rates.ism_period=-0.001"], "rates.ism_period must be >= 0"),
+        (["--set", "ism.Umax=-1"], "ism.Umax must be > 0"),
+        (["--set", "ism.Umax=2.0"], "ism.Umax must be < constraints.u_max"),
+        (["--set", "ism.Umax=3.0"], "ism.Umax must be < constraints.u_max"),
+        (["--set", "rates.mpc_period=0.2003"], "rates.mpc_period = 0.2003 s must be an integer"),
+        (["--set", "rates.ism_period=0.0007"], "rates.ism_period = 0.0007 s must be an integer"),
+        (["--set", "sim.duration=10.0001"], "sim.duration = 10.0001 s must be an integer"),
+        (["--set", "plant.model='missing.xml'"], "MJCF model file not found: missing.xml"),
+        (["--set", "plant.model='no_such_model'"], "no MJCF model named 'no_such_model'"),
+        (["--set", "ism.G=[1.0, 0.0]"], "ism.G: G B = 0 is not invertible"),
+        (["--set", "sim.x0=[1.0]"], "sim.x0 must have 2 entries"),
+        (["--set", "ism.variant='chatter'"], "ism.variant must be one of"),
+        (["--set", "mpc.Q=[[1.0, 0.0], [0.0, -1.0]]"], "mpc.Q must be symmetric positive"),
+        (["--set", "nokey"], "--set expects KEY=VALUE"),
+    ],
+)
+def test_bad_override_is_one_line_exit_2_nothing_written(tmp_path, capsys, args, message):
+    out = tmp_path / "run"
+    rc = main(["run", "cart_ism_mpc", "--out", str(out), "--quiet", *args])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert message in err
+    assert err.count("\n") == 1 and "Traceback" not in err
+    assert not out.exists()
+    assert list(tmp_path.iterdir()) == []
+
+
+def _controller_with(tmp_path, text: str):
+    path = tmp_path / "ctrl.toml"
+    path.write_text(text)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("[sim\nduration = 1", "malformed TOML"),
+        ("[sim]\nduration = 1.0\ncolour = 'red'\n", "unknown key 'sim.colour'"),
+        ("[plant]\nmodel = 'broken.xml'\n", "broken.xml: broken MJCF"),
+    ],
+)
+def test_bad_controller_file_is_one_line_exit_2(tmp_path, capsys, text, message):
+    (tmp_path / "broken.xml").write_text(BROKEN_MJCF)
+    config = _controller_with(tmp_path, text)
+    out = tmp_path / "run"
+    rc = main(["run", str(config), "--out", str(out), "--quiet"])
+    err = capsys.readouterr().err
+    assert rc == 2
+    assert message in err
+    assert err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_missing_controller_file_and_name(tmp_path, capsys):
+    assert main(["run", str(tmp_path / "nope.toml"), "--quiet"]) == 2
+    assert "controller file not found" in capsys.readouterr().err
+    assert main(["run", "no_such_controller", "--quiet"]) == 2
+    assert "Available names: [" in capsys.readouterr().err
+    assert not (tmp_path / "runs").exists()
+
+
+def test_non_empty_out_folder_is_refused(tmp_path, capsys):
+    (tmp_path / "keep.txt").write_text("mine")
+    assert main(["run", "cart_ism_mpc", "--out", str(tmp_path), "--quiet"]) == 2
+    assert "exists and is not an empty folder" in capsys.readouterr().err
+    assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
+
+
+def test_console_script_exit_status_and_no_traceback(tmp_path):
+    out = tmp_path / "run"
+    proc = subprocess.run(
+        [sys.executable, "-m", "mpcism_mj", "run", "cart_ism_mpc", "--out", str(out),
+         "--set", "rates.mpc_period=0.3001"],
+        capture_output=True, text=True, check=False,
+    )  # fmt: skip
+    assert proc.returncode == 2
+    assert proc.stderr.strip().startswith("mpcism-mj: error: rates.mpc_period")
+    assert "Traceback" not in proc.stderr
+    assert not out.exists()
+    bad_cli = subprocess.run(
+        [sys.executable, "-m", "mpcism_mj", "fly"], capture_output=True, text=True, check=False
+    )
+    assert bad_cli.returncode == 2
