@@ -262,6 +262,9 @@ class LinearMPC:
             ca.mtimes(ca.DM(A), res["x"]) - upper, lower - ca.mtimes(ca.DM(A), res["x"])
         )
         function = ca.Function("fhocp_step", [x0, warm], [res["x"], ca.mmax(slack)])
+        # The first call of a CasADi Function allocates its work memory (milliseconds); do
+        # it here, at build time, so that no solve in the loop pays for it.
+        function(np.zeros(self.n), np.zeros(Gamma.shape[1]))
         self._functions[key] = (function, Phi, Gamma)
         return self._functions[key]
 
