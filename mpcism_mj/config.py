@@ -19,9 +19,9 @@ from typing import Any
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.resources import controller_path
 
-SCHEMES = ("ism_mpc",)
+SCHEMES = ("ism_mpc", "multirate")
 ISM_VARIANTS = ("sign", "boundary", "filtered")
-DISTURBANCE_KINDS = ("paper", "friction", "none")
+DISTURBANCE_KINDS = ("paper", "friction", "constant", "none")
 TERMINAL_SETS = ("polytope", "none")
 QP_SOLVERS = ("qrqp", "osqp", "qpoases", "hpipm", "daqp", "proxqp", "highs")
 
@@ -143,7 +143,8 @@ class DisturbanceConfig:
     unmatched |w_u| <= unmatched_bound [m/s] added to the position derivative, uniform
     random per physics step from ``sim.seed``. 'friction': Coulomb friction
     (MuJoCo ``frictionloss`` [N]) as the matched disturbance, plus the same unmatched term.
-    'none': the plant is the nominal model.
+    'constant': a constant matched force w_m = matched_amplitude [N], plus the same unmatched
+    term. 'none': the plant is the nominal model.
     """
 
     kind: str = "paper"
@@ -160,12 +161,67 @@ class DisturbanceConfig:
     @property
     def matched_bound(self) -> float:
         """Bound of |w_m| [N] for the scenario."""
-        return {"paper": self.matched_amplitude, "friction": self.frictionloss}.get(self.kind, 0.0)
+        return {
+            "paper": self.matched_amplitude,
+            "friction": self.frictionloss,
+            "constant": self.matched_amplitude,
+        }.get(self.kind, 0.0)
 
     @property
     def unmatched(self) -> float:
         """Bound of |w_u| [m/s] for the scenario."""
         return 0.0 if self.kind == "none" else self.unmatched_bound
+
+
+@dataclass(frozen=True)
+class DiscreteISMConfig:
+    """Discrete-time ISM of scheme 'multirate' (Sec. 5, (24)-(26)), run every rates.ism_period.
+
+    ``C`` (n,) sliding row of s = C (x - x_hat) (24); empty means C = B' (the nominal input
+    column, which does not amplify unmatched terms). ``estimate``: use d_hat = d_{t-1}, the
+    residual observed one ISM step before (false: d_hat = 0). ``delta`` [N]: the design bound
+    on how much the matched force changes between two ISM steps (the estimate error); < 0
+    derives it from the disturbance section (see ``mpcism_mj.allocation``).
+    """
+
+    C: tuple[float, ...] = ()
+    estimate: bool = True
+    delta: float = -1.0
+
+
+@dataclass(frozen=True)
+class AllocationConfig:
+    """Dynamic input allocation between MPC and bounded ISM (scheme 'multirate').
+
+    ``table``: rows [r, U_ism], thresholds r [state norm] strictly increasing from 0, U_ism
+    [N] non-increasing: at each MPC instant U_ism = the U of the last row with r <= |x|, and
+    the MPC gets u_bar - U_ism. Empty: U_ism = ism.Umax at every instant.
+    """
+
+    table: tuple[tuple[float, ...], ...] = ()
+
+    def __post_init__(self) -> None:
+        for j, row in enumerate(self.table):
+            if len(row) != 2:
+                raise ConfigError(
+                    f"allocation.table[{j}] must be [threshold, U_ism], got {list(row)}"
+                )
+            r, u_ism = row
+            if u_ism < 0:
+                raise ConfigError(f"allocation.table[{j}]: U_ism must be >= 0, got {u_ism}")
+            if j == 0 and r != 0:
+                raise ConfigError(f"allocation.table[0]: the first threshold must be 0, got {r}")
+            if j > 0:
+                r_prev, u_prev = self.table[j - 1]
+                if r <= r_prev:
+                    raise ConfigError(
+                        f"allocation.table[{j}]: thresholds must increase, got {r} after {r_prev}"
+                    )
+                if u_ism > u_prev:
+                    raise ConfigError(
+                        f"allocation.table[{j}]: U_ism must not increase with |x| (monotone "
+                        f"non-increasing), got {u_ism} after {u_prev}"
+                    )
 
 
 @dataclass(frozen=True)
@@ -180,6 +236,8 @@ class Config:
     mpc: MPCConfig = field(default_factory=MPCConfig)
     ism: ISMConfig = field(default_factory=ISMConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    discrete_ism: DiscreteISMConfig = field(default_factory=DiscreteISMConfig)
+    allocation: AllocationConfig = field(default_factory=AllocationConfig)
     name: str = field(default="config", compare=False)
     source: Path | None = field(default=None, compare=False)
 
@@ -196,6 +254,17 @@ class Config:
                 raise ConfigError(f"{key} must have {n} entries (one per state), got {size}")
         if len(self.mpc.Q) != n:
             raise ConfigError(f"mpc.Q must be {n}x{n}, got {len(self.mpc.Q)} rows")
+        if self.discrete_ism.C and len(self.discrete_ism.C) != n:
+            raise ConfigError(
+                f"discrete_ism.C must have {n} entries (one per state), "
+                f"got {len(self.discrete_ism.C)}"
+            )
+        for j, (_, u_ism) in enumerate(self.allocation.table):
+            if u_ism >= self.constraints.u_max:
+                raise ConfigError(
+                    f"allocation.table[{j}]: U_ism must be in [0, constraints.u_max) = "
+                    f"[0, {self.constraints.u_max}), got {u_ism}: the MPC would have no input left"
+                )
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved configuration as plain TOML-able tables (tuples become lists)."""

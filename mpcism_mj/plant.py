@@ -1,9 +1,9 @@
 """The "real" plant: a MuJoCo model plus what the controller does not know, eq. (3).
 
 x' = h(x) + B u + w with w = B w_m + B_perp w_u (14). The matched part is a generalized
-force written to ``qfrc_applied`` before each step (or MuJoCo's own Coulomb friction,
-``frictionloss``); the unmatched part is a velocity |w_u| <= bound added to the position
-derivative, uniform random per physics step, drawn up front from the run's seed.
+force written to ``qfrc_applied`` before each step (a constant one once at reset, or MuJoCo's
+own Coulomb friction, ``frictionloss``); the unmatched part is a velocity |w_u| <= bound added
+to the position derivative, uniform random per physics step, drawn up front from the run's seed.
 
 Single-input plants (nu = 1); the step is on the hot path, so MjData views are cached.
 """
@@ -34,6 +34,7 @@ class Plant:
         self.dt = float(self.model.opt.timestep)
         self.kind = disturbance.kind
         self.matched_amplitude = disturbance.matched_amplitude if self.kind == "paper" else 0.0
+        self.constant_force = disturbance.matched_amplitude if self.kind == "constant" else 0.0
         if self.kind == "friction":
             self.model.dof_frictionloss[:] = disturbance.frictionloss
         rng = np.random.default_rng(seed)
@@ -52,6 +53,8 @@ class Plant:
         mujoco.mj_resetData(self.model, self.data)
         self.data.qpos[:] = x0[: self.nq]
         self.data.qvel[:] = x0[self.nq :]
+        if self.constant_force:
+            self.data.qfrc_applied[:] = self.constant_force
         mujoco.mj_forward(self.model, self.data)
         self._step_index = 0
 
@@ -81,10 +84,12 @@ class Plant:
         """w_m felt over each physics step [N] (first dof), given the state trace x (rows, n).
 
         'paper': W_m sin(x2) at the start of the step, i.e. from the recorded state;
-        'friction': MuJoCo's friction force, recorded during the steps.
+        'friction': MuJoCo's friction force, recorded during the steps; 'constant': the force.
         """
         if self._friction_trace is not None:
             return self._friction_trace[: len(x)].copy()
+        if self.constant_force:
+            return np.full(len(x), self.constant_force)
         return self.matched_amplitude * np.sin(x[:, self.nq])
 
     def unstable(self) -> bool:

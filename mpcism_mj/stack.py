@@ -19,6 +19,7 @@ from mpcism_mj.errors import ConfigError
 from mpcism_mj.ism import ContinuousISM
 from mpcism_mj.mjcf import load_mujoco
 from mpcism_mj.mpc import LinearMPC, MPCDesign, design_mpc, residual_bound
+from mpcism_mj.multirate import build_multirate
 from mpcism_mj.nominal import NominalModel
 from mpcism_mj.plant import Plant
 from mpcism_mj.rates import Schedule, make_schedule
@@ -97,6 +98,7 @@ def _build_ism_mpc(config: Config, parts: Parts) -> tuple[HierarchicalController
 # scheme name (config key ``scheme``) -> builder of (controller, MPC design)
 SCHEME_BUILDERS: dict[str, Callable[[Config, Parts], tuple[Any, MPCDesign]]] = {
     "ism_mpc": _build_ism_mpc,
+    "multirate": build_multirate,
 }
 
 

@@ -1,0 +1,244 @@
+"""Bounded ISM, residual bound and dynamic input allocation of the multirate scheme (Sec. 5).
+
+Allocation rule (Raimondo et al. 2014, as summarised in Sec. 5 of the paper). A table of
+rows (r_j, U_j), r_0 = 0 < r_1 < ..., U_0 >= U_1 >= ... >= 0 [N]. At each MPC instant,
+with the measured x, the ISM gets U_ism = U_j for the last row with r_j <= |x| (Euclidean):
+little ISM authority far from the origin, where the MPC needs the input range to stay
+feasible, more near it for stronger rejection. The MPC of that period is the FHOCP with
+input bound u_bar - U_ism (18) and tightening radii (27) built from gamma(U_ism) below;
+one ``LinearMPC`` per level is built once. If the FHOCP of the chosen level is infeasible,
+the levels with less ISM (more MPC input) are tried in turn before the supervisor's
+fallback; each such retry is counted. Since |u_MPC| <= u_bar - U_ism and |u_ISM| <= U_ism,
+|u| <= u_bar always holds without saturation.
+
+Residual bound. Over one ISM period tau = T / M the plant is x_{t+1} = A_d x_t + B_d u_t + d_t.
+With the unsaturated law (26) the deviation e = x - x_hat from the nominal prediction
+(e = 0 at the MPC instant) obeys
+
+    e_{t+1} = Pi A_d e_t + rho_t,   rho_t = Pi d_t + P_B (d_t - d_hat_t),
+
+with P_B = B_d (C B_d)^-1 C and Pi = I - P_B (Pi B_d = 0: the matched part B_d w_m of d_t is
+cancelled, what is left is the unmatched part and the estimate error). Bounds, per ISM step:
+
+    |d_t - d_hat_t| <= Delta_d = |B_d| Delta_m + 2 (gamma_u + e_int)   (estimate on)
+    |d_t - d_hat_t| <= Delta_0 = |B_d| W + gamma_u + e_int, rho_t = d_t  (estimate off)
+    |rho_t| <= rho_bar = ||Pi|| (gamma_u + e_int) + ||P_B|| Delta_d   (estimate on)
+
+where W bounds |w_m| [N], Delta_m [N] bounds the change of the matched force between two
+consecutive ISM steps (``discrete_ism.delta``, or derived: W a_max tau for the paper's
+W sin(x2), a_max the largest |x2'| over X and |u| <= u_bar; 2 W for Coulomb friction, which
+reverses; 0 for a constant force) and gamma_u = int_0^tau ||e^{A s} E|| ds |w_u| the effect
+of the unmatched term over tau. e_int = tau dt / 2 || |A| v || bounds the gap between the
+plant's first-order integrator (physics step dt) and the exact nominal map over tau, with
+v = |A| x_max + |B| (u_bar + W) a bound of |x'| (componentwise). Delta_0 also bounds the very
+first ISM step, where no residual has been observed yet (d_hat_0 = 0). Over one MPC period
+(M ISM steps) and with the ISM clipped at U_ism, which leaves at most max(0, W - U_ism) of
+the matched force unrejected,
+
+    gamma(U_ism) = sum_{j<M} ||(Pi A_d)^j||_2 rho_bar + g_T max(0, W - U_ism),
+
+g_T = int_0^T ||e^{A s} B|| ds the effect of a unit force over T. Without ISM,
+gamma = gamma_u(T) + g_T W + e_int(T), the open-loop bound of the continuous scheme plus
+the integration gap. This gamma is the one-step (per MPC period) bound used in the
+tightening (27). It assumes that the clipped ISM still delivers U_ism against w_m and that
+U_ism leaves room for the correction term of (26) (with U_ism = W exactly, an error made
+while clipped is never corrected); the residual monitor checks the assumptions in every run
+(observed |d - d_hat| against Delta_d per ISM step, observed |x - x_hat| at each MPC instant
+against gamma(U_ism)).
+"""
+
+from __future__ import annotations
+
+import bisect
+import dataclasses
+import time
+from dataclasses import dataclass
+
+import numpy as np
+
+from mpcism_mj.errors import SolverError
+from mpcism_mj.mpc import LinearMPC, MPCDesign, MPCSolution, residual_bound
+from mpcism_mj.nominal import zoh
+
+
+@dataclass(frozen=True)
+class ResidualBound:
+    """The residual-bound formula of the module docstring, evaluated for one design."""
+
+    ism: bool  # False: no ISM at all, gamma is the open-loop bound over T
+    estimate: bool  # d_hat = d_{t-1} (True) or 0
+    W: float  # matched bound [N]
+    delta_m: float  # matched change between two ISM steps [N]
+    b: float  # |B_d| over tau
+    gamma_u: float  # unmatched effect over tau (state norm)
+    pi_norm: float  # ||Pi||_2
+    pb_norm: float  # ||P_B||_2
+    growth: float  # sum_{j<M} ||(Pi A_d)^j||_2
+    g_T: float  # effect of a unit matched force over T (state norm per N)
+    gamma_u_T: float  # unmatched effect over T
+    e_int: float  # plant integrator vs exact nominal map over tau
+    e_int_T: float  # the same over T
+
+    @property
+    def estimate_error(self) -> float:
+        """Delta_d: design bound of the observed |d_t - d_hat_t| per ISM step (state norm)."""
+        if self.estimate:
+            return self.b * self.delta_m + 2.0 * (self.gamma_u + self.e_int)
+        return self.first_step
+
+    @property
+    def first_step(self) -> float:
+        """Delta_0: bound of |d_t| itself, the estimate error when d_hat = 0."""
+        return self.b * self.W + self.gamma_u + self.e_int
+
+    @property
+    def rho_bar(self) -> float:
+        """Bound of the per-ISM-step residual rho_t left by the unsaturated ISM."""
+        if self.estimate:
+            return self.pi_norm * (self.gamma_u + self.e_int) + self.pb_norm * self.estimate_error
+        return self.estimate_error
+
+    def gamma(self, U_ism: float) -> float:
+        """One-MPC-period residual bound for ISM authority U_ism [N] (used in (27))."""
+        if not self.ism:
+            return self.gamma_u_T + self.g_T * self.W + self.e_int_T
+        return self.growth * self.rho_bar + self.g_T * max(0.0, self.W - U_ism)
+
+
+def residual_design(
+    A_c: np.ndarray,
+    B_c: np.ndarray,
+    C: np.ndarray,
+    nq: int,
+    ism_period: float,
+    mpc_every_ism: int,
+    W: float,
+    delta_m: float,
+    unmatched: float,
+    estimate: bool,
+    physics_dt: float,
+    x_max: np.ndarray,
+    u_bar: float,
+    ism: bool = True,
+) -> ResidualBound:
+    """Evaluate the norms of the residual-bound formula for the nominal (A_c (n, n), B_c (n, 1)),
+    sliding row C (n,), ISM period tau [s], M = T / tau, physics step dt [s], state box
+    x_max (n,) and input bound u_bar [N]."""
+    n = A_c.shape[0]
+    A_d, B_d = zoh(A_c, B_c, ism_period)
+    P_B = np.outer(B_d[:, 0], C) / float(C @ B_d[:, 0])
+    Pi = np.eye(n) - P_B
+    step = Pi @ A_d
+    power, growth = np.eye(n), 0.0
+    for _ in range(mpc_every_ism):
+        growth += float(np.linalg.norm(power, 2))
+        power = step @ power
+    rate_u = np.zeros(n)
+    rate_u[:nq] = unmatched
+    period = ism_period * mpc_every_ism
+    rate = np.abs(A_c) @ np.asarray(x_max) + np.abs(B_c[:, 0]) * (u_bar + W)
+    accel = float(np.linalg.norm(np.abs(A_c) @ rate))
+    return ResidualBound(
+        ism=ism, estimate=estimate, W=W, delta_m=delta_m, b=float(np.linalg.norm(B_d)),
+        gamma_u=residual_bound(A_c, rate_u, ism_period), pi_norm=float(np.linalg.norm(Pi, 2)),
+        pb_norm=float(np.linalg.norm(P_B, 2)), growth=growth,
+        g_T=residual_bound(A_c, np.abs(B_c[:, 0]), period),
+        gamma_u_T=residual_bound(A_c, rate_u, period),
+        e_int=0.5 * ism_period * physics_dt * accel, e_int_T=0.5 * period * physics_dt * accel,
+    )  # fmt: skip
+
+
+def derived_delta(
+    kind: str, W: float, A_c: np.ndarray, B_c: np.ndarray, nq: int, x_max, u_bar, tau
+) -> float:
+    """Delta_m [N] for a disturbance kind: the largest change of w_m between two ISM steps.
+
+    'paper' (W sin(x2)): |d/dt w_m| <= W |x2'| <= W a_max, a_max = max over the velocity
+    rows of sum_j |A_ij| x_max_j + |B_i| (u_bar + W); 'friction': 2 W (a reversal);
+    'constant', 'none': 0.
+    """
+    if kind == "paper":
+        rows = slice(nq, A_c.shape[0])
+        a_max = np.abs(A_c[rows]) @ np.asarray(x_max) + np.abs(B_c[rows, 0]) * (u_bar + W)
+        return float(W * np.max(a_max) * tau)
+    if kind == "friction":
+        return 2.0 * W
+    return 0.0
+
+
+@dataclass(frozen=True)
+class AllocationLevel:
+    """One row of the allocation table, with the MPC built for it."""
+
+    threshold: float  # |x| from which this level applies
+    U_ism: float  # ISM authority [N]
+    gamma: float  # one-MPC-period residual bound for the tightening
+    design: MPCDesign  # u_bar = u_bar_true - U_ism
+    mpc: LinearMPC
+
+
+class AllocatedMPC:
+    """One FHOCP per allocation level, with the ``LinearMPC`` interface the supervisor uses.
+
+    ``select(x)`` picks the level from |x| at an MPC instant; ``solve`` solves that level's
+    FHOCP and, if it is infeasible, the levels with less ISM in turn (``retries`` counts
+    them); ``used`` is the level whose plan was returned (or the last one tried), and
+    ``design`` is its design (the supervisor's fallback law clips with its u_bar).
+    """
+
+    def __init__(self, levels: list[AllocationLevel]) -> None:
+        self.levels = levels
+        self._thresholds = [level.threshold for level in levels]
+        self.selected = 0
+        self.used = 0
+        self.retries = 0
+        self.level_counts = [0] * len(levels)
+
+    @property
+    def design(self) -> MPCDesign:
+        return self.levels[self.used].design
+
+    def select(self, x: np.ndarray) -> int:
+        """The level for the measured x (n,): last row with threshold <= |x|."""
+        norm = float(np.sqrt(x.dot(x)))
+        self.selected = self.used = bisect.bisect_right(self._thresholds, norm) - 1
+        return self.selected
+
+    def solve(self, x0: np.ndarray, first_period: float | None = None) -> MPCSolution:
+        """The selected level's FHOCP, else the next levels down; the time of all attempts."""
+        start = time.perf_counter()
+        error: SolverError | None = None
+        for j in range(self.selected, len(self.levels)):
+            self.used = j
+            try:
+                solution = self.levels[j].mpc.solve(x0, first_period)
+            except SolverError as exc:
+                error = exc
+                if j + 1 < len(self.levels):
+                    self.retries += 1
+                continue
+            self.level_counts[j] += 1
+            if j == self.selected:
+                return solution
+            spent = (time.perf_counter() - start) * 1e6
+            return dataclasses.replace(solution, solve_us=spent)
+        assert error is not None
+        raise error
+
+    def describe(self) -> list[dict]:
+        """The levels as JSON-able rows for the metrics."""
+        return [
+            {
+                "threshold": lv.threshold,
+                "U_ism": lv.U_ism,
+                "u_bar_mpc": lv.design.u_bar,
+                "gamma": lv.gamma,
+                "radii": [float(r) for r in lv.design.radii],
+                "mpc_instants": count,
+            }
+            for lv, count in zip(self.levels, self.level_counts, strict=True)
+        ]
+
+    def level_of(self, x0: np.ndarray) -> int:
+        """The level |x0| selects, without changing the state."""
+        return bisect.bisect_right(self._thresholds, float(np.linalg.norm(x0))) - 1
