@@ -1,5 +1,8 @@
 """Command line: ``mpcism-mj run CONFIG [--out DIR] [--set KEY=VALUE ...]``.
 
+``mpcism-mj compare CONFIG [--out DIR] [--set KEY=VALUE ...]``: no ISM vs sign ISM vs
+discrete ISM on the same file (``mpcism_mj.compare``).
+
 Exit status 0 on success, 2 on bad input (one line naming the key or file, nothing written),
 1 on an internal failure (a diverged run still writes its folder, for the post-mortem).
 """
@@ -42,7 +45,37 @@ def _parser() -> argparse.ArgumentParser:
         help="override one dotted key with a TOML value, e.g. sim.x0=[1.2,-2.5]",
     )
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    compare = sub.add_parser("compare", help="no ISM vs sign ISM vs discrete ISM on one file")
+    compare.add_argument("config", help="a name in controllers/ or a path")
+    compare.add_argument(
+        "--out", type=Path, help="folder for comparison.{md,json,png} (default runs/compare-...)"
+    )
+    compare.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
+        help="override one dotted key in every variant",
+    )  # fmt: skip
     return parser
+
+
+def _compare(args: argparse.Namespace) -> int:
+    from mpcism_mj import compare
+
+    out = args.out or results.default_folder(f"compare-{Path(args.config).stem}")
+    results.check_target(out)
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", RuntimeWarning)
+        warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
+        rows = compare.run_variants(args.config, args.overrides)
+    sets = "".join(f" --set {o}" for o in args.overrides)
+    command = f"mpcism-mj compare {args.config}{sets}"
+    compare.write(rows, out, command)
+    print(compare.table(rows))
+    print(f"comparison folder: {out}")
+    bad = [row.label for row in rows if row.metrics["status"] != "ok"]
+    if bad:
+        print(f"mpcism-mj: runs not ok: {bad}", file=sys.stderr)
+        return 1
+    return 0
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -68,7 +101,7 @@ def _run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return _run(args)
+        return _compare(args) if args.command == "compare" else _run(args)
     except ConfigError as exc:
         print(f"mpcism-mj: error: {exc}", file=sys.stderr)
         return 2

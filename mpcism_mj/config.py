@@ -181,12 +181,15 @@ class DiscreteISMConfig:
     column, which does not amplify unmatched terms). ``estimate``: use d_hat = d_{t-1}, the
     residual observed one ISM step before (false: d_hat = 0). ``delta`` [N]: the design bound
     on how much the matched force changes between two ISM steps (the estimate error); < 0
-    derives it from the disturbance section (see ``mpcism_mj.allocation``).
+    derives it from the disturbance section (see ``mpcism_mj.allocation``). ``matched_bound``
+    [N]: the bound W of |w_m| the design assumes; < 0 takes the scenario's own (set it lower
+    than the scenario's to see the residual monitor flag a disturbance beyond the design).
     """
 
     C: tuple[float, ...] = ()
     estimate: bool = True
     delta: float = -1.0
+    matched_bound: float = -1.0
 
 
 @dataclass(frozen=True)

@@ -25,6 +25,11 @@ def _percentiles(values: np.ndarray) -> dict[str, float]:
     }
 
 
+def chattering(u: np.ndarray, duration: float) -> float:
+    """Total variation of the applied input per second, sum_i |u_{i+1} - u_i| / duration [N/s]."""
+    return float(np.abs(np.diff(u)).sum() / duration) if duration > 0 else float("nan")
+
+
 def compute(stack: Stack, result: Result) -> dict[str, Any]:
     """The run's metrics as a flat, JSON-able dict (see SPEC 5, run folder)."""
     tr = result.trace
@@ -41,6 +46,8 @@ def compute(stack: Stack, result: Result) -> dict[str, Any]:
         "max_input_violation": float(max(0.0, input_excess.max(initial=0.0))),
         "min_state_margin": float(-state_excess.max(initial=-np.inf)),
         "max_abs_u": float(np.abs(u).max(initial=0.0)),
+        "min_input_margin": float(stack.u_max - np.abs(u).max(initial=0.0)),
+        "u_tv_per_s": chattering(u, result.sim_s),
         "max_dev_nominal": float(np.abs(tr["x"] - tr["x_nom"]).max(initial=0.0)),
         "mpc_solve_us": _percentiles(result.solve_us),
         "wall_s": float(result.wall_s),
@@ -65,13 +72,19 @@ SUMMARY_KEYS = (
     "status", "x_rms", "sigma_rms", "n_up", "n_mpc_solves", "mpc_fallbacks",
     "max_state_violation", "max_input_violation", "min_state_margin", "max_dev_nominal",
     "mpc_solve_us", "tightening_radii", "terminal_rho_f", "wall_s", "rtf",
+    # multirate scheme only (skipped when absent): allocation and the residual monitor
+    "u_tv_per_s", "allocation_retries", "residual_bound", "residual_worst_ratio",
+    "residual_steps_above", "mpc_residual_worst_ratio", "mpc_residual_periods_above",
 )  # fmt: skip
+OPTIONAL_KEYS = frozenset(SUMMARY_KEYS[SUMMARY_KEYS.index("allocation_retries") :])
 
 
 def format_table(metrics: dict[str, Any]) -> str:
     """A two-column text table of the headline metrics."""
     lines = []
     for key in SUMMARY_KEYS:
+        if key in OPTIONAL_KEYS and key not in metrics:
+            continue
         value = metrics.get(key)
         if isinstance(value, dict):
             text = ", ".join(f"{k} {v:.1f}" for k, v in value.items())
@@ -82,5 +95,5 @@ def format_table(metrics: dict[str, Any]) -> str:
             text = f"{value:.6g}"
         else:
             text = str(value)
-        lines.append(f"  {key:<22} {text}")
+        lines.append(f"  {key:<26} {text}")
     return "\n".join(lines)

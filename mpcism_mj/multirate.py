@@ -91,8 +91,8 @@ class MultirateController:
     """Periodic MPC with dynamic allocation + bounded discrete ISM, stepped per physics step.
 
     Extra trace fields it writes: ``residual`` (observed |d - d_hat| per ISM step, recorded
-    at the step it is observed and held over the ISM period; 0 before the first), ``u_ism_bound``
-    (U_ism, held over the MPC period).
+    at the step it is observed and held over the ISM period; 0 before the first),
+    ``residual_bound`` (its design bound), ``u_ism_bound`` (U_ism, held over the MPC period).
     """
 
     def __init__(
@@ -131,6 +131,9 @@ class MultirateController:
         rows = len(trace["t"])
         trace.setdefault("residual", np.zeros(rows))
         trace.setdefault("u_ism_bound", np.zeros(rows))
+        trace.setdefault("residual_bound", np.full(rows, self.monitor.bound))
+        if self.ism is not None:
+            trace["residual_bound"][: 2 * self.schedule.ism_every] = self.monitor.first_bound
         self._trace = trace
         if self.ism is not None:
             self.ism.reset(x0)
@@ -198,7 +201,7 @@ def build_multirate(config: Config, parts: Parts) -> tuple[MultirateController, 
     cfg, dist = config.discrete_ism, config.disturbance
     C = np.array(cfg.C, dtype=float) if cfg.C else nominal.B0[:, 0].copy()
     tau = schedule.ism_period
-    W = dist.matched_bound
+    W = cfg.matched_bound if cfg.matched_bound >= 0 else dist.matched_bound
     if cfg.delta >= 0:
         delta_m = cfg.delta
     else:

@@ -79,6 +79,33 @@ def sliding(trace: dict, G: np.ndarray, path: Path, window: int = 40) -> Path:
     return _finish(fig, path)
 
 
+def discrete_sliding(trace: dict, path: Path) -> Path:
+    """Multirate scheme: s = C (x - x_hat) (24); u_ISM within +-U_ism against -w_m; the
+    observed one-step residual |d - d_hat| against its design bound (the monitor)."""
+    t = trace["t"]
+    fig, (ax1, ax2, ax3) = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    ax1.plot(t, trace["sigma"], "k-", lw=0.8, label="s = C (x - $\\hat x$) (24)")
+    ax1.set_ylabel("s")
+    ax1.legend(loc="upper right", fontsize=8)
+    ax1.grid(alpha=0.3)
+    ax2.plot(t, trace["u_ism"], color="tab:green", lw=1.0, label="$u_{ISM}$")
+    ax2.plot(t, -trace["w_m"], "k--", lw=1.0, label="$-w_m$")
+    for sign in (1, -1):
+        ax2.plot(t, sign * trace["u_ism_bound"], color="r", lw=0.8, ls=":")
+    ax2.set_ylabel("[N]")
+    ax2.legend(loc="upper right", fontsize=8)
+    ax2.grid(alpha=0.3)
+    observed = np.where(trace["residual"] > 0, trace["residual"], np.nan)  # none before t_1
+    ax3.semilogy(t, observed, color="tab:blue", lw=0.8,
+                 label="observed $|d - \\hat d|$")  # fmt: skip
+    ax3.semilogy(t, trace["residual_bound"], "r:", lw=1.0, label="design bound")
+    ax3.set_ylabel("residual")
+    ax3.set_xlabel("t [s]")
+    ax3.legend(loc="upper right", fontsize=8)
+    ax3.grid(alpha=0.3)
+    return _finish(fig, path)
+
+
 def updates(trace: dict, path: Path) -> Path:
     """Deviation |x - x_nom| and the update (transmission) flags (Fig. 5)."""
     t = trace["t"]
@@ -101,5 +128,7 @@ def all_figures(trace: dict, x_max: np.ndarray, u_max: float, G: np.ndarray, fol
         states(trace, x_max, folder / "states.png"),
         inputs(trace, u_max, folder / "input.png"),
         updates(trace, folder / "updates.png"),
-        sliding(trace, G, folder / "sliding.png"),
+        discrete_sliding(trace, folder / "sliding.png")
+        if "u_ism_bound" in trace
+        else sliding(trace, G, folder / "sliding.png"),
     ]

@@ -132,3 +132,45 @@ def test_console_script_exit_status_and_no_traceback(tmp_path):
         [sys.executable, "-m", "mpcism_mj", "fly"], capture_output=True, text=True, check=False
     )
     assert bad_cli.returncode == 2
+
+
+def test_multirate_run_folder_has_the_residual_monitor(tmp_path, capsys):
+    out = tmp_path / "run"
+    rc = main(["run", "cart_multirate", "--out", str(out), "--quiet", "--set", "sim.duration=1.0"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    assert "residual_worst_ratio" in printed and "mpc_residual_periods_above" in printed
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert set(metrics) >= METRIC_KEYS | {"residual_bound", "residual_steps_above",
+                                          "allocation_levels", "u_tv_per_s"}  # fmt: skip
+    with np.load(out / "trace.npz") as trace:
+        assert set(trace.files) >= TRACE_KEYS | {"residual", "residual_bound", "u_ism_bound"}
+    assert (out / "sliding.png").stat().st_size > 10_000
+
+
+def test_compare_writes_table_json_and_figure(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    rc = main(["compare", "cart_multirate", "--out", str(out), "--set", "sim.duration=1.0"])
+    assert rc == 0
+    printed = capsys.readouterr().out
+    for label in ("no ISM", "sign ISM, T_ism", "discrete ISM, allocation"):
+        assert f"| {label} |" in printed
+    data = json.loads((out / "comparison.json").read_text())
+    assert (
+        data["sign ISM, T_ism"]["u_tv_per_s"] > 10 * data["discrete ISM, allocation"]["u_tv_per_s"]
+    )
+    assert (
+        "mpcism-mj compare cart_multirate --set sim.duration=1.0"
+        in (out / "comparison.md").read_text()
+    )
+    assert (out / "comparison.png").stat().st_size > 20_000
+
+
+def test_compare_bad_override_is_exit_2_nothing_written(tmp_path, capsys):
+    out = tmp_path / "cmp"
+    assert (
+        main(["compare", "cart_multirate", "--out", str(out), "--set", "rates.ism_period=0.03"])
+        == 2
+    )
+    assert "rates.mpc_period = 0.2 s must be an integer multiple" in capsys.readouterr().err
+    assert not out.exists()
