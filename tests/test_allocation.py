@@ -35,21 +35,33 @@ def test_each_level_has_its_input_bound_and_the_radii_of_its_gamma(paper_stack):
     assert residual_gamma[0] == residual_gamma[1] < residual_gamma[2]
 
 
-def test_gamma_formula_saturation_term(paper_stack):
-    from mpcism_mj.allocation import residual_design
+def test_residual_bound_formula_on_the_cart(paper_stack):
+    from mpcism_mj.allocation import derived_delta, residual_design
 
-    nominal, sched = paper_stack.nominal, paper_stack.schedule
-    rb = residual_design(
-        nominal.A, nominal.B0, np.array([0.0, 1.0]), 1, 0.01, 20, 1.0, 0.0729, 0.02, True,
-        sched.dt, np.array([3.0, 3.0]), 2.0,
-    )  # fmt: skip
+    nominal, dt = paper_stack.nominal, paper_stack.schedule.dt
+    x_max = np.array([3.0, 3.0])
+    # Delta_m for W sin(x2): W a_max tau, a_max = k0 3 + h0 3 + (u_bar + W) = 7.29 m/s^2
+    delta_m = derived_delta("paper", 1.0, nominal.A, nominal.B0, 1, x_max, 2.0, 0.01)
+    assert delta_m == pytest.approx(1.0 * 7.29 * 0.01)
+    assert derived_delta("friction", 0.3, nominal.A, nominal.B0, 1, x_max, 2.0, 0.01) == 0.6
+    assert derived_delta("constant", 0.5, nominal.A, nominal.B0, 1, x_max, 2.0, 0.01) == 0.0
+
+    def design(**kw):
+        return residual_design(
+            nominal.A, nominal.B0, np.array([0.0, 1.0]), 1, 0.01, 20, 1.0, delta_m, 0.02, True,
+            dt, x_max, 2.0, **kw,
+        )  # fmt: skip
+
+    rb = design()
+    # U_ism >= W: only the estimate error and the unmatched part remain
     assert rb.gamma(1.0) == rb.gamma(1.7) == pytest.approx(rb.growth * rb.rho_bar)
+    # each newton below W adds the open-loop effect of a unit force over T
     assert rb.gamma(0.5) - rb.gamma(1.0) == pytest.approx(0.5 * rb.g_T)
-    assert 19.0 < rb.growth < 21.0  # ~ M: errors along ker C accumulate over the 20 steps
-    assert rb.gamma(0.0) < residual_design(
-        nominal.A, nominal.B0, np.array([0.0, 1.0]), 1, 0.01, 20, 1.0, 0.0729, 0.02, True,
-        sched.dt, np.array([3.0, 3.0]), 2.0, ism=False,
-    ).gamma(0.0) + 20 * rb.rho_bar  # fmt: skip
+    assert 19.0 < rb.growth < 21.0  # ~ M: errors along ker C add up over the 20 steps
+    # a zero-authority ISM is never credited with more than no ISM at all
+    assert rb.gamma(0.0) >= design(ism=False).gamma(0.0)
+    # and the full-authority design is far below the no-ISM one (what the ISM buys the MPC)
+    assert rb.gamma(1.0) * 5 < design(ism=False).gamma(0.0)
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
