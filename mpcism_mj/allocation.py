@@ -207,23 +207,22 @@ class AllocatedMPC:
     def solve(self, x0: np.ndarray, first_period: float | None = None) -> MPCSolution:
         """The selected level's FHOCP, else the next levels down; the time of all attempts."""
         start = time.perf_counter()
-        error: SolverError | None = None
-        for j in range(self.selected, len(self.levels)):
+        last = len(self.levels) - 1
+        for j in range(self.selected, last + 1):
             self.used = j
             try:
                 solution = self.levels[j].mpc.solve(x0, first_period)
-            except SolverError as exc:
-                error = exc
-                if j + 1 < len(self.levels):
-                    self.retries += 1
+            except SolverError:
+                if j == last:
+                    raise  # every level tried: the supervisor falls back
+                self.retries += 1
                 continue
             self.level_counts[j] += 1
             if j == self.selected:
                 return solution
             spent = (time.perf_counter() - start) * 1e6
             return dataclasses.replace(solution, solve_us=spent)
-        assert error is not None
-        raise error
+        raise SolverError("allocation: no level selected")  # unreachable: selected <= last
 
     def describe(self) -> list[dict]:
         """The levels as JSON-able rows for the metrics."""

@@ -98,9 +98,8 @@ def table(rows: list[Row]) -> str:
 
 def figure(rows: list[Row], path: Path) -> Path:
     """States of every variant on shared axes, then each variant's applied u."""
-    from mpcism_mj import plots
+    from mpcism_mj.plots import plt  # the package's headless (Agg) pyplot
 
-    plt = plots.plt
     fig, axes = plt.subplots(2 + len(rows), 1, figsize=(7, 2.0 * (2 + len(rows))), sharex=True)
     for row in rows:
         t, x = row.result.trace["t"], row.result.trace["x"]
@@ -125,7 +124,10 @@ def figure(rows: list[Row], path: Path) -> Path:
         ax.legend(loc="upper right", fontsize=7)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("t [s]")
-    return plots._finish(fig, path)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
 
 
 def write(rows: list[Row], out: Path, command: str) -> list[Path]:

@@ -75,7 +75,7 @@ class DiscreteISM:
         self.u_bar = u_bar
         n = self.B_d.size
         self.x_hat = np.zeros(n)
-        self._x_prev = np.zeros(n)
+        self._h_prev = np.zeros(n)
         self._d_hat = np.zeros(n)
         self.d_prev = np.zeros(n)
         self._u_prev = 0.0
@@ -101,20 +101,22 @@ class DiscreteISM:
 
     def update(self, x: np.ndarray, u_mpc: float, U_ism: float) -> float:
         """One ISM period at the measured x (n,) with the held u_MPC [N] and bound U_ism [N]."""
+        h_x = self.map.h_d(x)
         if self._started:
-            d = x - self.map.h_d(self._x_prev) - self.B_d * self._u_prev
-            self.estimate_error = float(np.linalg.norm(d - self._d_hat))
+            # h_d(x_{t-1}) was computed at the previous step: d_{t-1} = x_t - h_d(x_{t-1}) - B_d u
+            d = x - self._h_prev - self.B_d * self._u_prev
+            miss = d - self._d_hat
+            self.estimate_error = math.sqrt(miss.dot(miss))
             self.d_prev = d
             if self.estimate:
                 self._d_hat = d
-        h_x = self.map.h_d(x)
         h_hat = self.map.h_d(self.x_hat)
-        self.s = float(self.C @ (x - self.x_hat))
-        u_star = -float(self._gain @ (h_x - h_hat + self._d_hat))
+        self.s = float(self.C.dot(x - self.x_hat))
+        u_star = -float(self._gain.dot(h_x - h_hat + self._d_hat))
         u = U_ism if u_star > U_ism else (-U_ism if u_star < -U_ism else u_star)
         total = u_mpc + u
         self._u_prev = self.u_bar if total > self.u_bar else max(-self.u_bar, total)
-        self._x_prev[:] = x
+        self._h_prev = h_x
         self.x_hat = h_hat + self.B_d * u_mpc
         self._started = True
         self.u_star = u_star

@@ -155,7 +155,8 @@ class MultirateController:
             limit = self.u_bar - self.U_ism  # a shifted fallback plan may be from a wider level
             self.u_mpc = limit if u > limit else (-limit if u < -limit else u)
             block = self.nominal.block(x, self.u_mpc, every)
-            self._trace["x_nom"][i : i + every] = block[: len(self._trace["x_nom"][i : i + every])]
+            rows = self._trace["x_nom"][i : i + every]  # shorter at the last sample
+            rows[:] = block[: len(rows)]
             self._trace["u_ism_bound"][i : i + every] = self.U_ism
             self._x_end = block[every]
             if self.ism is not None:
