@@ -2,7 +2,8 @@
 
 Allocation rule (Raimondo et al. 2014, as summarised in Sec. 5 of the paper). A table of
 rows (r_j, U_j), r_0 = 0 < r_1 < ..., U_0 >= U_1 >= ... >= 0 [N]. At each MPC instant,
-with the measured x, the ISM gets U_ism = U_j for the last row with r_j <= |x| (Euclidean):
+with the measured x, the ISM gets U_ism = U_j for the last row with r_j <= |x| (Euclidean;
+U_j capped at ``ism.Umax``):
 little ISM authority far from the origin, where the MPC needs the input range to stay
 feasible, more near it for stronger rejection. The MPC of that period is the FHOCP with
 input bound u_bar - U_ism (18) and tightening radii (27) built from gamma(U_ism) below;

@@ -198,7 +198,8 @@ class AllocationConfig:
 
     ``table``: rows [r, U_ism], thresholds r [state norm] strictly increasing from 0, U_ism
     [N] non-increasing: at each MPC instant U_ism = the U of the last row with r <= |x|, and
-    the MPC gets u_bar - U_ism. Empty: U_ism = ism.Umax at every instant.
+    the MPC gets u_bar - U_ism. ``ism.Umax`` caps every level (U_ism = min(U, ism.Umax)).
+    Empty: U_ism = ism.Umax at every instant.
     """
 
     table: tuple[tuple[float, ...], ...] = ()

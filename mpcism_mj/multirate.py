@@ -224,7 +224,8 @@ def build_multirate(config: Config, parts: Parts) -> tuple[MultirateController, 
         rows: tuple[tuple[float, ...], ...] = ((0.0, 0.0),)
         key = "ism.enabled"
     elif config.allocation.table:
-        rows = config.allocation.table
+        # ism.Umax caps every level, so the common key keeps its meaning (largest ISM bound)
+        rows = tuple((r, min(U, config.ism.Umax)) for r, U in config.allocation.table)
         key = "allocation.table"
     else:
         rows = ((0.0, config.ism.Umax),)

@@ -149,3 +149,9 @@ def test_bad_multirate_input_is_one_line_exit_2(tmp_path, capsys, args, message)
     assert message in err
     assert err.count("\n") == 1 and "Traceback" not in err
     assert not out.exists()
+
+
+def test_ism_umax_caps_every_allocation_level():
+    stack = build(config.load("cart_multirate", ["ism.Umax=1.0"]))
+    assert [lv.U_ism for lv in stack.controller.mpc.levels] == [1.0, 1.0, 0.5]
+    assert [lv.design.u_bar for lv in stack.controller.mpc.levels] == [1.0, 1.0, 1.5]

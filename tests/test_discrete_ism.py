@@ -14,7 +14,7 @@ TAU = 0.01  # ISM period of cart_multirate [s]
 D = 0.5  # constant matched force [N]
 CONSTANT = [
     "disturbance.kind='constant'", f"disturbance.matched_amplitude={D}",
-    "disturbance.unmatched_bound=0.0", "allocation.table=[]",  # fixed U_ism = ism.Umax = 1 > D
+    "disturbance.unmatched_bound=0.0", "allocation.table=[]",  # fixed U_ism = ism.Umax > D
 ]  # fmt: skip
 
 
@@ -79,7 +79,7 @@ def test_estimate_off_leaves_a_residual_at_least_100x_larger():
 
 
 def test_discrete_ism_chatters_far_less_than_the_sign_ism_at_the_same_period():
-    # Same U = ism.Umax = 1, same T_ism = 0.01 s, same seed and disturbance.
+    # Same U = ism.Umax = 1.5 N, same T_ism = 0.01 s, same seed and disturbance.
     discrete = run("cart_multirate", ["allocation.table=[]"])
     sign = run("cart_multirate", ["scheme='ism_mpc'", "ism.variant='sign'"])
     assert sign[2]["ism_period"] == discrete[2]["ism_period"] == TAU
