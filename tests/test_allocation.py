@@ -155,3 +155,12 @@ def test_ism_umax_caps_every_allocation_level():
     stack = build(config.load("cart_multirate", ["ism.Umax=1.0"]))
     assert [lv.U_ism for lv in stack.controller.mpc.levels] == [1.0, 1.0, 0.5]
     assert [lv.design.u_bar for lv in stack.controller.mpc.levels] == [1.0, 1.0, 1.5]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("seed", range(3, 11))
+def test_multirate_holds_constraints_and_its_residual_bound_over_more_seeds(seed):
+    _, _, m = run("cart_multirate", [f"sim.seed={seed}"])
+    assert m["max_state_violation"] == 0.0 and m["max_input_violation"] == 0.0
+    assert m["mpc_fallbacks"] == 0 and m["allocation_retries"] == 0
+    assert m["residual_steps_above"] == 0 and m["mpc_residual_periods_above"] == 0
