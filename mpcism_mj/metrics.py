@@ -72,8 +72,9 @@ SUMMARY_KEYS = (
     "status", "x_rms", "sigma_rms", "n_up", "n_mpc_solves", "mpc_fallbacks",
     "max_state_violation", "max_input_violation", "min_state_margin", "max_dev_nominal",
     "mpc_solve_us", "tightening_radii", "terminal_rho_f", "wall_s", "rtf",
+    "u_tv_per_s",
     # multirate scheme only (skipped when absent): allocation and the residual monitor
-    "u_tv_per_s", "allocation_retries", "residual_bound", "residual_worst_ratio",
+    "allocation_retries", "residual_bound", "residual_worst_ratio",
     "residual_steps_above", "mpc_residual_worst_ratio", "mpc_residual_periods_above",
 )  # fmt: skip
 OPTIONAL_KEYS = frozenset(SUMMARY_KEYS[SUMMARY_KEYS.index("allocation_retries") :])
