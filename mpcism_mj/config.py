@@ -19,10 +19,12 @@ from typing import Any
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.resources import controller_path
 
-SCHEMES = ("ism_mpc",)
+SCHEMES = ("ism_mpc", "event_triggered")
 ISM_VARIANTS = ("sign", "boundary", "filtered")
 DISTURBANCE_KINDS = ("paper", "friction", "none")
 TERMINAL_SETS = ("polytope", "none")
+NOMINAL_INPUTS = ("total", "mpc")
+DELAY_KINDS = ("fixed", "uniform")
 QP_SOLVERS = ("qrqp", "osqp", "qpoases", "hpipm", "daqp", "proxqp", "highs")
 
 
@@ -169,6 +171,67 @@ class DisturbanceConfig:
 
 
 @dataclass(frozen=True)
+class TriggerConfig:
+    """Smart sensor of the event-triggered scheme (Sec. 6.1), triggering condition (29).
+
+    The sensor transmits x when |x_hat - x| > max(eps1 |x|, eps2), 0 < eps2 < eps1 < 1,
+    checked every ``check_period`` [s] (0: every physics step). ``enabled = false``:
+    periodic transmission at every MPC instant. ``nominal_input``: what drives the nominal
+    copies, 'total' (u_MPC + u_ISM, as applied) or 'mpc' (u_MPC only), SPEC 4.4.
+    """
+
+    enabled: bool = True
+    eps1: float = 0.5
+    eps2: float = 0.05
+    check_period: float = 0.0
+    nominal_input: str = "total"
+
+    def __post_init__(self) -> None:
+        for key, value in (("trigger.eps1", self.eps1), ("trigger.eps2", self.eps2)):
+            if not 0.0 < value < 1.0:
+                raise ConfigError(f"{key} must be in (0, 1), got {value}")
+        if not self.eps2 < self.eps1:
+            raise ConfigError(
+                f"trigger.eps2 must be < trigger.eps1 ({self.eps1}), got {self.eps2} (29)"
+            )
+        _nonnegative("trigger.check_period", self.check_period)
+        _one_of("trigger.nominal_input", self.nominal_input, NOMINAL_INPUTS)
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """The links sensor -> controller ('state') and controller -> actuator ('plan').
+
+    Delays [s] must be whole multiples of the physics step. ``delay = 'fixed'``: every packet
+    takes ``*_delay``; 'uniform': a whole number of physics steps drawn uniformly in
+    [``*_delay``, ``*_delay_max``]. Each packet is lost with probability ``*_loss``. Random
+    draws come from their own stream of ``sim.seed``. Defaults: an ideal network.
+    """
+
+    delay: str = "fixed"
+    state_delay: float = 0.0
+    state_delay_max: float = 0.0
+    state_loss: float = 0.0
+    plan_delay: float = 0.0
+    plan_delay_max: float = 0.0
+    plan_loss: float = 0.0
+
+    def __post_init__(self) -> None:
+        _one_of("network.delay", self.delay, DELAY_KINDS)
+        for link in ("state", "plan"):
+            low, high = getattr(self, f"{link}_delay"), getattr(self, f"{link}_delay_max")
+            _nonnegative(f"network.{link}_delay", low)
+            _nonnegative(f"network.{link}_delay_max", high)
+            if self.delay == "uniform" and high < low:
+                raise ConfigError(
+                    f"network.{link}_delay_max must be >= network.{link}_delay ({low}), got {high}"
+                )
+            loss = getattr(self, f"{link}_loss")
+            if not 0.0 <= loss <= 1.0:
+                raise ConfigError(f"network.{link}_loss must be in [0, 1], got {loss}")
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole controller file, validated. ``name`` is the file's stem, ``source`` its path."""
 
@@ -180,6 +243,8 @@ class Config:
     mpc: MPCConfig = field(default_factory=MPCConfig)
     ism: ISMConfig = field(default_factory=ISMConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    trigger: TriggerConfig = field(default_factory=TriggerConfig)
+    network: NetworkConfig = field(default_factory=NetworkConfig)
     name: str = field(default="config", compare=False)
     source: Path | None = field(default=None, compare=False)
 

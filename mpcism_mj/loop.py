@@ -85,6 +85,9 @@ def simulate(stack: Stack, progress: bool = False) -> Result:
             plant.step(u)
     wall = time.perf_counter() - start
     bar.close()
+    finish = getattr(ctrl, "finish", None)  # a controller that records per step in bulk
+    if finish is not None:
+        finish(samples)
     if samples <= n_steps:
         trace = {k: v[:samples] for k, v in trace.items()}
     # u = sat(u_MPC + u_ISM) as applied in the loop, recomputed in one vector operation.

@@ -16,6 +16,7 @@ import numpy as np
 from mpcism_mj.config import Config
 from mpcism_mj.controller import HierarchicalController
 from mpcism_mj.errors import ConfigError
+from mpcism_mj.event_triggered import EventTriggeredController, build_event_triggered
 from mpcism_mj.ism import ContinuousISM
 from mpcism_mj.mjcf import load_mujoco
 from mpcism_mj.mpc import LinearMPC, MPCDesign, design_mpc, residual_bound
@@ -75,8 +76,8 @@ class Parts:
     x_max: np.ndarray  # (n,) true state bounds
 
 
-def _build_ism_mpc(config: Config, parts: Parts) -> tuple[HierarchicalController, MPCDesign]:
-    """Sec. 4: periodic robust MPC with u_bar_MPC = u_bar - U_max (18) + continuous ISM."""
+def _mpc_and_ism(config: Config, parts: Parts) -> tuple[LinearMPC, ContinuousISM | None]:
+    """Robust MPC with u_bar_MPC = u_bar - U_max (18) and the continuous ISM, both schemes."""
     nominal, schedule = parts.nominal, parts.schedule
     Umax = config.ism.Umax if config.ism.enabled else 0.0
     design = design_mpc(
@@ -90,13 +91,27 @@ def _build_ism_mpc(config: Config, parts: Parts) -> tuple[HierarchicalController
             nominal.A, nominal.B0, np.array(config.ism.G), config.ism.Umax, schedule.ism_period,
             config.ism.variant, config.ism.delta, config.ism.filter_tau,
         )  # fmt: skip
-    mpc = LinearMPC(design, config.mpc.solver)
-    return HierarchicalController(mpc, ism, schedule, nominal.n), design
+    return LinearMPC(design, config.mpc.solver), ism
+
+
+def _build_ism_mpc(config: Config, parts: Parts) -> tuple[HierarchicalController, MPCDesign]:
+    """Sec. 4: periodic robust MPC + continuous ISM."""
+    mpc, ism = _mpc_and_ism(config, parts)
+    return HierarchicalController(mpc, ism, parts.schedule, parts.nominal.n), mpc.design
+
+
+def _build_event_triggered(
+    config: Config, parts: Parts
+) -> tuple[EventTriggeredController, MPCDesign]:
+    """Sec. 6: smart sensor, network, asynchronous MPC, smart actuator, continuous ISM."""
+    mpc, ism = _mpc_and_ism(config, parts)
+    return build_event_triggered(config, mpc, ism, parts.schedule), mpc.design
 
 
 # scheme name (config key ``scheme``) -> builder of (controller, MPC design)
 SCHEME_BUILDERS: dict[str, Callable[[Config, Parts], tuple[Any, MPCDesign]]] = {
     "ism_mpc": _build_ism_mpc,
+    "event_triggered": _build_event_triggered,
 }
 
 

@@ -1,0 +1,81 @@
+"""A lossy, delaying network link between the plant side and the model-based controller.
+
+Time is counted in physics steps: a packet sent at step i with a delay of d steps is
+received at step i + d (d = 0: in the same step). Delays must be whole multiples of the
+physics step (checked where the stack is built, ``delay_steps``); a random delay is a whole
+number of steps drawn uniformly in [d_min, d_max]. A packet is lost with probability
+``loss``. Each link draws from its own random stream, so switching the network on never
+changes the plant's disturbance sequence; with loss 0 and fixed delays no number is drawn.
+"""
+
+from __future__ import annotations
+
+import heapq
+import sys
+from typing import Any
+
+import numpy as np
+
+from mpcism_mj.errors import ConfigError
+
+NEVER = sys.maxsize  # "no packet in flight"
+
+
+def delay_steps(key: str, delay: float, dt: float) -> int:
+    """A delay [s] as a whole number of physics steps dt [s], or ConfigError naming ``key``."""
+    steps = round(delay / dt)
+    if abs(steps * dt - delay) > 1e-9 * max(1.0, delay):
+        raise ConfigError(
+            f"{key} = {delay:g} s must be a whole multiple of the physics step ({dt:g} s)"
+        )
+    return steps
+
+
+class Channel:
+    """One direction of the network: delays and loses packets, counts them.
+
+    ``min_steps``/``max_steps``: delay bounds in physics steps (equal for a fixed delay);
+    ``loss``: probability in [0, 1]; ``rng``: the link's own generator.
+    """
+
+    def __init__(
+        self, name: str, min_steps: int, max_steps: int, loss: float, rng: np.random.Generator
+    ) -> None:
+        self.name = name
+        self.min_steps, self.max_steps = min_steps, max_steps
+        self.loss = loss
+        self.rng = rng
+        self.sent = 0
+        self.lost = 0
+        self.delivered = 0
+        self.next_arrival = NEVER  # step of the earliest packet in flight
+        self._queue: list[tuple[int, int, Any]] = []  # (arrival step, send order, payload)
+
+    def send(self, i: int, payload: Any) -> None:
+        """Send ``payload`` at step i; it arrives at i + delay unless it is lost."""
+        self.sent += 1
+        if self.loss and self.rng.random() < self.loss:
+            self.lost += 1
+            return
+        delay = self.min_steps
+        if self.max_steps > self.min_steps:
+            delay = int(self.rng.integers(self.min_steps, self.max_steps + 1))
+        heapq.heappush(self._queue, (i + delay, self.sent, payload))
+        self.next_arrival = self._queue[0][0]
+
+    def receive(self, i: int) -> list[Any]:
+        """The payloads that arrive at or before step i, in arrival order."""
+        out = []
+        while self._queue and self._queue[0][0] <= i:
+            out.append(heapq.heappop(self._queue)[2])
+        self.delivered += len(out)
+        self.next_arrival = self._queue[0][0] if self._queue else NEVER
+        return out
+
+    def counters(self) -> dict[str, int]:
+        """Packets sent, lost and delivered so far (sent - lost - delivered are in flight)."""
+        return {
+            f"{self.name}_packets_sent": self.sent,
+            f"{self.name}_packets_lost": self.lost,
+            f"{self.name}_packets_delivered": self.delivered,
+        }
