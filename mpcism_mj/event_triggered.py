@@ -99,6 +99,7 @@ class SmartSensor:
         self.p1 = self.p2 = 0.0  # candidate copy of the state in flight
         self.pending = -1  # stamp (step) of the state in flight, -1: none
         self.deadline = NEVER
+        self.u = 0.0  # input [N] driving the copies over the current physics step
         self.timeouts = 0
         self.suppressed = 0  # transmissions due while a state was in flight
         self.error: list[float] = []
@@ -112,14 +113,27 @@ class SmartSensor:
         self.p1, self.p2 = self.c1, self.c2
         self.pending, self.deadline = -1, NEVER
         self.timeouts = self.suppressed = 0
+        self.u = 0.0
         self.error = [0.0] * n_rows
         self.threshold = [0.0] * n_rows
         self.nom1 = [0.0] * n_rows
         self.nom2 = [0.0] * n_rows
 
     def check(self, i: int, x1: float, x2: float) -> bool:
-        """Step i with measured x = (x1, x2): True when x must be transmitted now."""
-        if self.pending >= 0:
+        """Step i with measured x = (x1, x2): True when x must be transmitted now.
+
+        First advances the copies from step i - 1 under the input ``u`` held over it.
+        """
+        if i:
+            u = self.u
+            c1, c2 = self.c1, self.c2
+            self.c1 = h1 = self.a11 * c1 + self.a12 * c2 + self.b1 * u
+            self.c2 = h2 = self.a21 * c1 + self.a22 * c2 + self.b2 * u
+            if self.pending >= 0:
+                p1, p2 = self.p1, self.p2
+                self.p1 = h1 = self.a11 * p1 + self.a12 * p2 + self.b1 * u
+                self.p2 = h2 = self.a21 * p1 + self.a22 * p2 + self.b2 * u
+        elif self.pending >= 0:
             h1, h2 = self.p1, self.p2
         else:
             h1, h2 = self.c1, self.c2
@@ -160,16 +174,6 @@ class SmartSensor:
         """The state in flight can no longer be answered: fall back to the confirmed copy."""
         self.pending, self.deadline = -1, NEVER
         self.timeouts += 1
-
-    def propagate(self, u: float) -> None:
-        """Advance the copies by one physics step under the held input u [N]."""
-        c1, c2 = self.c1, self.c2
-        self.c1 = self.a11 * c1 + self.a12 * c2 + self.b1 * u
-        self.c2 = self.a21 * c1 + self.a22 * c2 + self.b2 * u
-        if self.pending >= 0:
-            p1, p2 = self.p1, self.p2
-            self.p1 = self.a11 * p1 + self.a12 * p2 + self.b1 * u
-            self.p2 = self.a21 * p1 + self.a22 * p2 + self.b2 * u
 
 
 class ModelBasedController:
@@ -288,6 +292,8 @@ class EventTriggeredController:
         self.stale_plans = 0
         self.update_steps: list[int] = []
         self._trace: dict[str, np.ndarray] = {}
+        self._ism_every = schedule.ism_every
+        self._next_event = 0
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start from x0 (n,); adds this scheme's arrays to the preallocated ``trace``."""
@@ -300,20 +306,37 @@ class EventTriggeredController:
         self.actuator.start(self.sensor.c1, self.sensor.c2)
         self.u_mpc, self.u_ism, self.sigma = self.actuator.u_mpc, 0.0, 0.0
         self.n_up, self.stale_plans, self.update_steps = 0, 0, []
+        self._next_event = 0
         if self.ism is not None:
             self.ism.reset(x0)
 
     def step(self, i: int, x: np.ndarray) -> None:
         """Run what is due at physics step i for the measured x (2,)."""
-        sensor, actuator = self.sensor, self.actuator
+        sensor = self.sensor
         x1, x2 = x.tolist()
         if sensor.check(i, x1, x2):
             self.update = 1
             self.n_up += 1
             self.update_steps.append(i)
             self.state_link.send(i, (i, (x1, x2)))
+            self._next_event = i
         else:
             self.update = 0
+        if i >= self._next_event:
+            self._events(i)
+        u_mpc = self.u_mpc
+        if self.ism is not None and i % self._ism_every == 0:
+            self.u_ism = self.ism.update(x, u_mpc)
+            self.sigma = self.ism.sigma
+        if self.drive_total:
+            u = u_mpc + self.u_ism
+            sensor.u = self.u_max if u > self.u_max else (-self.u_max if u < -self.u_max else u)
+        else:
+            sensor.u = u_mpc
+
+    def _events(self, i: int) -> None:
+        """Packets arriving, the actuator's switches and the sensor's timeout at step i."""
+        sensor, actuator = self.sensor, self.actuator
         if self.state_link.next_arrival <= i:
             for stamp, xs in self.state_link.receive(i):
                 self.plan_link.send(i, (stamp, self.controller.on_state(stamp, xs)))
@@ -330,16 +353,14 @@ class EventTriggeredController:
             actuator.advance(i, sensor.c1, sensor.c2)
         if i >= sensor.deadline:
             sensor.expire()
-        self.u_mpc = u_mpc = actuator.u_mpc
-        if self.ism is not None and i % self.schedule.ism_every == 0:
-            self.u_ism = self.ism.update(x, u_mpc)
-            self.sigma = self.ism.sigma
-        if self.drive_total:
-            u = u_mpc + self.u_ism
-            u = self.u_max if u > self.u_max else (-self.u_max if u < -self.u_max else u)
-        else:
-            u = u_mpc
-        sensor.propagate(u)
+        self.u_mpc = actuator.u_mpc
+        # One comparison per step in ``step``: the earliest of everything that can happen.
+        self._next_event = min(
+            self.state_link.next_arrival,
+            self.plan_link.next_arrival,
+            actuator.next_switch,
+            sensor.deadline,
+        )
 
     def finish(self, samples: int) -> None:
         """After the loop: move the per-step records into the trace's arrays."""
