@@ -1,4 +1,4 @@
-"""Command line: ``mpcism-mj run CONFIG [--out DIR] [--set KEY=VALUE ...]``.
+"""Command line: ``mpcism-mj run CONFIG [--out DIR] [--set KEY=VALUE ...]``, ``reproduce table1``.
 
 Exit status 0 on success, 2 on bad input (one line naming the key or file, nothing written),
 1 on an internal failure (a diverged run still writes its folder, for the post-mortem).
@@ -13,7 +13,7 @@ from pathlib import Path
 
 from mpcism_mj import config as config_mod
 from mpcism_mj import metrics as metrics_mod
-from mpcism_mj import results
+from mpcism_mj import reproduce, results
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.loop import simulate
 from mpcism_mj.resources import shipped_names
@@ -42,7 +42,27 @@ def _parser() -> argparse.ArgumentParser:
         help="override one dotted key with a TOML value, e.g. sim.x0=[1.2,-2.5]",
     )
     run.add_argument("--quiet", action="store_true", help="no progress bar")
+    rep = sub.add_parser("reproduce", help="reproduce a result of the paper")
+    rep.add_argument("target", choices=["table1"], help="table1: Table 1, trigger on and off")
+    rep.add_argument("--out", type=Path, help="output folder (default runs/table1-<timestamp>)")
+    rep.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one dotted key of cart_event_triggered for both runs",
+    )
+    rep.add_argument("--quiet", action="store_true", help="no progress bar")
     return parser
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    out = args.out or results.default_folder(args.target)
+    text = reproduce.table1(out, args.overrides, progress=not args.quiet)
+    print(text, end="")
+    print(f"output folder: {out.resolve()}")
+    return 0
 
 
 def _run(args: argparse.Namespace) -> int:
@@ -68,7 +88,7 @@ def _run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return _run(args)
+        return _reproduce(args) if args.command == "reproduce" else _run(args)
     except ConfigError as exc:
         print(f"mpcism-mj: error: {exc}", file=sys.stderr)
         return 2

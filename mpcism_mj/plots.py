@@ -80,10 +80,20 @@ def sliding(trace: dict, G: np.ndarray, path: Path, window: int = 40) -> Path:
 
 
 def updates(trace: dict, path: Path) -> Path:
-    """Deviation |x - x_nom| and the update (transmission) flags (Fig. 5)."""
+    """Deviation |x - x_nom| and the update (transmission) flags (Fig. 5).
+
+    An event-triggered trace carries the sensor's ``trigger_error`` |e| and its
+    ``threshold`` max(eps1 |x|, eps2) of (29): those are drawn instead.
+    """
     t = trace["t"]
-    err = np.linalg.norm(trace["x"] - trace["x_nom"], axis=1)
     fig, (ax1, ax2) = plt.subplots(2, 1, figsize=(7, 4), sharex=True)
+    if "trigger_error" in trace and "threshold" in trace:
+        err = np.maximum(trace["trigger_error"], 1e-6)  # 0 at a reset: keep it on the log axis
+        ax1.plot(t, trace["threshold"], color="tab:red", lw=1.0, ls="--",
+                 label="$\\max(\\varepsilon_1|x|, \\varepsilon_2)$")  # fmt: skip
+        ax1.set_yscale("log")
+    else:
+        err = np.linalg.norm(trace["x"] - trace["x_nom"], axis=1)
     ax1.plot(t, err, "k-", lw=1.0, label="$|x - \\hat x|$")
     ax1.set_ylabel("|e|")
     ax1.legend(loc="upper right", fontsize=8)

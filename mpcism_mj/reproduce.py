@@ -1,0 +1,170 @@
+"""``mpcism-mj reproduce table1``: the paper's Table 1 (Sec. 7), trigger on and off.
+
+Runs ``cart_event_triggered`` with ``trigger.enabled`` true and false, writes both run
+folders (``trigger_on/``, ``trigger_off/``: config, metrics, trace, Figs. 3-6) and
+``table1.md`` / ``table1.json`` under the output folder, and returns the table. The
+reported x_RMS, Sigma_RMS and n_up are the paper's formulas as ``mpcism_mj.metrics``
+computes them, never rescaled. The "diagnostics" are other numbers that help explain a
+difference from the paper; they are labelled as such and are not Table 1's metrics.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import scipy.optimize
+
+from mpcism_mj import config as config_mod
+from mpcism_mj import metrics as metrics_mod
+from mpcism_mj import results
+from mpcism_mj.loop import Result, simulate
+from mpcism_mj.nominal import zoh
+from mpcism_mj.stack import Stack, build
+
+CONFIG = "cart_event_triggered"
+ROWS = ("on", "off")
+# Table 1 of the paper: performance indices with the triggering mechanism on and off.
+PAPER = {
+    "on": {"n_up": 8, "x_rms": 0.0707, "sigma_rms": 0.0019},
+    "off": {"n_up": 51, "x_rms": 0.0705, "sigma_rms": 0.0019},
+}
+PACKET_KEYS = (
+    "state_packets_sent", "state_packets_lost", "state_packets_delivered",
+    "plan_packets_sent", "plan_packets_lost", "plan_packets_delivered",
+)  # fmt: skip
+
+
+def min_x_rms(
+    A_c: np.ndarray, B_c: np.ndarray, x0: np.ndarray, force: float, duration: float, step: float
+) -> float:
+    """Diagnostic: the smallest x_RMS any input |u| <= ``force`` [N] could reach.
+
+    Bounded least squares over a piecewise-constant input on a grid of ``step`` [s] for the
+    nominal model x' = A_c x + B_c u from x0 (n,), with x_RMS = sqrt(mean_i |x_i|^2) over
+    the grid points t = step .. duration (no state constraint, no disturbance).
+    """
+    A, B = zoh(A_c, B_c, step)
+    k = round(duration / step)
+    n = A.shape[0]
+    Phi = np.zeros((k * n, n))
+    Gamma = np.zeros((k * n, k))
+    power, col = np.eye(n), np.zeros((n, k))
+    for i in range(k):
+        col = A @ col
+        col[:, i] += B[:, 0]
+        power = A @ power
+        Phi[i * n : (i + 1) * n], Gamma[i * n : (i + 1) * n] = power, col
+    res = scipy.optimize.lsq_linear(Gamma, -Phi @ x0, bounds=(-force, force), tol=1e-12)
+    states = (Phi @ x0 + Gamma @ res.x).reshape(k, n)
+    return float(np.sqrt(np.mean(np.sum(states**2, axis=1))))
+
+
+def _trace_diagnostics(result: Result, after: float) -> dict[str, float]:
+    tr = result.trace
+    tail = tr["t"] >= after
+    return {
+        f"x_rms_after_{after:g}s": float(np.sqrt(np.mean(np.sum(tr["x"][tail] ** 2, axis=1)))),
+        f"sigma_rms_after_{after:g}s": float(np.sqrt(np.mean(tr["sigma"][tail] ** 2))),
+        "max_abs_sigma": float(np.abs(tr["sigma"]).max()),
+    }
+
+
+def _row(stack: Stack, result: Result, metrics: dict[str, Any]) -> dict[str, Any]:
+    row = {key: metrics[key] for key in ("n_up", "x_rms", "sigma_rms")}
+    row.update({key: metrics[key] for key in PACKET_KEYS})
+    for key in ("n_mpc_solves", "mpc_fallbacks", "max_state_violation", "max_input_violation"):
+        row[key] = metrics[key]
+    row["update_times"] = metrics["update_times"]
+    row["diagnostics"] = _trace_diagnostics(result, after=5.0)
+    return row
+
+
+def format_table(rows: dict[str, dict[str, Any]], bounds: dict[float, float], title: str) -> str:
+    """Markdown: Table 1 beside this implementation, packets, then labelled diagnostics.
+
+    ``bounds``: force bound [N] -> the ``min_x_rms`` lower bound for it.
+    """
+    lines = [
+        f"# Table 1 of the paper beside this implementation ({title})",
+        "",
+        "| trigger | n_up paper | n_up here | x_RMS paper | x_RMS here "
+        "| Sigma_RMS paper | Sigma_RMS here |",
+        "| --- | --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, row in rows.items():
+        p = PAPER[name]
+        lines.append(
+            f"| {name} | {p['n_up']} | {row['n_up']} | {p['x_rms']:.4f} | {row['x_rms']:.4f} "
+            f"| {p['sigma_rms']:.4f} | {row['sigma_rms']:.2e} |"
+        )
+    lines += [
+        "",
+        "x_RMS = sqrt(1/n_s sum_{i=1..n_s} sum_j x_ji^2), Sigma_RMS = sqrt(1/n_s sum_i "
+        "Sigma_i^2) over the physics steps, n_up = state transmissions, t = 0 included.",
+        "",
+        "| trigger | state sent / lost / delivered | plan sent / lost / delivered "
+        "| MPC solves | fallbacks | max state / input violation |",
+        "| --- | --- | --- | --- | --- | --- |",
+    ]
+    for name, row in rows.items():
+        state = " / ".join(str(row[f"state_packets_{k}"]) for k in ("sent", "lost", "delivered"))
+        plan = " / ".join(str(row[f"plan_packets_{k}"]) for k in ("sent", "lost", "delivered"))
+        lines.append(
+            f"| {name} | {state} | {plan} | {row['n_mpc_solves']} | {row['mpc_fallbacks']} "
+            f"| {row['max_state_violation']:g} / {row['max_input_violation']:g} |"
+        )
+    on_times = ", ".join(f"{t:g}" for t in rows["on"]["update_times"]) if "on" in rows else ""
+    lines += ["", f"Transmission times with the trigger on [s]: {on_times}", ""]
+    lines += ["## Diagnostics (not Table 1's metrics; they help explain the differences)", ""]
+    for name, row in rows.items():
+        text = ", ".join(f"{k} {v:.4g}" for k, v in row["diagnostics"].items())
+        lines.append(f"* trigger {name}: {text}")
+    for force, value in bounds.items():
+        lines.append(
+            f"* smallest x_RMS any force |F| <= {force:g} N on the cart could reach on the "
+            f"nominal model from x(0) over the run (10 ms grid, no constraints): {value:.4f}"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def table1(out: Path, overrides: list[str] | None = None, progress: bool = False) -> str:
+    """Run both rows into ``out`` (must not exist or be empty); return the table (markdown).
+
+    Every input is checked (both configs loaded, both stacks built) before anything is
+    written, so bad input raises ``ConfigError`` with nothing on disk.
+    """
+    overrides = list(overrides or [])
+    configs = {
+        name: config_mod.load(CONFIG, [*overrides, f"trigger.enabled={str(name == 'on').lower()}"])
+        for name in ROWS
+    }
+    results.check_target(out)
+    stacks = {name: build(cfg) for name, cfg in configs.items()}
+    rows: dict[str, dict[str, Any]] = {}
+    for name, stack in stacks.items():
+        result = simulate(stack, progress=progress)
+        metrics = metrics_mod.compute(stack, result)
+        results.write(stack, result, metrics, out / f"trigger_{name}")
+        rows[name] = _row(stack, result, metrics)
+    # u alone (|u| <= u_bar), and u plus the largest matched disturbance helping it.
+    cfg, d = configs["on"], stacks["on"].design
+    forces = (cfg.constraints.u_max, cfg.constraints.u_max + cfg.disturbance.matched_bound)
+    bounds = {
+        f: min_x_rms(d.A_c, d.B_c, stacks["on"].x0, f, cfg.sim.duration, 0.01) for f in forces
+    }
+    duration = cfg.sim.duration
+    title = f"{CONFIG}, {duration:g} s" + (f", --set {' '.join(overrides)}" if overrides else "")
+    text = format_table(rows, bounds, title)
+    (out / "table1.md").write_text(text)
+    payload = {
+        "config": CONFIG,
+        "overrides": overrides,
+        "paper": PAPER,
+        "this": rows,
+        "diagnostics": {"min_x_rms_for_force_bound": {f"{f:g}": v for f, v in bounds.items()}},
+    }
+    (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
+    return text
