@@ -48,6 +48,7 @@ per-step sensor arithmetic is written out in Python floats to keep the hot loop 
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 
 import numpy as np
 
@@ -389,26 +390,36 @@ class EventTriggeredController:
 
 
 def build_event_triggered(
-    config: Config, mpc: LinearMPC, ism: ContinuousISM | None, schedule: Schedule
+    config: Config,
+    schedule: Schedule,
+    make_mpc: Callable[[], tuple[LinearMPC, ContinuousISM | None]],
 ) -> EventTriggeredController:
-    """The scheme from the ``[trigger]`` and ``[network]`` sections (rates checked here)."""
+    """The scheme from the ``[trigger]`` and ``[network]`` sections.
+
+    Their periods are checked against the physics step first, then ``make_mpc`` builds the
+    MPC and the ISM (the slow part), so bad input fails fast.
+    """
     trig, net, dt = config.trigger, config.network, schedule.dt
     check_every = 1
     if trig.check_period:
         check_every = ratio("trigger.check_period", trig.check_period, dt, "physics step")
-    links = []
-    for k, link in enumerate(("state", "plan")):
+    bounds = {}
+    for link in ("state", "plan"):
         low = delay_steps(f"network.{link}_delay", getattr(net, f"{link}_delay"), dt)
         high = low
         if net.delay == "uniform":
             high = delay_steps(f"network.{link}_delay_max", getattr(net, f"{link}_delay_max"), dt)
-        # The network's own stream: switching it on leaves the plant's disturbances alone.
-        rng = np.random.default_rng([config.sim.seed, 1, k])
-        links.append(Channel(link, low, high, getattr(net, f"{link}_loss"), rng))
-    round_trip = links[0].max_steps + links[1].max_steps
+        bounds[link] = (low, high)
+    mpc, ism = make_mpc()
+    links = [
+        # Each link's own stream: switching the network on leaves the plant's draws alone.
+        Channel(link, *bounds[link], getattr(net, f"{link}_loss"),
+                np.random.default_rng([config.sim.seed, 1, k]))
+        for k, link in enumerate(("state", "plan"))
+    ]  # fmt: skip
     sensor = SmartSensor(
         mpc.design.A_c, mpc.design.B_c, dt, trig.eps1, trig.eps2, check_every,
-        0 if trig.enabled else schedule.mpc_every, round_trip,
+        0 if trig.enabled else schedule.mpc_every, bounds["state"][1] + bounds["plan"][1],
     )  # fmt: skip
     return EventTriggeredController(
         mpc, ism, schedule, sensor, links[0], links[1], config.constraints.u_max,

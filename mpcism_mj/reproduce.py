@@ -14,8 +14,8 @@ import json
 from pathlib import Path
 from typing import Any
 
+import casadi as ca
 import numpy as np
-import scipy.optimize
 
 from mpcism_mj import config as config_mod
 from mpcism_mj import metrics as metrics_mod
@@ -42,24 +42,23 @@ def min_x_rms(
 ) -> float:
     """Diagnostic: the smallest x_RMS any input |u| <= ``force`` [N] could reach.
 
-    Bounded least squares over a piecewise-constant input on a grid of ``step`` [s] for the
-    nominal model x' = A_c x + B_c u from x0 (n,), with x_RMS = sqrt(mean_i |x_i|^2) over
-    the grid points t = step .. duration (no state constraint, no disturbance).
+    A sparse QP (CasADi + OSQP) over a piecewise-constant input on a grid of ``step`` [s] for
+    the nominal model x' = A_c x + B_c u from x0 (n,), with x_RMS = sqrt(mean_i |x_i|^2)
+    over the grid points t = step .. duration (no state constraint, no disturbance).
     """
     A, B = zoh(A_c, B_c, step)
-    k = round(duration / step)
-    n = A.shape[0]
-    Phi = np.zeros((k * n, n))
-    Gamma = np.zeros((k * n, k))
-    power, col = np.eye(n), np.zeros((n, k))
-    for i in range(k):
-        col = A @ col
-        col[:, i] += B[:, 0]
-        power = A @ power
-        Phi[i * n : (i + 1) * n], Gamma[i * n : (i + 1) * n] = power, col
-    res = scipy.optimize.lsq_linear(Gamma, -Phi @ x0, bounds=(-force, force), tol=1e-12)
-    states = (Phi @ x0 + Gamma @ res.x).reshape(k, n)
-    return float(np.sqrt(np.mean(np.sum(states**2, axis=1))))
+    k, n = round(duration / step), A.shape[0]
+    opti = ca.Opti("conic")
+    X = opti.variable(n, k + 1)
+    U = opti.variable(1, k)
+    opti.subject_to(X[:, 0] == ca.DM(np.asarray(x0, dtype=float)))
+    opti.subject_to(X[:, 1:] == ca.mtimes(ca.DM(A), X[:, :-1]) + ca.mtimes(ca.DM(B), U))
+    opti.subject_to(opti.bounded(-force, U, force))
+    opti.minimize(ca.sumsqr(X[:, 1:]))
+    osqp = {"verbose": False, "eps_abs": 1e-10, "eps_rel": 1e-10, "max_iter": 200000}
+    opti.solver("osqp", {"osqp": osqp, "error_on_fail": False})
+    states = np.asarray(opti.solve().value(X[:, 1:]))
+    return float(np.sqrt(np.mean(np.sum(states**2, axis=0))))
 
 
 def _trace_diagnostics(result: Result, after: float) -> dict[str, float]:

@@ -104,8 +104,8 @@ def _build_event_triggered(
     config: Config, parts: Parts
 ) -> tuple[EventTriggeredController, MPCDesign]:
     """Sec. 6: smart sensor, network, asynchronous MPC, smart actuator, continuous ISM."""
-    mpc, ism = _mpc_and_ism(config, parts)
-    return build_event_triggered(config, mpc, ism, parts.schedule), mpc.design
+    controller = build_event_triggered(config, parts.schedule, lambda: _mpc_and_ism(config, parts))
+    return controller, controller.supervisor.mpc.design
 
 
 # scheme name (config key ``scheme``) -> builder of (controller, MPC design)

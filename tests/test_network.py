@@ -1,0 +1,125 @@
+"""The network links and what the plant side does when packets are late or lost."""
+
+import numpy as np
+import pytest
+
+from mpcism_mj import config, run
+from mpcism_mj.errors import ConfigError
+from mpcism_mj.event_triggered import AUX
+from mpcism_mj.network import NEVER, Channel, delay_steps
+from mpcism_mj.stack import build
+
+ET = "cart_event_triggered"
+
+
+def test_fixed_delay_arrives_that_many_steps_later():
+    link = Channel("state", 3, 3, 0.0, np.random.default_rng(0))
+    link.send(10, "a")
+    assert link.next_arrival == 13
+    assert link.receive(12) == []
+    assert link.receive(13) == ["a"]
+    assert link.next_arrival == NEVER
+    assert link.counters() == {
+        "state_packets_sent": 1, "state_packets_lost": 0, "state_packets_delivered": 1,
+    }  # fmt: skip
+
+
+def test_zero_delay_arrives_in_the_same_step():
+    link = Channel("plan", 0, 0, 0.0, np.random.default_rng(0))
+    link.send(7, "p")
+    assert link.receive(7) == ["p"]
+
+
+def test_loss_probability_one_loses_all_and_zero_none():
+    lossy = Channel("state", 0, 0, 1.0, np.random.default_rng(0))
+    ideal = Channel("state", 0, 0, 0.0, np.random.default_rng(0))
+    for i in range(100):
+        lossy.send(i, i)
+        ideal.send(i, i)
+    assert lossy.receive(1000) == [] and lossy.lost == 100
+    assert ideal.receive(1000) == list(range(100)) and ideal.lost == 0
+
+
+def test_random_loss_rate_and_whole_step_delays_in_range():
+    link = Channel("state", 2, 6, 0.2, np.random.default_rng(3))
+    arrivals = []
+    for i in range(0, 20000, 10):
+        link.send(i, i)
+        got = link.receive(i + 6)
+        arrivals += [g for g in got]
+        assert link.next_arrival == NEVER
+    assert link.lost + link.delivered == link.sent == 2000
+    assert 0.17 < link.lost / link.sent < 0.23
+
+
+def test_delays_must_be_whole_physics_steps():
+    assert delay_steps("network.state_delay", 0.0105, 5e-4) == 21
+    with pytest.raises(ConfigError, match=r"network\.plan_delay = 0.0003 s must be a whole"):
+        delay_steps("network.plan_delay", 0.0003, 5e-4)
+
+
+def test_the_network_stream_leaves_the_plants_disturbances_alone():
+    ideal = build(config.load(ET))
+    lossy = build(config.load(ET, ["network.state_loss=0.5", "network.delay='uniform'",
+                                   "network.plan_delay_max=0.01"]))  # fmt: skip
+    np.testing.assert_array_equal(ideal.plant.unmatched_steps, lossy.plant.unmatched_steps)
+
+
+def test_delayed_plan_is_entered_at_the_element_that_covers_its_arrival():
+    # 10 ms + 15 ms: every plan reaches the actuator 50 steps after its state was measured.
+    stack, result, m = run(ET, ["network.state_delay=0.01", "network.plan_delay=0.015"])
+    assert m["max_state_violation"] == 0.0 and m["mpc_fallbacks"] == 0
+    tr = result.trace
+    every, delay = stack.schedule.mpc_every, 50
+    updates = np.flatnonzero(tr["update"])
+    assert m["plan_packets_delivered"] == len(updates) >= 2
+    for i_j in updates:
+        arrival = i_j + delay
+        first = (i_j // every + 1) * every
+        # Until the plan arrives the actuator keeps what it had (the auxiliary law here).
+        before = tr["mpc_source"][i_j:arrival]
+        assert np.all(before == tr["mpc_source"][i_j - 1 if i_j else 0])
+        expected = 0 if arrival < first else 1 + (arrival - first) // every
+        assert tr["mpc_source"][arrival] == expected
+    # While the state is in flight the sensor checks against its candidate copy from x(t_j).
+    i_j = updates[1]
+    np.testing.assert_array_equal(tr["x_nom"][i_j], tr["x"][i_j])
+    flight = slice(i_j + 1, i_j + delay)
+    assert np.all(tr["trigger_error"][flight] <= tr["threshold"][flight])
+
+
+def test_all_plans_lost_the_actuator_stays_on_the_auxiliary_law_and_the_sensor_retries():
+    _, result, m = run(ET, ["network.plan_loss=1.0", "network.plan_delay=0.005"])
+    tr = result.trace
+    assert m["plan_packets_delivered"] == 0
+    assert np.all(tr["mpc_source"] == AUX)
+    assert m["plan_packets_lost"] == m["n_up"]
+    assert m["n_up"] - 1 <= m["sensor_timeouts"] <= m["n_up"]  # the last may still be waiting
+    # The actuator's copy was never reset, so the sensor keeps finding (29) violated again:
+    # after each timeout (10 steps) it checks against the copy the actuator really uses.
+    steps = np.flatnonzero(tr["update"])
+    assert len(steps) > 100
+    assert np.diff(steps).min() == 11  # one round trip, then the next check
+    assert m["max_state_violation"] == 0.0
+
+
+def test_periodic_mode_skips_an_instant_while_a_state_is_in_flight():
+    # Round trip 0.3 s > T = 0.2 s: every other MPC instant finds a packet in flight.
+    _, _, m = run(ET, ["trigger.enabled=false", "network.state_delay=0.1",
+                       "network.plan_delay=0.2"])  # fmt: skip
+    assert m["sensor_suppressed"] > 0
+    assert m["n_up"] + m["sensor_suppressed"] == 51
+    assert m["sensor_timeouts"] == 0
+
+
+def test_random_network_is_reproducible_from_the_seed():
+    faults = ["network.state_loss=0.3", "network.plan_loss=0.3", "network.delay='uniform'",
+              "network.state_delay_max=0.02", "network.plan_delay_max=0.02",
+              "trigger.enabled=false"]  # fmt: skip
+    _, a, ma = run(ET, ["sim.seed=2", *faults])
+    _, b, mb = run(ET, ["sim.seed=2", *faults])
+    _, _, mc = run(ET, ["sim.seed=3", *faults])
+    np.testing.assert_array_equal(a.trace["x"], b.trace["x"])
+    assert ma["state_packets_lost"] == mb["state_packets_lost"]
+    lost = ("state_packets_lost", "plan_packets_lost")
+    assert [ma[k] for k in lost] != [mc[k] for k in lost]
