@@ -54,6 +54,9 @@ def _parser() -> argparse.ArgumentParser:
         help="override one dotted key of cart_event_triggered for both runs",
     )
     rep.add_argument("--quiet", action="store_true", help="no progress bar")
+    rep.add_argument(
+        "--sweeps", action="store_true", help="also seeds, ISM period and network sweeps"
+    )
     return parser
 
 
@@ -61,6 +64,10 @@ def _reproduce(args: argparse.Namespace) -> int:
     out = args.out or results.default_folder(args.target)
     text = reproduce.table1(out, args.overrides, progress=not args.quiet)
     print(text, end="")
+    if args.sweeps:
+        extra = reproduce.sweeps(args.overrides)
+        (out / "sweeps.md").write_text(extra)
+        print(extra, end="")
     print(f"output folder: {out.resolve()}")
     return 0
 

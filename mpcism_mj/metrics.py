@@ -68,10 +68,17 @@ SUMMARY_KEYS = (
 )  # fmt: skip
 
 
+# Printed only when a scheme reports them (the event-triggered scheme's network counters).
+OPTIONAL_KEYS = (
+    "state_packets_sent", "state_packets_lost", "state_packets_delivered",
+    "plan_packets_sent", "plan_packets_lost", "plan_packets_delivered", "sensor_timeouts",
+)  # fmt: skip
+
+
 def format_table(metrics: dict[str, Any]) -> str:
     """A two-column text table of the headline metrics."""
     lines = []
-    for key in SUMMARY_KEYS:
+    for key in (*SUMMARY_KEYS, *(k for k in OPTIONAL_KEYS if k in metrics)):
         value = metrics.get(key)
         if isinstance(value, dict):
             text = ", ".join(f"{k} {v:.1f}" for k, v in value.items())

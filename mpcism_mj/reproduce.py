@@ -167,3 +167,79 @@ def table1(out: Path, overrides: list[str] | None = None, progress: bool = False
     }
     (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
     return text
+
+
+def _sweep_table(title: str, header: list[str], rows: list[list[Any]]) -> list[str]:
+    lines = [f"### {title}", "", "| " + " | ".join(header) + " |"]
+    lines.append("| " + " | ".join("---" for _ in header) + " |")
+    for row in rows:
+        cells = [f"{v:.4g}" if isinstance(v, float) else str(v) for v in row]
+        lines.append("| " + " | ".join(cells) + " |")
+    return [*lines, ""]
+
+
+def sweeps(overrides: list[str] | None = None) -> str:
+    """Diagnostics beyond Table 1 (markdown): seeds, nominal input, ISM period, network.
+
+    Every number is a run of ``cart_event_triggered`` with the overrides shown; none of them
+    replaces Table 1's metrics.
+    """
+    from mpcism_mj.api import run  # the loop's own entry point; imported here, used here only
+
+    base = list(overrides or [])
+
+    def metrics(*extra: str) -> dict[str, Any]:
+        return run(CONFIG, [*base, *extra])[2]
+
+    lines = ["## Sweeps (diagnostics, `mpcism-mj reproduce table1 --sweeps`)", ""]
+    rows = []
+    for seed in range(10):
+        on = metrics(f"sim.seed={seed}")
+        mpc = metrics(f"sim.seed={seed}", "trigger.nominal_input='mpc'")
+        off = metrics(f"sim.seed={seed}", "trigger.enabled=false")
+        rows.append([seed, on["n_up"], on["x_rms"], mpc["n_up"], mpc["x_rms"], off["x_rms"],
+                     on["sigma_rms"], off["sigma_rms"]])  # fmt: skip
+    lines += _sweep_table(
+        "Seeds: trigger on with nominal_input 'total' and 'mpc', trigger off",
+        ["seed", "n_up total", "x_RMS total", "n_up mpc", "x_RMS mpc", "x_RMS off",
+         "Sigma_RMS total", "Sigma_RMS off"],
+        rows,
+    )  # fmt: skip
+    rows = []
+    for period in (0.0005, 0.001, 0.002, 0.005, 0.01):
+        on = metrics(f"rates.ism_period={period}")
+        off = metrics(f"rates.ism_period={period}", "trigger.enabled=false")
+        rows.append([period, off["sigma_rms"], on["sigma_rms"], on["n_up"], off["x_rms"],
+                     off["max_state_violation"]])  # fmt: skip
+    lines += _sweep_table(
+        "ISM period (sampled sign ISM): Sigma_RMS scales with it",
+        ["ism_period [s]", "Sigma_RMS off", "Sigma_RMS on", "n_up on", "x_RMS off",
+         "max state violation off"],
+        rows,
+    )  # fmt: skip
+    rows = []
+    faults = {
+        "20 % loss, both links": ["network.state_loss=0.2", "network.plan_loss=0.2"],
+        "fixed 20 ms + 20 ms": ["network.state_delay=0.02", "network.plan_delay=0.02"],
+        "uniform 0-50 ms both, 20 % loss": [
+            "network.delay='uniform'", "network.state_delay_max=0.05",
+            "network.plan_delay_max=0.05", "network.state_loss=0.2", "network.plan_loss=0.2",
+        ],
+    }  # fmt: skip
+    for label, extra in faults.items():
+        for enabled in ("true", "false"):
+            for seed in range(3):
+                m = metrics(f"sim.seed={seed}", f"trigger.enabled={enabled}", *extra)
+                rows.append([
+                    label, "on" if enabled == "true" else "off", seed, m["n_up"], m["x_rms"],
+                    f"{m['state_packets_lost']} / {m['plan_packets_lost']}",
+                    m["sensor_timeouts"], m["mpc_fallbacks"],
+                    f"{m['max_state_violation']:g} / {m['max_input_violation']:g}",
+                ])  # fmt: skip
+    lines += _sweep_table(
+        "Network faults",
+        ["network", "trigger", "seed", "n_up", "x_RMS", "lost state / plan", "timeouts",
+         "fallbacks", "max violation state / input"],
+        rows,
+    )  # fmt: skip
+    return "\n".join(lines)
