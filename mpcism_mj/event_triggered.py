@@ -90,8 +90,8 @@ class SmartSensor:
                 f"got {A_c.shape[0]} states"
             )
         A_dt, B_dt = zoh(A_c, B_c, dt)
-        (self.a11, self.a12), (self.a21, self.a22) = A_dt.tolist()
-        self.b1, self.b2 = B_dt[:, 0].tolist()
+        # (a11, a12, a21, a22, b1, b2): one exact ZOH step of the nominal model at dt.
+        self.coef = (*A_dt.ravel().tolist(), *B_dt[:, 0].tolist())
         self.eps1, self.eps2 = eps1, eps2
         self.check_every = check_every
         self.periodic_every = periodic_every
@@ -126,21 +126,21 @@ class SmartSensor:
         First advances the copies from step i - 1 under the input ``u`` held over it.
         """
         if i:
+            a11, a12, a21, a22, b1, b2 = self.coef
             u = self.u
             c1, c2 = self.c1, self.c2
-            self.c1 = h1 = self.a11 * c1 + self.a12 * c2 + self.b1 * u
-            self.c2 = h2 = self.a21 * c1 + self.a22 * c2 + self.b2 * u
+            self.c1 = h1 = a11 * c1 + a12 * c2 + b1 * u
+            self.c2 = h2 = a21 * c1 + a22 * c2 + b2 * u
             if self.pending >= 0:
                 p1, p2 = self.p1, self.p2
-                self.p1 = h1 = self.a11 * p1 + self.a12 * p2 + self.b1 * u
-                self.p2 = h2 = self.a21 * p1 + self.a22 * p2 + self.b2 * u
+                self.p1 = h1 = a11 * p1 + a12 * p2 + b1 * u
+                self.p2 = h2 = a21 * p1 + a22 * p2 + b2 * u
         elif self.pending >= 0:
             h1, h2 = self.p1, self.p2
         else:
             h1, h2 = self.c1, self.c2
-        e1, e2 = h1 - x1, h2 - x2
-        err = math.sqrt(e1 * e1 + e2 * e2)
-        thr = self.eps1 * math.sqrt(x1 * x1 + x2 * x2)
+        err = math.hypot(h1 - x1, h2 - x2)
+        thr = self.eps1 * math.hypot(x1, x2)
         if thr < self.eps2:
             thr = self.eps2
         self.error[i] = err
