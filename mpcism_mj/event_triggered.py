@@ -47,7 +47,6 @@ per-step sensor arithmetic is written out in Python floats to keep the hot loop 
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable
 
 import numpy as np
@@ -92,7 +91,7 @@ class SmartSensor:
         A_dt, B_dt = zoh(A_c, B_c, dt)
         # (a11, a12, a21, a22, b1, b2): one exact ZOH step of the nominal model at dt.
         self.coef = (*A_dt.ravel().tolist(), *B_dt[:, 0].tolist())
-        self.eps1, self.eps2 = eps1, eps2
+        self.eps1_sq, self.eps2_sq = eps1 * eps1, eps2 * eps2
         self.check_every = check_every
         self.periodic_every = periodic_every
         self.round_trip = round_trip
@@ -103,8 +102,8 @@ class SmartSensor:
         self.u = 0.0  # input [N] driving the copies over the current physics step
         self.timeouts = 0
         self.suppressed = 0  # transmissions due while a state was in flight
-        self.error: list[float] = []
-        self.threshold: list[float] = []
+        self.error_sq: list[float] = []  # |e|^2 per sample
+        self.threshold_sq: list[float] = []  # max(eps1 |x|, eps2)^2 per sample
         self.nom1: list[float] = []
         self.nom2: list[float] = []
 
@@ -115,8 +114,8 @@ class SmartSensor:
         self.pending, self.deadline = -1, NEVER
         self.timeouts = self.suppressed = 0
         self.u = 0.0
-        self.error = [0.0] * n_rows
-        self.threshold = [0.0] * n_rows
+        self.error_sq = [0.0] * n_rows
+        self.threshold_sq = [0.0] * n_rows
         self.nom1 = [0.0] * n_rows
         self.nom2 = [0.0] * n_rows
 
@@ -139,12 +138,14 @@ class SmartSensor:
             h1, h2 = self.p1, self.p2
         else:
             h1, h2 = self.c1, self.c2
-        err = math.hypot(h1 - x1, h2 - x2)
-        thr = self.eps1 * math.hypot(x1, x2)
-        if thr < self.eps2:
-            thr = self.eps2
-        self.error[i] = err
-        self.threshold[i] = thr
+        # (29) on squares: |e|^2 > max(eps1^2 |x|^2, eps2^2); the roots are taken in bulk.
+        e1, e2 = h1 - x1, h2 - x2
+        err = e1 * e1 + e2 * e2
+        thr = self.eps1_sq * (x1 * x1 + x2 * x2)
+        if thr < self.eps2_sq:
+            thr = self.eps2_sq
+        self.error_sq[i] = err
+        self.threshold_sq[i] = thr
         if self.periodic_every:
             due = i % self.periodic_every == 0
         else:
@@ -368,8 +369,8 @@ class EventTriggeredController:
         s, tr = self.sensor, self._trace
         tr["x_nom"][:samples, 0] = s.nom1[:samples]
         tr["x_nom"][:samples, 1] = s.nom2[:samples]
-        tr["trigger_error"][:samples] = s.error[:samples]
-        tr["threshold"][:samples] = s.threshold[:samples]
+        tr["trigger_error"][:samples] = np.sqrt(s.error_sq[:samples])
+        tr["threshold"][:samples] = np.sqrt(s.threshold_sq[:samples])
         source = tr["mpc_source"]
         for step, value in self.actuator.events:
             source[step:] = value
