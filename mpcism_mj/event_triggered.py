@@ -51,6 +51,7 @@ from collections.abc import Callable
 
 import numpy as np
 
+from mpcism_mj.async_mpc import AsyncLinearMPC
 from mpcism_mj.config import Config
 from mpcism_mj.controller import MPCSupervisor
 from mpcism_mj.errors import ConfigError
@@ -66,7 +67,7 @@ AUX = -1  # ``mpc_source`` value while the auxiliary law acts (plan elements are
 class SmartSensor:
     """Nominal copies and the triggering condition (29), for a 2-state nominal model.
 
-    A_c (2, 2), B_c (2, 1): continuous nominal model; dt [s] physics step; x0 (2,) start.
+    A_c (2, 2), B_c (2, 1): continuous nominal model; dt [s] physics step; eps1, eps2 of (29).
     ``check_every``: physics steps between checks; ``periodic_every``: MPC period in steps
     when the trigger is off (0 when it is on); ``round_trip``: worst-case steps from a
     transmission to the delivery of its plan (the timeout).
@@ -276,7 +277,7 @@ class EventTriggeredController:
         nominal_input: str,
     ) -> None:
         d = mpc.design
-        self.supervisor = MPCSupervisor(mpc)
+        self.supervisor = MPCSupervisor(AsyncLinearMPC(mpc))
         self.ism = ism
         self.schedule = schedule
         self.sensor = sensor
