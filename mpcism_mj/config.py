@@ -261,6 +261,14 @@ class Config:
                 raise ConfigError(f"{key} must have {n} entries (one per state), got {size}")
         if len(self.mpc.Q) != n:
             raise ConfigError(f"mpc.Q must be {n}x{n}, got {len(self.mpc.Q)} rows")
+        if self.scheme != "event_triggered":  # a setting that would be silently ignored
+            for name, default in (("trigger", TriggerConfig()), ("network", NetworkConfig())):
+                for f in dataclasses.fields(default):
+                    if getattr(getattr(self, name), f.name) != getattr(default, f.name):
+                        raise ConfigError(
+                            f"{name}.{f.name} applies to scheme 'event_triggered' only, "
+                            f"not '{self.scheme}'"
+                        )
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved configuration as plain TOML-able tables (tuples become lists)."""

@@ -78,3 +78,13 @@ def test_reproduce_refuses_a_non_empty_out_folder(tmp_path, capsys):
     assert main(["reproduce", "table1", "--out", str(tmp_path), "--quiet"]) == 2
     assert "exists and is not an empty folder" in capsys.readouterr().err
     assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
+
+
+def test_trigger_and_network_keys_are_refused_for_the_periodic_scheme(tmp_path, capsys):
+    out = tmp_path / "o"
+    lossy = ["--set", "network.plan_loss=0.2"]
+    rc = main(["run", "cart_ism_mpc", "--out", str(out), "--quiet", *lossy])
+    assert rc == 2
+    err = capsys.readouterr().err
+    assert "network.plan_loss applies to scheme 'event_triggered' only, not 'ism_mpc'" in err
+    assert not out.exists()
