@@ -42,14 +42,18 @@ def test_loss_probability_one_loses_all_and_zero_none():
 
 def test_random_loss_rate_and_whole_step_delays_in_range():
     link = Channel("state", 2, 6, 0.2, np.random.default_rng(3))
-    arrivals = []
+    delays = []
     for i in range(0, 20000, 10):
         link.send(i, i)
-        got = link.receive(i + 6)
-        arrivals += [g for g in got]
+        if link.next_arrival != NEVER:  # not lost
+            delays.append(link.next_arrival - i)
+        assert link.receive(i + 6) in ([], [i])
         assert link.next_arrival == NEVER
     assert link.lost + link.delivered == link.sent == 2000
+    assert len(delays) == link.delivered
     assert 0.17 < link.lost / link.sent < 0.23
+    assert all(isinstance(d, int) for d in delays)
+    assert sorted(set(delays)) == [2, 3, 4, 5, 6]
 
 
 def test_delays_must_be_whole_physics_steps():
