@@ -1,4 +1,4 @@
-"""Command line: ``mpcism-mj run CONFIG [--out DIR] [--set KEY=VALUE ...]``.
+"""Command line: ``mpcism-mj run CONFIG [--out DIR] [--set KEY=VALUE ...]``, ``reproduce table1``.
 
 ``mpcism-mj compare CONFIG [--out DIR] [--set KEY=VALUE ...]``: no ISM vs sign ISM vs
 discrete ISM on the same file (``mpcism_mj.compare``).
@@ -16,7 +16,7 @@ from pathlib import Path
 
 from mpcism_mj import config as config_mod
 from mpcism_mj import metrics as metrics_mod
-from mpcism_mj import results
+from mpcism_mj import reproduce, results
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.loop import simulate
 from mpcism_mj.resources import shipped_names
@@ -54,6 +54,21 @@ def _parser() -> argparse.ArgumentParser:
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
         help="override one dotted key in every variant",
     )  # fmt: skip
+    rep = sub.add_parser("reproduce", help="reproduce a result of the paper")
+    rep.add_argument("target", choices=["table1"], help="table1: Table 1, trigger on and off")
+    rep.add_argument("--out", type=Path, help="output folder (default runs/table1-<timestamp>)")
+    rep.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="override one dotted key of cart_event_triggered for both runs",
+    )
+    rep.add_argument("--quiet", action="store_true", help="no progress bar")
+    rep.add_argument(
+        "--sweeps", action="store_true", help="also seeds, ISM period and network sweeps"
+    )
     return parser
 
 
@@ -75,6 +90,18 @@ def _compare(args: argparse.Namespace) -> int:
     if bad:
         print(f"mpcism-mj: runs not ok: {bad}", file=sys.stderr)
         return 1
+    return 0
+
+
+def _reproduce(args: argparse.Namespace) -> int:
+    out = args.out or results.default_folder(args.target)
+    text = reproduce.table1(out, args.overrides, progress=not args.quiet)
+    print(text, end="")
+    if args.sweeps:
+        extra = reproduce.sweeps(args.overrides)
+        (out / "sweeps.md").write_text(extra)
+        print(extra, end="")
+    print(f"output folder: {out.resolve()}")
     return 0
 
 
@@ -101,7 +128,8 @@ def _run(args: argparse.Namespace) -> int:
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
     try:
-        return _compare(args) if args.command == "compare" else _run(args)
+        handlers = {"compare": _compare, "reproduce": _reproduce, "run": _run}
+        return handlers[args.command](args)
     except ConfigError as exc:
         print(f"mpcism-mj: error: {exc}", file=sys.stderr)
         return 2

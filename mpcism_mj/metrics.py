@@ -73,19 +73,21 @@ SUMMARY_KEYS = (
     "max_state_violation", "max_input_violation", "min_state_margin", "max_dev_nominal",
     "mpc_solve_us", "tightening_radii", "terminal_rho_f", "wall_s", "rtf",
     "u_tv_per_s",
-    # multirate scheme only (skipped when absent): allocation and the residual monitor
+)  # fmt: skip
+# Printed only when a scheme reports them: the multirate scheme's allocation and residual
+# monitor, the event-triggered scheme's network counters.
+OPTIONAL_KEYS = (
     "allocation_retries", "residual_bound", "residual_worst_ratio",
     "residual_steps_above", "mpc_residual_worst_ratio", "mpc_residual_periods_above",
+    "state_packets_sent", "state_packets_lost", "state_packets_delivered",
+    "plan_packets_sent", "plan_packets_lost", "plan_packets_delivered", "sensor_timeouts",
 )  # fmt: skip
-OPTIONAL_KEYS = frozenset(SUMMARY_KEYS[SUMMARY_KEYS.index("allocation_retries") :])
 
 
 def format_table(metrics: dict[str, Any]) -> str:
     """A two-column text table of the headline metrics."""
     lines = []
-    for key in SUMMARY_KEYS:
-        if key in OPTIONAL_KEYS and key not in metrics:
-            continue
+    for key in (*SUMMARY_KEYS, *(k for k in OPTIONAL_KEYS if k in metrics)):
         value = metrics.get(key)
         if isinstance(value, dict):
             text = ", ".join(f"{k} {v:.1f}" for k, v in value.items())
