@@ -16,6 +16,8 @@ Targets (SPEC 6): median solve <= 50 us, >= 30x faster than do-mpc, rollout <= 3
 from __future__ import annotations
 
 import argparse
+import contextlib
+import os
 import sys
 import time
 import warnings
@@ -31,6 +33,20 @@ from mpcism_mj.stack import build
 
 BACKENDS = ("daqp", "qrqp", "qpoases", "osqp", "proxqp", "highs")
 X0 = np.array([-2.2, 1.7])
+
+
+@contextlib.contextmanager
+def _quiet_stdout():
+    """Silence C-level stdout (qpOASES prints its licence banner when it starts)."""
+    sys.stdout.flush()
+    saved = os.dup(1)
+    with open(os.devnull, "w") as devnull:
+        os.dup2(devnull.fileno(), 1)
+        try:
+            yield
+        finally:
+            os.dup2(saved, 1)
+            os.close(saved)
 
 
 def _stats(values_us: np.ndarray) -> tuple[float, float]:
@@ -118,7 +134,9 @@ def main() -> int:
     print(f"cart FHOCP: N = {design.horizon}, {design.terminal_H.shape[0]} terminal rows, "
           f"first move at x0 = {ours:.6f} N")  # fmt: skip
 
-    states, in_loop = closed_loop_states(args.seeds)
+    with _quiet_stdout():
+        states, in_loop = closed_loop_states(args.seeds)
+        back = {b: back_to_back(design, b, states, args.repeats) for b in BACKENDS}
     print(f"\n1. MPC solve time [us] ({len(in_loop['daqp'])} in-loop solves per backend, "
           f"{len(states) * args.repeats} back to back)")  # fmt: skip
     header = f"{'in-loop median':>15} {'p99':>8} {'back-to-back median':>21} {'p99':>8}"
@@ -126,7 +144,7 @@ def main() -> int:
     medians = {}
     for backend in BACKENDS:
         med, p99 = _stats(in_loop[backend])
-        bmed, bp99 = _stats(back_to_back(design, backend, states, args.repeats))
+        bmed, bp99 = _stats(back[backend])
         medians[backend] = med
         print(f"   {backend:<9} {med:>15.1f} {p99:>8.1f} {bmed:>21.1f} {bp99:>8.1f}")
     fastest = min(medians, key=medians.get)
@@ -140,7 +158,9 @@ def main() -> int:
         verdict = "same to 1e-4" if same else "DIFFERENT"
         print(f"\n2. do-mpc make_step: median {med:.0f} us, p99 {p99:.0f} us; first move "
               f"{first:.6f} vs ours {ours:.6f} ({verdict})")  # fmt: skip
-        print(f"   ratio do-mpc / {fastest} (in-loop median): {med / medians[fastest]:.1f}x")
+        default = stack.config.mpc.solver
+        print(f"   ratio do-mpc / {default} (the default backend, in-loop median): "
+              f"{med / medians[default]:.1f}x")  # fmt: skip
 
     loop_s, bare_s, ratio = rollout_ratio(args.repeats)
     print(f"\n3. 10 s rollout ({stack.schedule.n_steps} steps): loop {loop_s * 1e3:.1f} ms, bare "

@@ -51,7 +51,6 @@ from collections.abc import Callable
 
 import numpy as np
 
-from mpcism_mj.async_mpc import AsyncLinearMPC
 from mpcism_mj.config import Config
 from mpcism_mj.controller import MPCSupervisor
 from mpcism_mj.errors import ConfigError
@@ -277,7 +276,7 @@ class EventTriggeredController:
         nominal_input: str,
     ) -> None:
         d = mpc.design
-        self.supervisor = MPCSupervisor(AsyncLinearMPC(mpc))
+        self.supervisor = MPCSupervisor(mpc)
         self.ism = ism
         self.schedule = schedule
         self.sensor = sensor

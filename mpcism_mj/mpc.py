@@ -12,8 +12,8 @@ Design (done once, ``design_mpc``):
     ellipsoid level rho_f of (19) is computed and reported beside it.
 
 Solve (every MPC instant, ``LinearMPC.solve``): the condensed QP over U = (u_0..u_{N-1})
-with a CasADi ``conic`` built once; only the vectors (g, bounds) change with x0. The first
-prediction step may span a shorter interval (asynchronous MPC, Sec. 6.2).
+with a CasADi ``conic`` built once. The first prediction step may span a shorter interval
+(asynchronous MPC, Sec. 6.2): its map is an input of the same build.
 """
 
 from __future__ import annotations
@@ -186,113 +186,114 @@ class LinearMPC:
     s.t.   x_{k+1} = A_k x_k + B_k u_k,  |u_k| <= u_bar,  |x_k| <= x_max - r_k (k = 1..N),
            H_f x_N <= h_f.
     (A_0, B_0) is the map over the first interval: T for a periodic MPC, the time to the
-    next sampling instant for the asynchronous one. The QP matrices are constants inside a
-    CasADi Function of (x0, warm start), so a solve passes two small vectors; one Function
-    is built per distinct first interval and cached.
+    next sampling instant for the asynchronous one (Sec. 6.2). One CasADi Function of
+    (x0, A_0, B_0, warm start) does the condensing symbolically and calls the QP, so every
+    first-interval length shares one build; it is evaluated through preallocated NumPy
+    buffers (``Function.buffer``), which skips CasADi's per-call argument conversion (most
+    of the cost of a call for a QP this small).
     """
 
-    def __init__(self, design: MPCDesign, solver: str = "qrqp") -> None:
-        self.design = design
+    def __init__(self, design: MPCDesign, solver: str = "daqp") -> None:
+        self.design = d = design
         self.solver_name = solver
-        d = design
-        self.n, self.m = d.A_d.shape[0], d.B_d.shape[1]
-        N = d.horizon
-        self._q_bar = scipy.linalg.block_diag(*([d.Q] * (N - 1) + [d.P]))
-        self._r_bar = np.kron(np.eye(N), d.R)
-        self._x_lim = np.concatenate([d.x_bound(k) for k in range(1, N + 1)])
-        n_con = N * self.n + d.terminal_H.shape[0]
+        n, m, N = d.A_d.shape[0], d.B_d.shape[1], d.horizon
+        self.n, self.m = n, m
+        r_bar = np.kron(np.eye(N), d.R)
+        q_bar = scipy.linalg.block_diag(*([d.Q] * (N - 1) + [d.P]))
+        x_lim = np.concatenate([d.x_bound(k) for k in range(1, N + 1)])
+        n_con = N * n + d.terminal_H.shape[0]
         try:
-            self._qp = ca.conic(
+            qp = ca.conic(
                 "fhocp",
                 solver,
-                {
-                    "h": ca.Sparsity.dense(N * self.m, N * self.m),
-                    "a": ca.Sparsity.dense(n_con, N * self.m),
-                },
+                {"h": ca.Sparsity.dense(N * m, N * m), "a": ca.Sparsity.dense(n_con, N * m)},
                 _solver_options(solver),
             )
         except RuntimeError as exc:
             raise ConfigError(f"mpc.solver: CasADi cannot load '{solver}': {exc}") from None
-        self._functions: dict[float, tuple[ca.Function, np.ndarray, np.ndarray]] = {}
-        self._function(d.period)
-        self._warm = np.zeros(N * self.m)
-
-    def _condense(self, A0: np.ndarray, B0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Prediction X = Phi x0 + Gamma U, X = (x_1..x_N): Phi (N n, n), Gamma (N n, N m)."""
-        d = self.design
-        n, m, N = self.n, self.m, d.horizon
-        Phi = np.zeros((N * n, n))
-        Gamma = np.zeros((N * n, N * m))
-        A_step, B_step = A0, B0
-        x_map, u_map = np.eye(n), np.zeros((n, N * m))
-        for k in range(N):
-            u_map = A_step @ u_map
-            u_map[:, k * m : (k + 1) * m] += B_step
-            x_map = A_step @ x_map
-            Phi[k * n : (k + 1) * n] = x_map
-            Gamma[k * n : (k + 1) * n] = u_map
-            A_step, B_step = d.A_d, d.B_d
-        return Phi, Gamma
-
-    def _function(self, first_period: float) -> tuple[ca.Function, np.ndarray, np.ndarray]:
-        key = round(first_period, 12)
-        if key in self._functions:
-            return self._functions[key]
-        d = self.design
-        if abs(first_period - d.period) < 1e-12:
-            A0, B0 = d.A_d, d.B_d
-        else:
-            A0, B0 = zoh(d.A_c, d.B_c, first_period)
-        Phi, Gamma = self._condense(A0, B0)
-        H = 2.0 * (Gamma.T @ self._q_bar @ Gamma + self._r_bar)
-        F = 2.0 * Gamma.T @ self._q_bar @ Phi  # linear term g = F x0
-        A = np.vstack([Gamma, d.terminal_H @ Gamma[-self.n :]])
-        x0 = ca.MX.sym("x0", self.n)
-        warm = ca.MX.sym("warm", Gamma.shape[1])
-        free = ca.mtimes(ca.DM(Phi), x0)
-        upper = ca.vertcat(
-            ca.DM(self._x_lim) - free,
-            ca.DM(d.terminal_h) - ca.mtimes(ca.DM(d.terminal_H), free[-self.n :]),
+        x0, warm = ca.MX.sym("x0", n), ca.MX.sym("warm", N * m)
+        A0, B0 = ca.MX.sym("A0", n, n), ca.MX.sym("B0", n, m)
+        # Condensed prediction X = Phi x0 + Gamma U over x_1..x_N, first step (A0, B0).
+        Ad, Bd = ca.DM(d.A_d), ca.DM(d.B_d)
+        x_map, u_map = A0, ca.horzcat(B0, ca.DM.zeros(n, (N - 1) * m))
+        phi_rows, gamma_rows = [x_map], [u_map]
+        for k in range(1, N):
+            x_map = ca.mtimes(Ad, x_map)
+            u_map = ca.mtimes(Ad, u_map)
+            u_map[:, k * m : (k + 1) * m] += Bd
+            phi_rows.append(x_map)
+            gamma_rows.append(u_map)
+        Phi, Gamma = ca.vertcat(*phi_rows), ca.vertcat(*gamma_rows)
+        H = 2.0 * (ca.mtimes([Gamma.T, ca.DM(q_bar), Gamma]) + ca.DM(r_bar))
+        free = ca.mtimes(Phi, x0)
+        Hf = ca.DM(d.terminal_H)
+        A = ca.vertcat(Gamma, ca.mtimes(Hf, Gamma[-n:, :]))
+        upper = ca.vertcat(ca.DM(x_lim) - free, ca.DM(d.terminal_h) - ca.mtimes(Hf, free[-n:]))
+        lower = ca.vertcat(-ca.DM(x_lim) - free, ca.DM.ones(d.terminal_h.size) * -ca.inf)
+        bound = ca.DM.ones(N * m) * d.u_bar
+        res = qp(h=H, g=2.0 * ca.mtimes([Gamma.T, ca.DM(q_bar), free]), a=A, lba=lower,
+                 uba=upper, lbx=-bound, ubx=bound, x0=warm)  # fmt: skip
+        U = res["x"]
+        excess = ca.mmax(ca.vertcat(ca.mtimes(A, U) - upper, lower - ca.mtimes(A, U)))
+        # The QP's cost is 1/2 U'HU + g'U; the FHOCP's adds the terms without U.
+        cost = res["cost"] + ca.bilin(ca.DM(d.Q), x0) + ca.bilin(ca.DM(q_bar), free)
+        self._function = ca.Function(
+            "fhocp_step", [x0, A0, B0, warm], [U, excess, free + ca.mtimes(Gamma, U), cost]
         )
-        lower = ca.vertcat(-ca.DM(self._x_lim) - free, ca.DM.ones(d.terminal_h.size) * -ca.inf)
-        bound = ca.DM.ones(Gamma.shape[1]) * d.u_bar
-        res = self._qp(h=ca.DM(H), g=ca.mtimes(ca.DM(F), x0), a=ca.DM(A), lba=lower, uba=upper,
-                       lbx=-bound, ubx=bound, x0=warm)  # fmt: skip
-        slack = ca.vertcat(
-            ca.mtimes(ca.DM(A), res["x"]) - upper, lower - ca.mtimes(ca.DM(A), res["x"])
-        )
-        function = ca.Function("fhocp_step", [x0, warm], [res["x"], ca.mmax(slack)])
-        # The first call of a CasADi Function allocates its work memory (milliseconds); do
-        # it here, at build time, so that no solve in the loop pays for it.
-        function(np.zeros(self.n), np.zeros(Gamma.shape[1]))
-        self._functions[key] = (function, Phi, Gamma)
-        return self._functions[key]
+        # Buffers: inputs and outputs are dense, column-major, owned here for the run.
+        self._x0, self._warm = np.zeros(n), np.zeros(N * m)
+        self._A0, self._B0 = np.zeros(n * n), np.zeros(n * m)
+        self._U, self._states = np.zeros(N * m), np.zeros(N * n)
+        self._excess, self._cost = np.zeros(1), np.zeros(1)
+        self._buffer, self._evaluate = self._function.buffer()
+        for j, arg in enumerate((self._x0, self._A0, self._B0, self._warm)):
+            self._buffer.set_arg(j, memoryview(arg))
+        for j, out in enumerate((self._U, self._excess, self._states, self._cost)):
+            self._buffer.set_res(j, memoryview(out))
+        self._maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # The first call allocates the solver's work memory (milliseconds): do it here, at
+        # build time, so that no solve in the loop pays for it.
+        self._set_first_step(d.period)
+        self._evaluate()
+        self._warm[:] = 0.0
+
+    def _set_first_step(self, first_period: float) -> None:
+        key = round(first_period * 1e12)
+        if key not in self._maps:
+            d = self.design
+            if abs(first_period - d.period) < 1e-12:
+                A0, B0 = d.A_d, d.B_d
+            else:
+                A0, B0 = zoh(d.A_c, d.B_c, first_period)
+            self._maps[key] = (A0.ravel(order="F").copy(), B0.ravel(order="F").copy())
+        self._A0[:], self._B0[:] = self._maps[key]
 
     def solve(self, x0: np.ndarray, first_period: float | None = None) -> MPCSolution:
         """Solve the FHOCP from x0 (n,) [m, m/s]; the first step spans ``first_period`` [s]
         (default T). Raises SolverError when the solver fails or the problem is infeasible.
         """
         d = self.design
-        function, Phi, Gamma = self._function(d.period if first_period is None else first_period)
+        self._set_first_step(d.period if first_period is None else first_period)
+        self._x0[:] = x0
         start = time.perf_counter()
         try:
-            U_dm, violation = function(x0, self._warm)
+            self._evaluate()
         except RuntimeError as exc:  # some backends (qpOASES) raise instead of flagging
             raise SolverError(f"{self.solver_name}: {str(exc).splitlines()[-1]}") from None
         solve_us = (time.perf_counter() - start) * 1e6
-        stats = function.stats()
-        U = np.asarray(U_dm).ravel()
+        stats = self._buffer.stats()
+        U = self._U.copy()
         if not stats.get("success", False) or not np.all(np.isfinite(U)):
             raise SolverError(f"{self.solver_name}: {stats.get('return_status', 'failed')}")
-        if float(violation) > 1e-6:
+        if self._excess[0] > 1e-6:
             raise SolverError(
-                f"{self.solver_name}: infeasible (constraint excess {float(violation):.2e})"
+                f"{self.solver_name}: infeasible (constraint excess {self._excess[0]:.2e})"
             )
         m = self.m
-        self._warm = np.concatenate([U[m:], U[-m:]])
-        states = (Phi @ x0 + Gamma @ U).reshape(d.horizon, self.n)
-        X = np.vstack([x0, states])
-        cost = sum(X[k] @ d.Q @ X[k] for k in range(d.horizon)) + X[-1] @ d.P @ X[-1]
-        cost += U @ self._r_bar @ U
-        return MPCSolution(plan=U.reshape(d.horizon, m), cost=float(cost), solve_us=solve_us,
-                           predicted=X)  # fmt: skip
+        self._warm[:-m], self._warm[-m:] = U[m:], U[-m:]
+        return MPCSolution(
+            plan=U.reshape(d.horizon, m),
+            cost=float(self._cost[0]),
+            solve_us=solve_us,
+            predicted=np.vstack([x0, self._states.reshape(d.horizon, self.n)]),
+        )
