@@ -25,7 +25,7 @@ DISTURBANCE_KINDS = ("paper", "friction", "constant", "none")
 TERMINAL_SETS = ("polytope", "none")
 NOMINAL_INPUTS = ("total", "mpc")
 DELAY_KINDS = ("fixed", "uniform")
-QP_SOLVERS = ("qrqp", "osqp", "qpoases", "hpipm", "daqp", "proxqp", "highs")
+QP_SOLVERS = ("daqp", "qrqp", "osqp", "qpoases", "proxqp", "highs")
 
 
 def _positive(key: str, value: float) -> None:

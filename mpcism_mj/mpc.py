@@ -171,7 +171,6 @@ def _solver_options(name: str) -> dict:
         "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
         "osqp": {"osqp": {"verbose": False, "eps_abs": 1e-9, "eps_rel": 1e-9, "polish": True}},
         "qpoases": {"printLevel": "none", "sparse": False},
-        "hpipm": {"hpipm": {"iter_max": 100}},
         "daqp": {},
         "proxqp": {"proxqp": {"eps_abs": 1e-9}},
         "highs": {"highs": {"output_flag": False}},
