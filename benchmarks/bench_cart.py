@@ -8,6 +8,10 @@
 3. A 10 s rollout of the full stack against a bare loop of the same number of ``mj_step``
    calls on the same model, interleaved, as a ratio.
 
+The in-loop times are the ones that matter for a run: between two solves the loop runs
+T / dt = 400 physics steps, which evicts the solver's data from the CPU caches, so they are
+several times the back-to-back times.
+
 Run:  python benchmarks/bench_cart.py            (needs the bench extra for do-mpc:
       python -m pip install '.[bench]')
 Targets (SPEC 6): median solve <= 50 us, >= 30x faster than do-mpc, rollout <= 3x bare.
@@ -54,15 +58,16 @@ def _stats(values_us: np.ndarray) -> tuple[float, float]:
 
 
 def closed_loop_states(seeds: int) -> tuple[list[np.ndarray], dict[str, np.ndarray]]:
-    """MPC states of the paper run over ``seeds`` seeds, and in-loop solve times per backend."""
+    """MPC states of the paper run over ``seeds`` seeds, and in-loop solve times per backend.
+
+    Backends are interleaved seed by seed, so a slow spell of the machine hits them all.
+    """
     states: list[np.ndarray] = []
     in_loop: dict[str, list[float]] = {b: [] for b in BACKENDS}
-    for backend in BACKENDS:
-        for seed in range(seeds):
-            stack = build(
-                config_mod.load("cart_ism_mpc", [f"sim.seed={seed}", f"mpc.solver='{backend}'"])
-            )
-            result = simulate(stack)
+    for seed in range(seeds):
+        for backend in BACKENDS:
+            overrides = [f"sim.seed={seed}", f"mpc.solver='{backend}'"]
+            result = simulate(build(config_mod.load("cart_ism_mpc", overrides)))
             in_loop[backend].extend(result.solve_us.tolist())
             if backend == BACKENDS[0]:
                 tr = result.trace
@@ -123,7 +128,7 @@ def rollout_ratio(repeats: int) -> tuple[float, float, float]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--seeds", type=int, default=5, help="closed-loop runs per backend")
+    parser.add_argument("--seeds", type=int, default=10, help="closed-loop runs per backend")
     parser.add_argument("--repeats", type=int, default=20, help="back-to-back passes / rollouts")
     args = parser.parse_args()
     warnings.simplefilter("ignore", RuntimeWarning)
