@@ -15,6 +15,7 @@ import numpy as np
 
 from mpcism_mj.errors import SolverError
 from mpcism_mj.ism import ContinuousISM
+from mpcism_mj.monitor import PeriodMonitor
 from mpcism_mj.mpc import LinearMPC
 from mpcism_mj.nominal import zoh
 from mpcism_mj.rates import Schedule
@@ -95,7 +96,9 @@ class HierarchicalController:
     """Periodic MPC (28) + continuous-time ISM (10)-(13), stepped per physics step.
 
     ``x_nom`` is the nominal trajectory the ISM enforces: the nominal model (2) driven by
-    u_MPC from x(t0), never reset.
+    u_MPC from x(t0), never reset. ``monitor`` compares, at each MPC instant, the measured
+    state with the one-period nominal prediction from the previous instant (the residual
+    the tightening's gamma is meant to bound).
     """
 
     def __init__(
@@ -109,6 +112,8 @@ class HierarchicalController:
         )
         self._x_nom = np.zeros(n)
         self._trace_nom: np.ndarray | None = None
+        self.monitor = PeriodMonitor()
+        self._x_pred = np.zeros(n)  # nominal x(t_{k+1}) predicted at t_k
         self.u_mpc = 0.0
         self.u_ism = 0.0
         self.sigma = 0.0
@@ -126,9 +131,14 @@ class HierarchicalController:
         """Run what is due at physics step i for the measured x (n,)."""
         every = self.schedule.mpc_every
         if i % every == 0:
+            d = self.supervisor.mpc.design
+            if i:
+                gap = x - self._x_pred
+                self.monitor.observe(float(np.sqrt(gap.dot(gap))), d.gamma)
             self.update = 1
             self.n_up += 1
             self.u_mpc = float(self.supervisor.plan(x)[0, 0])
+            self._x_pred = d.A_d @ x + d.B_d[:, 0] * self.u_mpc
             block = self.nominal.block(self._x_nom, self.u_mpc, every)
             rows = self._trace_nom[i : i + every]
             rows[:] = block[: len(rows)]
@@ -140,4 +150,4 @@ class HierarchicalController:
             self.sigma = self.ism.sigma
 
     def counters(self) -> dict:
-        return {"n_up": self.n_up, **self.supervisor.counters()}
+        return {"n_up": self.n_up, **self.supervisor.counters(), **self.monitor.counters()}

@@ -25,6 +25,7 @@ from mpcism_mj.allocation import (
 from mpcism_mj.controller import MPCSupervisor, NominalPropagator
 from mpcism_mj.discrete_ism import DiscreteISM, LinearNominalMap
 from mpcism_mj.errors import ConfigError
+from mpcism_mj.monitor import TOLERANCE, PeriodMonitor, ratio
 from mpcism_mj.mpc import LinearMPC, MPCDesign, design_mpc
 from mpcism_mj.rates import Schedule
 
@@ -38,8 +39,8 @@ class ResidualMonitor:
 
     Per ISM step: |d_{t-1} - d_hat_{t-1}| against Delta_d (the first against Delta_0, as
     d_hat_0 = 0). Per MPC period: |x - x_hat| at
-    the next MPC instant against the gamma(U_ism) the period's FHOCP was tightened with.
-    A tolerance of 1e-9 absorbs round-off when a bound is 0.
+    the next MPC instant against the gamma(U_ism) the period's FHOCP was tightened with
+    (``mpcism_mj.monitor.PeriodMonitor``, shared with the continuous scheme).
     """
 
     def __init__(self, bound: float, first_bound: float) -> None:
@@ -48,30 +49,18 @@ class ResidualMonitor:
         self.steps = self.above = 0
         self.max = 0.0
         self.worst_ratio = 0.0
-        self.periods = self.periods_above = 0
-        self.period_max = 0.0
-        self.period_worst_ratio = 0.0
-
-    @staticmethod
-    def _ratio(value: float, bound: float) -> float:
-        if bound > 0:
-            return value / bound
-        return 0.0 if value <= 1e-9 else math.inf
+        self.period = PeriodMonitor()
 
     def ism_step(self, value: float) -> None:
         bound = self.bound if self.steps else self.first_bound  # no estimate before step 1
         self.steps += 1
         self.max = max(self.max, value)
-        self.worst_ratio = max(self.worst_ratio, self._ratio(value, bound))
-        if value > bound + 1e-9:
+        self.worst_ratio = max(self.worst_ratio, ratio(value, bound))
+        if value > bound + TOLERANCE:
             self.above += 1
 
     def mpc_period(self, value: float, gamma: float) -> None:
-        self.periods += 1
-        self.period_max = max(self.period_max, value)
-        self.period_worst_ratio = max(self.period_worst_ratio, self._ratio(value, gamma))
-        if value > gamma + 1e-9:
-            self.periods_above += 1
+        self.period.observe(value, gamma)
 
     def counters(self) -> dict:
         return {
@@ -80,10 +69,7 @@ class ResidualMonitor:
             "residual_worst_ratio": self.worst_ratio,
             "residual_steps_above": self.above,
             "residual_steps": self.steps,
-            "mpc_residual_max": self.period_max,
-            "mpc_residual_worst_ratio": self.period_worst_ratio,
-            "mpc_residual_periods_above": self.periods_above,
-            "mpc_residual_periods": self.periods,
+            **self.period.counters(),
         }
 
 

@@ -50,3 +50,22 @@ def test_an_infeasible_start_falls_back_and_is_counted():
     assert m["mpc_fallbacks"] >= 1
     assert m["status"] == "ok"
     assert m["n_mpc_solves"] == 11
+
+
+def test_residual_monitor_holds_on_the_paper_run_and_flags_a_slow_ism():
+    # The design gamma assumes the ISM rejects w_m (only |w_u| <= 0.02 m/s remains). At the
+    # physics rate that holds with margin; sampled every 10 ms the sign ISM leaves a
+    # residual several times gamma, and the monitor must say so.
+    _, _, fast = run("cart_ism_mpc")
+    assert fast["mpc_residual_periods"] == 50
+    assert fast["mpc_residual_periods_above"] == 0
+    assert fast["mpc_residual_worst_ratio"] < 0.5
+    _, _, slow = run("cart_ism_mpc", ["rates.ism_period=0.01"])
+    assert slow["mpc_residual_periods_above"] > 0
+    assert slow["mpc_residual_worst_ratio"] > 2.0
+
+
+def test_without_ism_gamma_covers_the_matched_disturbance_and_is_not_loose():
+    _, _, m = run("cart_ism_mpc", ["ism.enabled=false"])
+    assert m["mpc_residual_periods_above"] == 0
+    assert 0.5 < m["mpc_residual_worst_ratio"] <= 1.0

@@ -1,0 +1,47 @@
+"""Assumption checks: what the plant really did against the bound the MPC was designed for.
+
+The tightening (15)/(27) is only as good as gamma, the one-step bound of the residual left
+after the ISM. ``PeriodMonitor`` measures that residual on the run: at every MPC instant
+t_{k+1}, |x(t_{k+1}) - x_hat(t_{k+1} | t_k)|, the gap between the measured state and the
+nominal one-period prediction from the measured x(t_k) under the applied u_MPC, against
+the gamma of the FHOCP solved at t_k. A ratio above 1 means the design assumption did not
+hold on this plant (the constraints may still have been kept, by margin or by luck).
+"""
+
+from __future__ import annotations
+
+import math
+
+TOLERANCE = 1e-9  # absorbs round-off when a bound is 0
+
+
+def ratio(value: float, bound: float) -> float:
+    """value / bound, with 0/0 = 0 and x/0 = inf."""
+    if bound > 0:
+        return value / bound
+    return 0.0 if value <= TOLERANCE else math.inf
+
+
+class PeriodMonitor:
+    """Per-MPC-period residual against gamma; reports the worst ratio and the count above."""
+
+    def __init__(self) -> None:
+        self.periods = self.periods_above = 0
+        self.max = 0.0
+        self.worst_ratio = 0.0
+
+    def observe(self, value: float, gamma: float) -> None:
+        """One MPC period: the residual ``value`` [state norm] against its ``gamma``."""
+        self.periods += 1
+        self.max = max(self.max, value)
+        self.worst_ratio = max(self.worst_ratio, ratio(value, gamma))
+        if value > gamma + TOLERANCE:
+            self.periods_above += 1
+
+    def counters(self) -> dict:
+        return {
+            "mpc_residual_max": self.max,
+            "mpc_residual_worst_ratio": self.worst_ratio,
+            "mpc_residual_periods_above": self.periods_above,
+            "mpc_residual_periods": self.periods,
+        }
