@@ -22,7 +22,7 @@ from mpcism_mj.resources import controller_path
 SCHEMES = ("ism_mpc", "multirate", "event_triggered")
 ISM_VARIANTS = ("sign", "boundary", "filtered")
 DISTURBANCE_KINDS = ("paper", "friction", "constant", "none")
-TERMINAL_SETS = ("polytope", "none")
+TERMINAL_SETS = ("polytope", "ellipsoid", "none")
 NOMINAL_INPUTS = ("total", "mpc")
 DELAY_KINDS = ("fixed", "uniform")
 QP_SOLVERS = ("daqp", "qrqp", "osqp", "qpoases", "proxqp", "highs")

@@ -52,6 +52,7 @@ class MPCDesign:
     terminal_H: np.ndarray  # (p, n) terminal polytope H x <= h
     terminal_h: np.ndarray  # (p,)
     rho_f: float  # ellipsoid level of (19), reported
+    terminal: str = "polytope"  # 'polytope' (QP), 'ellipsoid' (19) (NLP) or 'none'
 
     def x_bound(self, k: int) -> np.ndarray:
         """Tightened box half-widths of X_k (15): (n,)."""
@@ -152,7 +153,7 @@ def design_mpc(
     return MPCDesign(
         A_d=A_d, B_d=B_d, A_c=A_c, B_c=B_c, period=period, Q=Q, R=R, P=P, K=K,
         horizon=horizon, u_bar=u_bar, x_max=x_max, gamma=gamma, lipschitz=lipschitz,
-        radii=radii, terminal_H=H_f, terminal_h=h_f, rho_f=rho_f,
+        radii=radii, terminal_H=H_f, terminal_h=h_f, rho_f=rho_f, terminal=terminal,
     )  # fmt: skip
 
 
@@ -189,53 +190,27 @@ class LinearMPC:
     (x0, A_0, B_0, warm start) does the condensing symbolically and calls the QP, so every
     first-interval length shares one build; it is evaluated through preallocated NumPy
     buffers (``Function.buffer``), which skips CasADi's per-call argument conversion (most
-    of the cost of a call for a QP this small).
+    of the cost of a call for a QP this small). With ``design.terminal == 'ellipsoid'`` the
+    terminal constraint is the ellipsoid (19) x_N' Pi x_N <= rho_f instead of the polytope,
+    which makes the problem an NLP, solved by IPOPT behind the same interface.
     """
 
     def __init__(self, design: MPCDesign, solver: str = "daqp") -> None:
         self.design = d = design
-        self.solver_name = solver
+        self.solver_name = "ipopt" if d.terminal == "ellipsoid" else solver
         n, m, N = d.A_d.shape[0], d.B_d.shape[1], d.horizon
         self.n, self.m = n, m
-        r_bar = np.kron(np.eye(N), d.R)
-        q_bar = scipy.linalg.block_diag(*([d.Q] * (N - 1) + [d.P]))
-        x_lim = np.concatenate([d.x_bound(k) for k in range(1, N + 1)])
-        n_con = N * n + d.terminal_H.shape[0]
-        try:
-            qp = ca.conic(
-                "fhocp",
-                solver,
-                {"h": ca.Sparsity.dense(N * m, N * m), "a": ca.Sparsity.dense(n_con, N * m)},
-                _solver_options(solver),
-            )
-        except RuntimeError as exc:
-            raise ConfigError(f"mpc.solver: CasADi cannot load '{solver}': {exc}") from None
         x0, warm = ca.MX.sym("x0", n), ca.MX.sym("warm", N * m)
         A0, B0 = ca.MX.sym("A0", n, n), ca.MX.sym("B0", n, m)
-        # Condensed prediction X = Phi x0 + Gamma U over x_1..x_N, first step (A0, B0).
-        Ad, Bd = ca.DM(d.A_d), ca.DM(d.B_d)
-        x_map, u_map = A0, ca.horzcat(B0, ca.DM.zeros(n, (N - 1) * m))
-        phi_rows, gamma_rows = [x_map], [u_map]
-        for k in range(1, N):
-            x_map = ca.mtimes(Ad, x_map)
-            u_map = ca.mtimes(Ad, u_map)
-            u_map[:, k * m : (k + 1) * m] += Bd
-            phi_rows.append(x_map)
-            gamma_rows.append(u_map)
-        Phi, Gamma = ca.vertcat(*phi_rows), ca.vertcat(*gamma_rows)
-        H = 2.0 * (ca.mtimes([Gamma.T, ca.DM(q_bar), Gamma]) + ca.DM(r_bar))
-        free = ca.mtimes(Phi, x0)
-        Hf = ca.DM(d.terminal_H)
-        A = ca.vertcat(Gamma, ca.mtimes(Hf, Gamma[-n:, :]))
-        upper = ca.vertcat(ca.DM(x_lim) - free, ca.DM(d.terminal_h) - ca.mtimes(Hf, free[-n:]))
-        lower = ca.vertcat(-ca.DM(x_lim) - free, ca.DM.ones(d.terminal_h.size) * -ca.inf)
-        bound = ca.DM.ones(N * m) * d.u_bar
-        res = qp(h=H, g=2.0 * ca.mtimes([Gamma.T, ca.DM(q_bar), free]), a=A, lba=lower,
-                 uba=upper, lbx=-bound, ubx=bound, x0=warm)  # fmt: skip
-        U = res["x"]
-        excess = ca.mmax(ca.vertcat(ca.mtimes(A, U) - upper, lower - ca.mtimes(A, U)))
-        # The QP's cost is 1/2 U'HU + g'U; the FHOCP's adds the terms without U.
-        cost = res["cost"] + ca.bilin(ca.DM(d.Q), x0) + ca.bilin(ca.DM(q_bar), free)
+        terms = self._terms(A0, B0, x0)
+        if d.terminal == "ellipsoid":
+            U, excess, objective = self._nlp(terms, x0, A0, B0, warm)
+        else:
+            U, excess, objective = self._qp(terms, warm, solver)
+        Gamma, free, q_bar = terms[0], terms[1], terms[4]
+        # The solvers minimise U'(Gamma' Qb Gamma + Rb) U + 2 free' Qb Gamma U; the FHOCP's
+        # cost (28) adds the terms without U.
+        cost = objective + ca.bilin(ca.DM(d.Q), x0) + ca.bilin(q_bar, free)
         self._function = ca.Function(
             "fhocp_step", [x0, A0, B0, warm], [U, excess, free + ca.mtimes(Gamma, U), cost]
         )
@@ -255,6 +230,87 @@ class LinearMPC:
         self._set_first_step(d.period)
         self._evaluate()
         self._warm[:] = 0.0
+
+    def _terms(self, A0, B0, x0) -> tuple:
+        """Symbolic condensed FHOCP with first step (A0, B0): X = free + Gamma U over x_1..x_N,
+        free = Phi x0; the solvers minimise U' W U + 2 l' U. Returns (Gamma, free, W, l, Q_bar).
+        """
+        d = self.design
+        n, m, N = self.n, self.m, d.horizon
+        Ad, Bd = ca.DM(d.A_d), ca.DM(d.B_d)
+        x_map, u_map = A0, ca.horzcat(B0, ca.DM.zeros(n, (N - 1) * m))
+        phi_rows, gamma_rows = [x_map], [u_map]
+        for k in range(1, N):
+            x_map = ca.mtimes(Ad, x_map)
+            u_map = ca.mtimes(Ad, u_map)
+            u_map[:, k * m : (k + 1) * m] += Bd
+            phi_rows.append(x_map)
+            gamma_rows.append(u_map)
+        Gamma = ca.vertcat(*gamma_rows)
+        free = ca.mtimes(ca.vertcat(*phi_rows), x0)
+        q_bar = ca.DM(scipy.linalg.block_diag(*([d.Q] * (N - 1) + [d.P])))
+        weight = ca.mtimes([Gamma.T, q_bar, Gamma]) + ca.DM(np.kron(np.eye(N), d.R))
+        return Gamma, free, weight, ca.mtimes([Gamma.T, q_bar, free]), q_bar
+
+    def _x_limits(self) -> ca.DM:
+        """Half-widths of the tightened boxes X_1..X_N (15), stacked: (N n,)."""
+        d = self.design
+        return ca.DM(np.concatenate([d.x_bound(k) for k in range(1, d.horizon + 1)]))
+
+    def _qp(self, terms: tuple, warm: ca.MX, solver: str):
+        """The polytope (or no) terminal set: a QP with CasADi ``conic``."""
+        d = self.design
+        n, N, m = self.n, d.horizon, self.m
+        Gamma, free, weight, linear, _ = terms
+        Hf = ca.DM(d.terminal_H)
+        A = ca.vertcat(Gamma, ca.mtimes(Hf, Gamma[-n:, :]))
+        x_lim = self._x_limits()
+        upper = ca.vertcat(x_lim - free, ca.DM(d.terminal_h) - ca.mtimes(Hf, free[-n:]))
+        lower = ca.vertcat(-x_lim - free, ca.DM.ones(d.terminal_h.size) * -ca.inf)
+        try:
+            qp = ca.conic(
+                "fhocp",
+                solver,
+                {"h": ca.Sparsity.dense(N * m, N * m), "a": ca.Sparsity.dense(A.shape[0], N * m)},
+                _solver_options(solver),
+            )
+        except RuntimeError as exc:
+            raise ConfigError(f"mpc.solver: CasADi cannot load '{solver}': {exc}") from None
+        bound = ca.DM.ones(N * m) * d.u_bar
+        res = qp(h=2.0 * weight, g=2.0 * linear, a=A, lba=lower, uba=upper, lbx=-bound,
+                 ubx=bound, x0=warm)  # fmt: skip
+        U = res["x"]
+        excess = ca.mmax(ca.vertcat(ca.mtimes(A, U) - upper, lower - ca.mtimes(A, U)))
+        return U, excess, res["cost"]
+
+    def _nlp(self, terms: tuple, x0: ca.MX, A0: ca.MX, B0: ca.MX, warm: ca.MX):
+        """The ellipsoid x_N' Pi x_N <= rho_f (19): quadratic, so an NLP with IPOPT."""
+        d = self.design
+        n, N, m = self.n, d.horizon, self.m
+        # nlpsol needs the problem on its own symbols, with p = (x0, A0, B0) packed.
+        U_s, x0_s = ca.MX.sym("U", N * m), ca.MX.sym("x0", n)
+        A0_s, B0_s = ca.MX.sym("A0", n, n), ca.MX.sym("B0", n, m)
+        Gamma_s, free_s, weight_s, linear_s, _ = self._terms(A0_s, B0_s, x0_s)
+        X_s = free_s + ca.mtimes(Gamma_s, U_s)
+        problem = {
+            "x": U_s,
+            "p": ca.vertcat(x0_s, ca.vec(A0_s), ca.vec(B0_s)),
+            "f": ca.bilin(weight_s, U_s) + 2.0 * ca.dot(linear_s, U_s),
+            "g": ca.vertcat(X_s, ca.bilin(ca.DM(d.P), X_s[-n:])),
+        }
+        options = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
+                   "ipopt.tol": 1e-10, "error_on_fail": False}  # fmt: skip
+        nlp = ca.nlpsol("fhocp_ellipsoid", "ipopt", problem, options)
+        x_lim = self._x_limits()
+        bound = ca.DM.ones(N * m) * d.u_bar
+        res = nlp(x0=warm, p=ca.vertcat(x0, ca.vec(A0), ca.vec(B0)), lbx=-bound, ubx=bound,
+                  lbg=ca.vertcat(-x_lim, -ca.inf), ubg=ca.vertcat(x_lim, d.rho_f))  # fmt: skip
+        U = res["x"]
+        Gamma, free = terms[0], terms[1]
+        X = free + ca.mtimes(Gamma, U)
+        terminal_excess = ca.bilin(ca.DM(d.P), X[-n:]) - d.rho_f
+        excess = ca.mmax(ca.vertcat(X - x_lim, -x_lim - X, terminal_excess))
+        return U, excess, res["f"]
 
     def _set_first_step(self, first_period: float) -> None:
         key = round(first_period * 1e12)

@@ -75,3 +75,33 @@ def test_shorter_first_step_changes_the_plan(design):
     short = mpc.solve(X0, first_period=0.05).plan
     assert not np.allclose(full, short)
     assert np.abs(short).max() <= design.u_bar + 1e-9
+
+
+def _ellipsoid_design(cart_nominal, horizon):
+    return design_mpc(
+        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), horizon, 1.0,
+        np.array([3.0, 3.0]), 0.004, terminal="ellipsoid",
+    )  # fmt: skip
+
+
+def test_ellipsoid_19_makes_the_papers_problem_infeasible_at_x0(cart_nominal):
+    # With |u| <= u_bar - U_max = 1 and N = 3 the smallest reachable x_3' Pi x_3 from x(0)
+    # is 9.55 > rho_f = 8.5995: the ellipsoid (19) cannot be reached (SPEC 4.1 says 8.5995,
+    # feasible to tolerance; the QP below says otherwise). N = 4 reaches it.
+    with pytest.raises(SolverError, match="ipopt"):
+        LinearMPC(_ellipsoid_design(cart_nominal, 3)).solve(X0)
+    design = _ellipsoid_design(cart_nominal, 4)
+    solution = LinearMPC(design).solve(X0)
+    x_N = solution.predicted[-1]
+    assert x_N @ design.P @ x_N <= design.rho_f + 1e-6
+    assert np.abs(solution.plan).max() <= design.u_bar + 1e-8
+
+
+def test_polytope_terminal_set_contains_the_ellipsoid(design):
+    # Points on the boundary x' P x = rho_f satisfy every row of the polytope.
+    angles = np.linspace(0.0, 2.0 * np.pi, 720)
+    circle = np.stack([np.cos(angles), np.sin(angles)])
+    boundary = (np.linalg.cholesky(np.linalg.inv(design.P)) @ circle).T * np.sqrt(design.rho_f)
+    np.testing.assert_allclose(np.einsum("ij,jk,ik->i", boundary, design.P, boundary),
+                               design.rho_f)  # fmt: skip
+    assert (boundary @ design.terminal_H.T <= design.terminal_h + 1e-9).all()
