@@ -76,13 +76,14 @@ def residual_bound(A_c: np.ndarray, rate_bound: np.ndarray, period: float) -> fl
     """One-step bound gamma on the nominal-vs-plant gap caused over ``period`` [s].
 
     A residual w(t) with |w_j(t)| <= rate_bound[j] (n,) entering x' = A x + w moves the
-    state after T by at most int_0^T ||e^{A s}||_2 ds * |rate_bound| (Euclidean norm).
+    state after T by |int_0^T e^{A s} w ds| <= sum_j rate_bound[j] int_0^T |e^{A s} e_j| ds
+    (Euclidean norm; exact for one non-zero rate, valid for several).
     """
     if not np.any(rate_bound):
         return 0.0
     s = np.linspace(0.0, period, 201)
-    norms = [np.linalg.norm(scipy.linalg.expm(A_c * si) @ np.diag(rate_bound), 2) for si in s]
-    return float(np.trapezoid(norms, s))
+    columns = np.array([np.linalg.norm(scipy.linalg.expm(A_c * si), axis=0) for si in s])
+    return float(np.trapezoid(columns, s, axis=0) @ np.abs(rate_bound))
 
 
 def maximal_admissible_set(
