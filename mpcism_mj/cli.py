@@ -10,8 +10,10 @@ Exit status 0 on success, 2 on bad input (one line naming the key or file, nothi
 from __future__ import annotations
 
 import argparse
+import contextlib
 import sys
 import warnings
+from collections.abc import Iterator
 from pathlib import Path
 
 from mpcism_mj import config as config_mod
@@ -26,6 +28,16 @@ from mpcism_mj.stack import build
 class _Parser(argparse.ArgumentParser):
     def error(self, message: str) -> None:  # one line, status 2, like every bad input
         self.exit(2, f"mpcism-mj: error: {message}\n")
+
+
+@contextlib.contextmanager
+def _run_warnings() -> Iterator[None]:
+    """A run's own warnings (MPC fallbacks) as one ``warning: ...`` line each on stderr;
+    the previous warning settings come back afterwards."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("always", RuntimeWarning)
+        warnings.showwarning = lambda msg, *_args, **_kw: print(f"warning: {msg}", file=sys.stderr)
+        yield
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -77,9 +89,7 @@ def _compare(args: argparse.Namespace) -> int:
 
     out = args.out or results.default_folder(f"compare-{Path(args.config).stem}")
     results.check_target(out)
-    with warnings.catch_warnings():
-        warnings.simplefilter("always", RuntimeWarning)
-        warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
+    with _run_warnings():
         rows = compare.run_variants(args.config, args.overrides)
     sets = "".join(f" --set {o}" for o in args.overrides)
     command = f"mpcism-mj compare {args.config}{sets}"
@@ -95,12 +105,11 @@ def _compare(args: argparse.Namespace) -> int:
 
 def _reproduce(args: argparse.Namespace) -> int:
     out = args.out or results.default_folder(args.target)
-    text = reproduce.table1(out, args.overrides, progress=not args.quiet)
+    with _run_warnings():
+        text = reproduce.table1(
+            out, args.overrides, progress=not args.quiet, with_sweeps=args.sweeps
+        )
     print(text, end="")
-    if args.sweeps:
-        extra = reproduce.sweeps(args.overrides)
-        (out / "sweeps.md").write_text(extra)
-        print(extra, end="")
     print(f"output folder: {out.resolve()}")
     return 0
 
@@ -110,9 +119,7 @@ def _run(args: argparse.Namespace) -> int:
     out = args.out or results.default_folder(cfg.name)
     results.check_target(out)
     stack = build(cfg)
-    with warnings.catch_warnings():
-        warnings.simplefilter("always", RuntimeWarning)
-        warnings.formatwarning = lambda msg, cat, *a, **k: f"warning: {msg}\n"
+    with _run_warnings():
         result = simulate(stack, progress=cfg.sim.progress and not args.quiet)
     metrics = metrics_mod.compute(stack, result)
     folder = results.write(stack, result, metrics, out)

@@ -16,7 +16,6 @@ u_bar - max |u| over the run.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -25,15 +24,17 @@ import numpy as np
 
 from mpcism_mj import config as config_mod
 from mpcism_mj import metrics as metrics_mod
+from mpcism_mj import results
 from mpcism_mj.loop import Result, simulate
 from mpcism_mj.stack import Stack, build
 
-VARIANTS: tuple[tuple[str, tuple[str, ...]], ...] = (
-    ("no ISM", ("scheme='multirate'", "ism.enabled=false")),
-    ("sign ISM, physics step", ("scheme='ism_mpc'", "ism.variant='sign'", "rates.ism_period=0.0")),
-    ("sign ISM, T_ism", ("scheme='ism_mpc'", "ism.variant='sign'")),
-    ("discrete ISM, U_ism = ism.Umax", ("scheme='multirate'", "allocation.table=[]")),
-    ("discrete ISM, allocation", ("scheme='multirate'",)),
+# (label, scheme, overrides): the file's multirate-only sections are dropped for 'ism_mpc'.
+VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    ("no ISM", "multirate", ("ism.enabled=false",)),
+    ("sign ISM, physics step", "ism_mpc", ("ism.variant='sign'", "rates.ism_period=0.0")),
+    ("sign ISM, T_ism", "ism_mpc", ("ism.variant='sign'",)),
+    ("discrete ISM, U_ism = ism.Umax", "multirate", ("allocation.table=[]",)),
+    ("discrete ISM, allocation", "multirate", ()),
 )
 
 COLUMNS = (
@@ -73,9 +74,9 @@ def period_residual(stack: Stack, result: Result) -> float:
 def run_variants(name_or_path: str, overrides: list[str] | None = None) -> list[Row]:
     """Build every variant first (so a bad input fails before any run), then run them."""
     stacks = []
-    for label, extra in VARIANTS:
-        keys = [*(overrides or []), *extra]
-        stacks.append((label, tuple(extra), build(config_mod.load(name_or_path, keys))))
+    for label, scheme, extra in VARIANTS:
+        config = config_mod.load(name_or_path, [*(overrides or []), *extra], scheme=scheme)
+        stacks.append((label, (f"scheme='{scheme}'", *extra), build(config)))
     rows = []
     for label, extra, stack in stacks:
         result = simulate(stack)
@@ -131,14 +132,15 @@ def figure(rows: list[Row], path: Path) -> Path:
 
 
 def write(rows: list[Row], out: Path, command: str) -> list[Path]:
-    """comparison.md (command + table), comparison.json, comparison.png in ``out``."""
-    out.mkdir(parents=True, exist_ok=True)
-    md = out / "comparison.md"
-    md.write_text(f"```\n{command}\n```\n\n{table(rows)}\n")
+    """comparison.md (command + table), comparison.json, comparison.png in ``out``, written
+    into a folder that appears only when complete."""
     data = {
         row.label: {"overrides": list(row.overrides), **{k: row.metrics[k] for k, _, _ in COLUMNS}}
         for row in rows
     }
-    js = out / "comparison.json"
-    js.write_text(json.dumps(data, indent=2) + "\n")
-    return [md, js, figure(rows, out / "comparison.png")]
+    with results.atomic_folder(out) as folder:
+        (folder / "comparison.md").write_text(f"```\n{command}\n```\n\n{table(rows)}\n")
+        results.write_json(folder / "comparison.json", data)
+        figure(rows, folder / "comparison.png")
+    out = out.resolve()
+    return [out / "comparison.md", out / "comparison.json", out / "comparison.png"]

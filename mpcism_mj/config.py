@@ -9,9 +9,11 @@ tables before validation, so they are checked exactly like the file.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 import types
 import typing
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -20,6 +22,13 @@ from mpcism_mj.errors import ConfigError
 from mpcism_mj.resources import controller_path
 
 SCHEMES = ("ism_mpc", "multirate", "event_triggered")
+# Sections only one scheme reads; setting them for another scheme is an error.
+SCHEME_SECTIONS = {
+    "discrete_ism": "multirate",
+    "allocation": "multirate",
+    "trigger": "event_triggered",
+    "network": "event_triggered",
+}
 ISM_VARIANTS = ("sign", "boundary", "filtered")
 DISTURBANCE_KINDS = ("paper", "friction", "constant", "none")
 TERMINAL_SETS = ("polytope", "ellipsoid", "none")
@@ -104,6 +113,13 @@ class MPCConfig:
     terminal: str = "polytope"
     tighten: bool = True
     gamma: float = -1.0
+
+    def select_gamma(self, derived: Callable[[], float]) -> float:
+        """gamma for the tightening: 0 without tightening, else ``gamma`` if >= 0, else the
+        scheme's derived bound (``derived()``, evaluated only then)."""
+        if not self.tighten:
+            return 0.0
+        return self.gamma if self.gamma >= 0 else derived()
 
     def __post_init__(self) -> None:
         if self.horizon < 1:
@@ -334,14 +350,15 @@ class Config:
                     f"allocation.table[{j}]: U_ism must be in [0, constraints.u_max) = "
                     f"[0, {self.constraints.u_max}), got {u_ism}: the MPC would have no input left"
                 )
-        if self.scheme != "event_triggered":  # a setting that would be silently ignored
-            for name, default in (("trigger", TriggerConfig()), ("network", NetworkConfig())):
-                for f in dataclasses.fields(default):
-                    if getattr(getattr(self, name), f.name) != getattr(default, f.name):
-                        raise ConfigError(
-                            f"{name}.{f.name} applies to scheme 'event_triggered' only, "
-                            f"not '{self.scheme}'"
-                        )
+        for section, scheme in SCHEME_SECTIONS.items():  # settings that would be ignored
+            if self.scheme == scheme:
+                continue
+            table, default = getattr(self, section), type(getattr(self, section))()
+            for f in dataclasses.fields(default):
+                if getattr(table, f.name) != getattr(default, f.name):
+                    raise ConfigError(
+                        f"{section}.{f.name} applies to scheme '{scheme}' only, not '{self.scheme}'"
+                    )
 
     def to_dict(self) -> dict[str, Any]:
         """The resolved configuration as plain TOML-able tables (tuples become lists)."""
@@ -394,6 +411,8 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
     }[tp]
     if not ok:
         raise ConfigError(f"{key} must be {_describe(tp)}, got {value!r}")
+    if tp is float and not math.isfinite(value):
+        raise ConfigError(f"{key} must be a finite number, got {value!r}")
     return float(value) if tp is float else value
 
 
@@ -467,8 +486,18 @@ def read_toml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
 
 
-def load(name_or_path: str, overrides: list[str] | None = None) -> Config:
-    """Load a controller file by shipped name or path, apply overrides, validate."""
+def load(
+    name_or_path: str, overrides: list[str] | None = None, scheme: str | None = None
+) -> Config:
+    """Load a controller file by shipped name or path, apply overrides, validate.
+
+    ``scheme`` runs the file under another scheme: the sections only the file's own scheme
+    reads (``SCHEME_SECTIONS``) are dropped first, so one file can be compared across schemes.
+    """
     path = controller_path(name_or_path)
-    raw = apply_overrides(read_toml(path), overrides or [])
+    raw = read_toml(path)
+    if scheme is not None:
+        raw = {k: v for k, v in raw.items() if SCHEME_SECTIONS.get(k, scheme) == scheme}
+        raw["scheme"] = scheme
+    raw = apply_overrides(raw, overrides or [])
     return from_dict(raw, name=path.stem, source=path)

@@ -2,8 +2,8 @@
 
 Boring on purpose. All rates were checked when the stack was built; here only step counts
 are compared. MuJoCo resets itself on a non-finite or exploding state and raises a warning
-flag; the loop looks at the flag once per MPC period and stops the run, reported, never
-hidden.
+flag; the loop looks at the acceleration flag every step (and at all of them once per MPC
+period) and stops the run before the reset state enters the trace: reported, never hidden.
 """
 
 from __future__ import annotations
@@ -11,6 +11,7 @@ from __future__ import annotations
 import time
 from dataclasses import dataclass, field
 
+import mujoco
 import numpy as np
 from tqdm import tqdm
 
@@ -45,7 +46,24 @@ def allocate_trace(n_rows: int, n: int) -> dict[str, np.ndarray]:
 
 
 def simulate(stack: Stack, progress: bool = False) -> Result:
-    """Run the stack from x0 over sim.duration; return the trace and counters."""
+    """Run the stack from x0 over sim.duration; return the trace and counters.
+
+    A stack runs once (its controller, network and solvers carry the run's state): build a
+    new one for the next run.
+    """
+    if stack.ran:
+        raise RuntimeError("this Stack has already run; build a new one (stack.build) per run")
+    stack.ran = True
+    messages: list[str] = []  # MuJoCo's warnings, kept instead of printed / logged to a file
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(messages.append)
+    try:
+        return _simulate(stack, progress, messages)
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def _simulate(stack: Stack, progress: bool, messages: list[str]) -> Result:
     plant, ctrl, sched = stack.plant, stack.controller, stack.schedule
     n_steps = sched.n_steps
     trace = allocate_trace(n_steps + 1, plant.n)
@@ -60,15 +78,17 @@ def simulate(stack: Stack, progress: bool = False) -> Result:
     bar = tqdm(total=n_steps, unit="step", delay=1.0, disable=not progress, leave=False)
     chunk = max(1, n_steps // 100)
     start = time.perf_counter()
+    bad_qacc = plant.bad_qacc  # live counter: MuJoCo resets the state when it rises
     for i in range(n_steps + 1):
         plant.read(x)
-        if i % check_every == 0:
-            if plant.unstable():
-                status, samples = (
-                    f"diverged: MuJoCo flagged a bad state before t = {i * sched.dt:.4f} s",
-                    i,
-                )
-                break
+        if bad_qacc.number or (i % check_every == 0 and plant.unstable()):
+            reason = messages[0] if messages else "a bad state"
+            status = f"diverged before t = {i * sched.dt:.4f} s: MuJoCo: {reason}"
+            samples = i  # the state read now is MuJoCo's reset, not the plant's: drop it
+            break
+        if i % check_every == 0 and i % chunk < check_every:
+            bar.n = i
+            bar.refresh()
             if i % chunk < check_every:
                 bar.n = i
                 bar.refresh()

@@ -218,12 +218,7 @@ def build_multirate(config: Config, parts: Parts) -> tuple[MultirateController, 
         key = "ism.Umax"
     levels = []
     for j, (threshold, U_ism) in enumerate(rows):
-        if not config.mpc.tighten:
-            gamma = 0.0
-        elif config.mpc.gamma >= 0:
-            gamma = config.mpc.gamma
-        else:
-            gamma = residual.gamma(U_ism)
+        gamma = config.mpc.select_gamma(lambda U=U_ism: residual.gamma(U))
         name = f"{key}[{j}]" if key == "allocation.table" else key
         design = _level_design(config, parts, U_ism, gamma, name)
         mpc = LinearMPC(design, config.mpc.solver)

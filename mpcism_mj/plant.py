@@ -46,6 +46,8 @@ class Plant:
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._qfrc_applied, self._qfrc_constraint = d.qfrc_applied, d.qfrc_constraint
         self._friction_trace = np.zeros(n_steps + 1) if self.kind == "friction" else None
+        # Live view of MuJoCo's counter of bad accelerations (it resets the state then).
+        self.bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
         self._step_index = 0
 
     def reset(self, x0: np.ndarray) -> None:

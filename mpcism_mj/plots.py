@@ -67,6 +67,7 @@ def sliding(trace: dict, G: np.ndarray, path: Path, window: int = 40) -> Path:
     ax2.set_ylabel("$\\Sigma$")
     ax2.legend(loc="upper right", fontsize=8)
     ax2.grid(alpha=0.3)
+    window = max(1, min(window, len(t)))
     kernel = np.ones(window) / window
     u_eq = np.convolve(trace["u_ism"], kernel, mode="same")
     ax3.plot(t, trace["u_ism"], color="tab:green", lw=0.3, alpha=0.5, label="$u_{ISM}$")

@@ -10,7 +10,7 @@ difference from the paper; they are labelled as such and are not Table 1's metri
 
 from __future__ import annotations
 
-import json
+import math
 from pathlib import Path
 from typing import Any
 
@@ -64,6 +64,9 @@ def min_x_rms(
 def _trace_diagnostics(result: Result, after: float) -> dict[str, float]:
     tr = result.trace
     tail = tr["t"] >= after
+    if not tail.any():  # a run shorter than ``after``: nothing to measure
+        return {f"x_rms_after_{after:g}s": math.nan, f"sigma_rms_after_{after:g}s": math.nan,
+                "max_abs_sigma": float(np.abs(tr["sigma"]).max())}  # fmt: skip
     return {
         f"x_rms_after_{after:g}s": float(np.sqrt(np.mean(np.sum(tr["x"][tail] ** 2, axis=1)))),
         f"sigma_rms_after_{after:g}s": float(np.sqrt(np.mean(tr["sigma"][tail] ** 2))),
@@ -129,11 +132,15 @@ def format_table(rows: dict[str, dict[str, Any]], bounds: dict[float, float], ti
     return "\n".join(lines) + "\n"
 
 
-def table1(out: Path, overrides: list[str] | None = None, progress: bool = False) -> str:
-    """Run both rows into ``out`` (must not exist or be empty); return the table (markdown).
+def table1(
+    out: Path, overrides: list[str] | None = None, progress: bool = False, with_sweeps: bool = False
+) -> str:
+    """Run both rows (and, ``with_sweeps``, the sweeps) and write them into ``out`` (must not
+    exist or be empty); return the table (markdown, followed by the sweeps if any).
 
-    Every input is checked (both configs loaded, both stacks built) before anything is
-    written, so bad input raises ``ConfigError`` with nothing on disk.
+    Every input is checked (both configs loaded, both stacks built) before anything runs,
+    and everything is computed before anything is written, into a folder that appears only
+    when complete: bad input raises ``ConfigError`` with nothing on disk.
     """
     overrides = list(overrides or [])
     configs = {
@@ -142,11 +149,12 @@ def table1(out: Path, overrides: list[str] | None = None, progress: bool = False
     }
     results.check_target(out)
     stacks = {name: build(cfg) for name, cfg in configs.items()}
+    runs: dict[str, tuple[Any, Any, dict[str, Any]]] = {}
     rows: dict[str, dict[str, Any]] = {}
     for name, stack in stacks.items():
         result = simulate(stack, progress=progress)
         metrics = metrics_mod.compute(stack, result)
-        results.write(stack, result, metrics, out / f"trigger_{name}")
+        runs[name] = (stack, result, metrics)
         rows[name] = _row(stack, result, metrics)
     # u alone (|u| <= u_bar), and u plus the largest matched disturbance helping it.
     cfg, d = configs["on"], stacks["on"].design
@@ -157,7 +165,6 @@ def table1(out: Path, overrides: list[str] | None = None, progress: bool = False
     duration = cfg.sim.duration
     title = f"{CONFIG}, {duration:g} s" + (f", --set {' '.join(overrides)}" if overrides else "")
     text = format_table(rows, bounds, title)
-    (out / "table1.md").write_text(text)
     payload = {
         "config": CONFIG,
         "overrides": overrides,
@@ -165,8 +172,16 @@ def table1(out: Path, overrides: list[str] | None = None, progress: bool = False
         "this": rows,
         "diagnostics": {"min_x_rms_for_force_bound": {f"{f:g}": v for f, v in bounds.items()}},
     }
-    (out / "table1.json").write_text(json.dumps(payload, indent=2) + "\n")
-    return text
+    extra = sweeps(overrides) if with_sweeps else ""
+    with results.atomic_folder(out) as folder:
+        for name, (stack, result, metrics) in runs.items():
+            (folder / f"trigger_{name}").mkdir()
+            results.write_into(folder / f"trigger_{name}", stack, result, metrics)
+        (folder / "table1.md").write_text(text)
+        results.write_json(folder / "table1.json", payload)
+        if extra:
+            (folder / "sweeps.md").write_text(extra)
+    return text + extra
 
 
 def _sweep_table(title: str, header: list[str], rows: list[list[Any]]) -> list[str]:

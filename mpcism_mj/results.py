@@ -6,10 +6,12 @@ exists whole or not at all.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import shutil
+from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
 from typing import Any
@@ -44,8 +46,12 @@ def _json_safe(value: Any) -> Any:
     return value
 
 
-def write(stack: Stack, result: Result, metrics: dict[str, Any], out: Path) -> Path:
-    """Write the run folder ``out`` atomically; return its path."""
+@contextlib.contextmanager
+def atomic_folder(out: Path) -> Iterator[Path]:
+    """Yield a hidden sibling folder to fill; it becomes ``out`` only if the block succeeds.
+
+    ``out`` must not exist or be an empty folder; on any exception nothing is left behind.
+    """
     out = out.resolve()
     check_target(out)
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -53,17 +59,41 @@ def write(stack: Stack, result: Result, metrics: dict[str, Any], out: Path) -> P
     shutil.rmtree(tmp, ignore_errors=True)
     tmp.mkdir()
     try:
-        (tmp / "config.toml").write_text(tomli_w.dumps(stack.config.to_dict()))
-        (tmp / "metrics.json").write_text(json.dumps(_json_safe(metrics), indent=2) + "\n")
-        np.savez_compressed(tmp / "trace.npz", **result.trace)
-        if result.samples > 1:
-            plots.all_figures(
-                result.trace, stack.x_max, stack.u_max, np.array(stack.config.ism.G), tmp
-            )
+        yield tmp
         if out.exists():
             out.rmdir()
         tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    return out
+
+
+def write_json(path: Path, data: Any) -> None:
+    """JSON with non-finite floats as null (NaN is not JSON)."""
+    path.write_text(json.dumps(_json_safe(data), indent=2) + "\n")
+
+
+def write_into(folder: Path, stack: Stack, result: Result, metrics: dict[str, Any]) -> None:
+    """The run folder's files (config, metrics, trace, figures) into an existing ``folder``."""
+    resolved = stack.config.to_dict()
+    resolved["plant"]["model"] = _portable_model(stack.config.plant.model, stack.model_path)
+    (folder / "config.toml").write_text(tomli_w.dumps(resolved))
+    write_json(folder / "metrics.json", metrics)
+    np.savez_compressed(folder / "trace.npz", **result.trace)
+    if result.samples > 1:
+        plots.all_figures(
+            result.trace, stack.x_max, stack.u_max, np.array(stack.config.ism.G), folder
+        )
+
+
+def _portable_model(name: str, resolved: Path) -> str:
+    """A shipped model stays a name; a path becomes absolute, so the saved config.toml runs
+    again from anywhere (a relative path would resolve beside the run folder)."""
+    return name if Path(name).suffix != ".xml" and Path(name).parent == Path(".") else str(resolved)
+
+
+def write(stack: Stack, result: Result, metrics: dict[str, Any], out: Path) -> Path:
+    """Write the run folder ``out`` atomically; return its path."""
+    with atomic_folder(out) as tmp:
+        write_into(tmp, stack, result, metrics)
+    return out.resolve()

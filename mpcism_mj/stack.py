@@ -40,29 +40,32 @@ class Stack:
     x0: np.ndarray  # (n,) initial state [m, m/s]
     x_max: np.ndarray  # (n,) true state bounds
     u_max: float  # true input bound [N]
+    model_path: Path | None = None  # the MJCF file the plant was built from
+    ran: bool = False  # set by loop.simulate: a stack runs once
 
 
 def design_gamma(config: Config, nominal: NominalModel, period: float) -> float:
     """The one-step residual bound gamma the tightening (27) is designed for.
 
-    ``mpc.gamma`` if given (>= 0). Otherwise from the disturbance bounds: the unmatched
+    ``MPCConfig.select_gamma``: 0 without tightening, ``mpc.gamma`` if given (>= 0).
+    Otherwise derived from the disturbance bounds: the unmatched
     |w_u| <= bound on each position derivative always remains; the matched |w_m| <= W
     (through B) remains too unless the ISM is on with U_max >= W, in which case the ISM
     rejects it (22); with U_max = W the sliding condition U_max > |w_m(t)| fails only at
     isolated instants (|sin x2| = 1). The sampled ISM's own chattering residual (about
     U_max * T_ism in G x) is not included.
     """
-    if config.mpc.gamma >= 0:
-        return config.mpc.gamma
-    if not config.mpc.tighten:
-        return 0.0
-    dist = config.disturbance
-    rate = np.zeros(nominal.n)
-    rate[: nominal.nq] = dist.unmatched
-    matched = dist.matched_bound
-    if not (config.ism.enabled and config.ism.Umax >= matched):
-        rate[nominal.nq :] += np.abs(nominal.B0[nominal.nq :, 0]) * matched
-    return residual_bound(nominal.A, rate, period)
+
+    def derived() -> float:
+        dist = config.disturbance
+        rate = np.zeros(nominal.n)
+        rate[: nominal.nq] = dist.unmatched
+        matched = dist.matched_bound
+        if not (config.ism.enabled and config.ism.Umax >= matched):
+            rate[nominal.nq :] += np.abs(nominal.B0[nominal.nq :, 0]) * matched
+        return residual_bound(nominal.A, rate, period)
+
+    return config.mpc.select_gamma(derived)
 
 
 @dataclass(frozen=True)
@@ -134,6 +137,11 @@ def _parts(config: Config) -> Parts:
         config.rates.mpc_period,
     )
     nominal = NominalModel(path)
+    if np.any(nominal.springref != 0):
+        raise ConfigError(
+            f"plant.model: {path.name} has a joint springref != 0; the MPC and the ISM "
+            f"regulate the nominal model about the origin, which must be its equilibrium"
+        )
     if not nominal.is_linear:
         raise ConfigError(
             f"plant.model: {path.name} has a nonlinear nominal model; the QP MPC needs a linear one"
@@ -159,5 +167,5 @@ def build(config: Config) -> Stack:
     return Stack(
         config=config, plant=plant, nominal=parts.nominal, design=design, controller=controller,
         schedule=parts.schedule, x0=np.array(config.sim.x0, dtype=float), x_max=parts.x_max,
-        u_max=config.constraints.u_max,
+        u_max=config.constraints.u_max, model_path=parts.path,
     )  # fmt: skip

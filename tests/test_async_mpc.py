@@ -64,12 +64,16 @@ def test_plans_and_costs_equal_the_multiple_shooting_problem_for_any_first_step(
     assert solved > 15 and infeasible > 0  # both branches were exercised
 
 
-def test_a_full_first_period_is_the_periodic_problem(design):
-    mpc = LinearMPC(design, "daqp")
+def test_a_full_first_period_counted_in_physics_steps_is_the_periodic_problem(design):
+    # The event-triggered controller passes (t_kj - t_j) as steps * dt; for a state sent at
+    # a sampling instant that is 400 * 5e-4 s, which must select the periodic A_d, B_d
+    # exactly, as an independently built periodic MPC has them.
     x = np.array([-2.2, 1.7])
-    periodic = mpc.solve(x).plan
-    np.testing.assert_array_equal(mpc.solve(x, 0.2).plan, periodic)
-    assert periodic[0, 0] == pytest.approx(0.1687, abs=1e-4)
+    periodic = LinearMPC(design, "daqp").solve(x)
+    steps = LinearMPC(design, "daqp").solve(x, 400 * 5e-4)
+    np.testing.assert_array_equal(steps.plan, periodic.plan)
+    np.testing.assert_array_equal(steps.predicted, periodic.predicted)
+    assert periodic.plan[0, 0] == pytest.approx(0.1687, abs=1e-4)
 
 
 def test_predicted_states_follow_the_first_step_map(design):

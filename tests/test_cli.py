@@ -63,6 +63,11 @@ BROKEN_MJCF = "<mujoco><worldbody><body><joint type='slide'/></body></worldbody"
         (["--set", "ism.variant='chatter'"], "ism.variant must be one of"),
         (["--set", "mpc.Q=[[1.0, 0.0], [0.0, -1.0]]"], "mpc.Q must be symmetric positive"),
         (["--set", "nokey"], "--set expects KEY=VALUE"),
+        (["--set", "sim.duration=inf"], "sim.duration must be a finite number"),
+        (["--set", "sim.x0=[nan, 0.0]"], "sim.x0[0] must be a finite number"),
+        (["--set", "disturbance.unmatched_bound=inf"], "disturbance.unmatched_bound must be a"),
+        (["--set", "allocation.table=[[0.0, 0.5]]"], "applies to scheme 'multirate' only"),
+        (["--set", "trigger.eps1=0.4"], "applies to scheme 'event_triggered' only"),
     ],
 )
 def test_bad_override_is_one_line_exit_2_nothing_written(tmp_path, capsys, args, message):

@@ -81,7 +81,7 @@ def test_estimate_off_leaves_a_residual_at_least_100x_larger():
 def test_discrete_ism_chatters_far_less_than_the_sign_ism_at_the_same_period():
     # Same U = ism.Umax = 1.5 N, same T_ism = 0.01 s, same seed and disturbance.
     discrete = run("cart_multirate", ["allocation.table=[]"])
-    sign = run("cart_multirate", ["scheme='ism_mpc'", "ism.variant='sign'"])
+    sign = run("cart_multirate", ["ism.variant='sign'"], scheme="ism_mpc")
     assert sign[2]["ism_period"] == discrete[2]["ism_period"] == TAU
     assert discrete[2]["u_tv_per_s"] * 100 < sign[2]["u_tv_per_s"]
     # and it is not bought with worse rejection: the gap between the plant and the MPC's

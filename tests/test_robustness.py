@@ -1,0 +1,104 @@
+"""Failure modes found in review: each one pinned by a test of the behaviour it must have."""
+
+import json
+import os
+
+import numpy as np
+import pytest
+import scipy.linalg
+
+from mpcism_mj import config as config_mod
+from mpcism_mj import run
+from mpcism_mj.cli import main
+from mpcism_mj.loop import simulate
+from mpcism_mj.mpc import residual_bound
+from mpcism_mj.stack import build
+
+
+def test_a_stack_runs_once():
+    stack = build(config_mod.load("cart_ism_mpc", ["sim.duration=0.2"]))
+    simulate(stack)
+    with pytest.raises(RuntimeError, match="already run"):
+        simulate(stack)
+
+
+def test_a_run_shorter_than_the_plot_window_still_writes_its_figures(tmp_path):
+    out = tmp_path / "short"
+    assert (
+        main(["run", "cart_ism_mpc", "--out", str(out), "--quiet", "--set", "sim.duration=0.01"])
+        == 0
+    )
+    assert (out / "sliding.png").is_file()
+
+
+@pytest.mark.parametrize("scheme_file", ["cart_ism_mpc", "cart_multirate"])
+def test_no_tightening_wins_over_an_explicit_gamma_in_every_scheme(scheme_file):
+    overrides = ["sim.duration=0.2", "mpc.tighten=false", "mpc.gamma=0.05"]
+    _, _, m = run(scheme_file, overrides)
+    assert m["tightening_radii"] == [0.0, 0.0, 0.0, 0.0]
+    _, _, m = run(scheme_file, ["sim.duration=0.2", "mpc.gamma=0.05"])
+    np.testing.assert_allclose(m["tightening_radii"][1], 0.05)
+
+
+def test_residual_bound_covers_every_corner_of_a_box_of_rates(cart_nominal):
+    # |w_j| <= r_j for two channels at once: the worst constant w is a corner of the box.
+    rates = np.array([1.0, 1.0])
+    bound = residual_bound(cart_nominal.A, rates, 0.2)
+    s = np.linspace(0.0, 0.2, 2001)
+    effects = [scipy.linalg.expm(cart_nominal.A * si) for si in s]
+    for w in ([1, 1], [1, -1], [-1, 1], [-1, -1]):
+        moved = np.trapezoid(np.array([E @ np.array(w, float) for E in effects]), s, axis=0)
+        assert np.linalg.norm(moved) <= bound
+    assert bound < 2.0 * max(np.linalg.norm(np.trapezoid(np.array(effects), s, axis=0) @ w)
+                             for w in (np.array([1.0, 1.0]), np.array([1.0, -1.0])))  # fmt: skip
+
+
+def test_a_diverging_plant_is_reported_and_stops_before_mujocos_reset(tmp_path, capsys):
+    out = tmp_path / "diverged"
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        rc = main([
+            "run", "cart_multirate", "--out", str(out), "--quiet",
+            "--set", "disturbance.kind='constant'", "--set", "disturbance.matched_amplitude=1e11",
+            "--set", "ism.enabled=false", "--set", "mpc.tighten=false",
+        ])  # fmt: skip
+    finally:
+        os.chdir(cwd)
+    assert rc == 1
+    assert "diverged" in capsys.readouterr().err
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"].startswith("diverged before t = 0.0005 s")
+    with np.load(out / "trace.npz") as trace:
+        assert len(trace["t"]) == 1  # MuJoCo's reset state (x = 0) never entered the trace
+    assert not (tmp_path / "MUJOCO_LOG.TXT").exists()  # MuJoCo's warning was captured
+
+
+def test_reproduce_with_a_sweep_that_fails_late_writes_nothing(tmp_path, capsys):
+    # network.delay = 'uniform' is valid for Table 1 but not for the sweep that sets a fixed
+    # 20 ms delay: the error must come before anything is on disk.
+    out = tmp_path / "t1"
+    rc = main([
+        "reproduce", "table1", "--out", str(out), "--quiet", "--sweeps",
+        "--set", "sim.duration=1.0", "--set", "network.delay='uniform'",
+        "--set", "network.state_delay_max=0.001",
+    ])  # fmt: skip
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert err.count("\n") == 1
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_path_model_is_saved_absolute_in_the_resolved_config(tmp_path):
+    from tests.conftest import CART
+
+    controller = tmp_path / "ctrl.toml"
+    model = tmp_path / "cart.xml"
+    model.write_text(CART.read_text())
+    controller.write_text("[plant]\nmodel = 'cart.xml'\n[sim]\nduration = 0.2\n")
+    out = tmp_path / "run"
+    assert main(["run", str(controller), "--out", str(out), "--quiet"]) == 0
+    saved = (out / "config.toml").read_text()
+    assert f'model = "{model}"' in saved
+    again = tmp_path / "again"
+    assert main(["run", str(out / "config.toml"), "--out", str(again), "--quiet"]) == 0
