@@ -15,6 +15,7 @@ import mujoco
 import numpy as np
 from tqdm import tqdm
 
+from mpcism_mj.plant import BAD_QACC
 from mpcism_mj.stack import Stack
 
 TRACE_FIELDS = ("t", "x", "x_nom", "u", "u_mpc", "u_ism", "sigma", "update", "w_m")
@@ -78,20 +79,20 @@ def _simulate(stack: Stack, progress: bool, messages: list[str]) -> Result:
     bar = tqdm(total=n_steps, unit="step", delay=1.0, disable=not progress, leave=False)
     chunk = max(1, n_steps // 100)
     start = time.perf_counter()
-    bad_qacc = plant.bad_qacc  # live counter: MuJoCo resets the state when it rises
+    counts, bad_qacc = plant.warning_counts, BAD_QACC  # live: MuJoCo resets on a bad state
     for i in range(n_steps + 1):
         plant.read(x)
-        if bad_qacc.number or (i % check_every == 0 and plant.unstable()):
+        bad = counts[bad_qacc]
+        if i % check_every == 0:
+            bad = bad or plant.unstable()
+            if i % chunk < check_every:
+                bar.n = i
+                bar.refresh()
+        if bad:
             reason = messages[0] if messages else "a bad state"
             status = f"diverged before t = {i * sched.dt:.4f} s: MuJoCo: {reason}"
             samples = i  # the state read now is MuJoCo's reset, not the plant's: drop it
             break
-        if i % check_every == 0 and i % chunk < check_every:
-            bar.n = i
-            bar.refresh()
-            if i % chunk < check_every:
-                bar.n = i
-                bar.refresh()
         ctrl.step(i, x)
         total = ctrl.u_mpc + ctrl.u_ism
         u = u_max if total > u_max else (-u_max if total < -u_max else total)

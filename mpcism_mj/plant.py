@@ -46,8 +46,8 @@ class Plant:
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._qfrc_applied, self._qfrc_constraint = d.qfrc_applied, d.qfrc_constraint
         self._friction_trace = np.zeros(n_steps + 1) if self.kind == "friction" else None
-        # Live view of MuJoCo's counter of bad accelerations (it resets the state then).
-        self.bad_qacc = d.warning[mujoco.mjtWarning.mjWARN_BADQACC]
+        # Live NumPy view of MuJoCo's warning counters (it resets the state on a bad one).
+        self.warning_counts = d.warning.number
         self._step_index = 0
 
     def reset(self, x0: np.ndarray) -> None:
@@ -96,9 +96,12 @@ class Plant:
 
     def unstable(self) -> bool:
         """True once MuJoCo has flagged a bad state (NaN or huge qacc; it then resets itself)."""
-        warning = self.data.warning
-        return any(
-            warning[w].number > 0
-            for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
-                      mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADCTRL)
-        )  # fmt: skip
+        return bool(self.warning_counts[list(BAD_STATE_WARNINGS)].any())
+
+
+BAD_QACC = int(mujoco.mjtWarning.mjWARN_BADQACC)
+BAD_STATE_WARNINGS = tuple(
+    int(w)
+    for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
+              mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADCTRL)
+)  # fmt: skip
