@@ -82,7 +82,6 @@ class DiscreteISM:
         self._started = False
         self.s = 0.0
         self.u_ism = 0.0
-        self.u_star = 0.0
         self.estimate_error = math.nan
 
     def reset(self, x0: np.ndarray) -> None:
@@ -119,6 +118,5 @@ class DiscreteISM:
         self._h_prev = h_x
         self.x_hat = h_hat + self.B_d * u_mpc
         self._started = True
-        self.u_star = u_star
         self.u_ism = u
         return u

@@ -9,7 +9,7 @@ period) and stops the run before the reset state enters the trace: reported, nev
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import mujoco
 import numpy as np
@@ -35,7 +35,6 @@ class Result:
     sim_s: float
     status: str = "ok"  # or "diverged: ..."
     samples: int = 0  # rows actually simulated (< n_steps + 1 only when diverged)
-    info: dict = field(default_factory=dict)
 
 
 def allocate_trace(n_rows: int, n: int) -> dict[str, np.ndarray]:

@@ -16,19 +16,14 @@ from typing import Any
 
 import numpy as np
 
-from mpcism_mj.errors import ConfigError
+from mpcism_mj.rates import ratio
 
 NEVER = sys.maxsize  # "no packet in flight"
 
 
 def delay_steps(key: str, delay: float, dt: float) -> int:
-    """A delay [s] as a whole number of physics steps dt [s], or ConfigError naming ``key``."""
-    steps = round(delay / dt)
-    if abs(steps * dt - delay) > 1e-9 * max(1.0, delay):
-        raise ConfigError(
-            f"{key} = {delay:g} s must be a whole multiple of the physics step ({dt:g} s)"
-        )
-    return steps
+    """A delay [s] as a whole number (>= 0) of physics steps dt [s], or ConfigError."""
+    return ratio(key, delay, dt, "physics step", minimum=0)
 
 
 class Channel:

@@ -11,12 +11,12 @@ from dataclasses import dataclass
 from mpcism_mj.errors import ConfigError
 
 
-def ratio(key: str, period: float, base: float, base_name: str) -> int:
-    """period / base as an integer >= 1, or ConfigError naming ``key``."""
+def ratio(key: str, period: float, base: float, base_name: str, minimum: int = 1) -> int:
+    """period / base as an integer >= ``minimum``, or ConfigError naming ``key``."""
     steps = round(period / base)
-    if steps < 1 or abs(steps * base - period) > 1e-9 * max(1.0, period):
+    if steps < minimum or abs(steps * base - period) > 1e-9 * max(1.0, period):
         raise ConfigError(
-            f"{key} = {period:g} s must be an integer multiple of the {base_name} ({base:g} s)"
+            f"{key} = {period:g} s must be a whole multiple of the {base_name} ({base:g} s)"
         )
     return steps
 

@@ -121,7 +121,7 @@ def test_monitor_flags_an_mpc_tightened_for_too_small_a_gamma():
     ("args", "message"),
     [
         (["--set", "rates.ism_period=0.03"],
-         "rates.mpc_period = 0.2 s must be an integer multiple of the ISM period (0.03 s)"),
+         "rates.mpc_period = 0.2 s must be a whole multiple of the ISM period (0.03 s)"),
         (["--set", "discrete_ism.C=[0.0, 0.0]"], "discrete_ism.C: C B_d = 0 is singular"),
         (["--set", "discrete_ism.C=[1.0]"], "discrete_ism.C must have 2 entries"),
         (["--set", "allocation.table=[[0.0, 2.0]]"],

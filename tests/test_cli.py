@@ -53,9 +53,15 @@ BROKEN_MJCF = "<mujoco><worldbody><body><joint type='slide'/></body></worldbody"
         (["--set", "ism.Umax=-1"], "ism.Umax must be > 0"),
         (["--set", "ism.Umax=2.0"], "ism.Umax must be < constraints.u_max"),
         (["--set", "ism.Umax=3.0"], "ism.Umax must be < constraints.u_max"),
-        (["--set", "rates.mpc_period=0.2003"], "rates.mpc_period = 0.2003 s must be an integer"),
-        (["--set", "rates.ism_period=0.0007"], "rates.ism_period = 0.0007 s must be an integer"),
-        (["--set", "sim.duration=10.0001"], "sim.duration = 10.0001 s must be an integer"),
+        (
+            ["--set", "rates.mpc_period=0.2003"],
+            "rates.mpc_period = 0.2003 s must be a whole multiple",
+        ),
+        (
+            ["--set", "rates.ism_period=0.0007"],
+            "rates.ism_period = 0.0007 s must be a whole multiple",
+        ),
+        (["--set", "sim.duration=10.0001"], "sim.duration = 10.0001 s must be a whole multiple"),
         (["--set", "plant.model='missing.xml'"], "MJCF model file not found: missing.xml"),
         (["--set", "plant.model='no_such_model'"], "no MJCF model named 'no_such_model'"),
         (["--set", "ism.G=[1.0, 0.0]"], "ism.G: G B = 0 is not invertible"),
@@ -177,5 +183,5 @@ def test_compare_bad_override_is_exit_2_nothing_written(tmp_path, capsys):
         main(["compare", "cart_multirate", "--out", str(out), "--set", "rates.ism_period=0.03"])
         == 2
     )
-    assert "rates.mpc_period = 0.2 s must be an integer multiple" in capsys.readouterr().err
+    assert "rates.mpc_period = 0.2 s must be a whole multiple" in capsys.readouterr().err
     assert not out.exists()

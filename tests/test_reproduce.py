@@ -39,7 +39,7 @@ def test_no_input_can_beat_the_x_rms_lower_bound(cart_nominal):
         ("trigger.eps1=1.0", "trigger.eps1 must be in (0, 1), got 1.0"),
         ("trigger.eps2=0.0", "trigger.eps2 must be in (0, 1), got 0.0"),
         ("trigger.eps1=-0.5", "trigger.eps1 must be in (0, 1), got -0.5"),
-        ("trigger.check_period=0.0007", "trigger.check_period = 0.0007 s must be an integer"),
+        ("trigger.check_period=0.0007", "trigger.check_period = 0.0007 s must be a whole multiple"),
         ("trigger.check_period=-0.001", "trigger.check_period must be >= 0"),
         ("trigger.nominal_input='ism'", "trigger.nominal_input must be one of ['total', 'mpc']"),
         ("network.state_loss=1.5", "network.state_loss must be in [0, 1], got 1.5"),
