@@ -47,3 +47,10 @@ def test_smooth_variants_still_reject_the_matched_disturbance(variant):
     _, _, smooth = run("cart_ism_mpc", [f"ism.variant='{variant}'"])
     assert smooth["max_dev_nominal"] * 10 < base["max_dev_nominal"]
     assert smooth["max_state_violation"] == 0.0
+
+
+def test_a_negative_g_b_is_handled_by_the_sign_of_the_law():
+    # G = -[1, 1]: G B = -1. The law acts on (G B)^-1 Sigma, so it must still reject w_m.
+    _, _, base = run("cart_ism_mpc", ["ism.enabled=false"])
+    _, _, flipped = run("cart_ism_mpc", ["ism.G=[-1.0, -1.0]"])
+    assert flipped["max_dev_nominal"] * 20 < base["max_dev_nominal"]

@@ -27,7 +27,7 @@ def test_first_move_at_x0_is_the_unconstrained_lqr_move(design):
     assert plan[0, 0] == pytest.approx(float((-design.K @ X0)[0]), abs=1e-9)
 
 
-@pytest.mark.parametrize("solver", ["daqp", "qrqp", "osqp", "proxqp"])
+@pytest.mark.parametrize("solver", ["daqp", "qrqp", "osqp", "proxqp", "qpoases", "highs"])
 def test_backends_agree_on_an_active_constrained_problem(design, solver):
     x = np.array([-2.8, 0.5])  # the input bound is active over two steps
     reference = LinearMPC(design, "daqp").solve(x).plan
@@ -105,3 +105,24 @@ def test_polytope_terminal_set_contains_the_ellipsoid(design):
     np.testing.assert_allclose(np.einsum("ij,jk,ik->i", boundary, design.P, boundary),
                                design.rho_f)  # fmt: skip
     assert (boundary @ design.terminal_H.T <= design.terminal_h + 1e-9).all()
+
+
+def test_without_a_terminal_set_the_qp_has_only_the_stage_constraints(cart_nominal):
+    kwargs = {"terminal": "none"}
+    design = design_mpc(
+        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, 1.0,
+        np.array([3.0, 3.0]), 0.004, **kwargs,
+    )  # fmt: skip
+    assert design.terminal_H.shape == (0, 2)
+    # From x = [2.5, 0.3] the terminal polytope (|K x_3| <= 1) cannot be reached in three
+    # steps, but the tightened boxes alone can be kept: infeasible with, feasible without.
+    x = np.array([2.5, 0.3])
+    with pytest.raises(SolverError):
+        LinearMPC(design_mpc(
+            cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, 1.0,
+            np.array([3.0, 3.0]), 0.004,
+        )).solve(x)  # fmt: skip
+    solution = LinearMPC(design, "daqp").solve(x)
+    for k in range(1, 4):
+        assert (np.abs(solution.predicted[k]) <= design.x_bound(k) + 1e-9).all()
+    np.testing.assert_allclose(solution.plan.ravel(), [-1.0, -1.0, -1.0], atol=1e-9)
