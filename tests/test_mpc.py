@@ -108,10 +108,9 @@ def test_polytope_terminal_set_contains_the_ellipsoid(design):
 
 
 def test_without_a_terminal_set_the_qp_has_only_the_stage_constraints(cart_nominal):
-    kwargs = {"terminal": "none"}
     design = design_mpc(
         cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, 1.0,
-        np.array([3.0, 3.0]), 0.004, **kwargs,
+        np.array([3.0, 3.0]), 0.004, terminal="none",
     )  # fmt: skip
     assert design.terminal_H.shape == (0, 2)
     # From x = [2.5, 0.3] the terminal polytope (|K x_3| <= 1) cannot be reached in three
