@@ -40,44 +40,32 @@ def _run_warnings() -> Iterator[None]:
         yield
 
 
+def _add_common(
+    parser: argparse.ArgumentParser, out_help: str, set_help: str, quiet: bool = True
+) -> None:
+    parser.add_argument("--out", type=Path, help=out_help)
+    parser.add_argument("--set", dest="overrides", action="append", default=[],
+                        metavar="KEY=VALUE", help=set_help)  # fmt: skip
+    if quiet:
+        parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mpcism-mj", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
+    names = shipped_names("controllers", ".toml")
     run = sub.add_parser("run", help="run one controller file")
-    run.add_argument(
-        "config", help=f"a name in controllers/ {shipped_names('controllers', '.toml')} or a path"
-    )
-    run.add_argument("--out", type=Path, help="run folder (default runs/<config>-<timestamp>)")
-    run.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one dotted key with a TOML value, e.g. sim.x0=[1.2,-2.5]",
-    )
-    run.add_argument("--quiet", action="store_true", help="no progress bar")
+    run.add_argument("config", help=f"a name in controllers/ {names} or a path")
+    _add_common(run, "run folder (default runs/<config>-<timestamp>)",
+                "override one dotted key with a TOML value, e.g. sim.x0=[1.2,-2.5]")  # fmt: skip
     compare = sub.add_parser("compare", help="no ISM vs sign ISM vs discrete ISM on one file")
-    compare.add_argument("config", help="a name in controllers/ or a path")
-    compare.add_argument(
-        "--out", type=Path, help="folder for comparison.{md,json,png} (default runs/compare-...)"
-    )
-    compare.add_argument(
-        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE",
-        help="override one dotted key in every variant",
-    )  # fmt: skip
+    compare.add_argument("config", help=f"a name in controllers/ {names} or a path")
+    _add_common(compare, "folder for comparison.{md,json,png} (default runs/compare-...)",
+                "override one dotted key in every variant", quiet=False)  # fmt: skip
     rep = sub.add_parser("reproduce", help="reproduce a result of the paper")
     rep.add_argument("target", choices=["table1"], help="table1: Table 1, trigger on and off")
-    rep.add_argument("--out", type=Path, help="output folder (default runs/table1-<timestamp>)")
-    rep.add_argument(
-        "--set",
-        dest="overrides",
-        action="append",
-        default=[],
-        metavar="KEY=VALUE",
-        help="override one dotted key of cart_event_triggered for both runs",
-    )
-    rep.add_argument("--quiet", action="store_true", help="no progress bar")
+    _add_common(rep, "output folder (default runs/table1-<timestamp>)",
+                "override one dotted key of cart_event_triggered for both runs")  # fmt: skip
     rep.add_argument(
         "--sweeps", action="store_true", help="also seeds, ISM period and network sweeps"
     )

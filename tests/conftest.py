@@ -3,6 +3,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mpcism_mj.mpc import MPCDesign, design_mpc
 from mpcism_mj.nominal import NominalModel
 from mpcism_mj.resources import model_path
 
@@ -14,3 +15,12 @@ X0 = np.array([-2.2, 1.7])
 @pytest.fixture(scope="session")
 def cart_nominal() -> NominalModel:
     return NominalModel(CART)
+
+
+@pytest.fixture(scope="module")
+def design(cart_nominal) -> MPCDesign:
+    """The paper's FHOCP: T = 0.2 s, Q = I, R = 1, N = 3, u_bar_MPC = 1, |x| <= 3, gamma 0.004."""
+    return design_mpc(
+        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, 1.0,
+        np.array([3.0, 3.0]), 0.004,
+    )  # fmt: skip

@@ -6,16 +6,8 @@ import numpy as np
 import pytest
 
 from mpcism_mj.errors import SolverError
-from mpcism_mj.mpc import LinearMPC, design_mpc
+from mpcism_mj.mpc import LinearMPC
 from mpcism_mj.nominal import zoh
-
-
-@pytest.fixture(scope="module")
-def design(cart_nominal):
-    return design_mpc(
-        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, 1.0,
-        np.array([3.0, 3.0]), 0.004,
-    )  # fmt: skip
 
 
 def _multiple_shooting(design, x0, first_period):

@@ -8,14 +8,6 @@ from mpcism_mj.mpc import LinearMPC, design_mpc, maximal_admissible_set, tighten
 from tests.conftest import X0
 
 
-@pytest.fixture(scope="module")
-def design(cart_nominal):
-    return design_mpc(
-        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, 1.0,
-        np.array([3.0, 3.0]), 0.004,
-    )  # fmt: skip
-
-
 def test_dare_and_lqr_reproduce_33_34(design):
     np.testing.assert_allclose(design.K, [[0.6413, 0.7306]], atol=5e-5)
     np.testing.assert_allclose(design.P, [[8.7647, 3.6217], [3.6217, 4.6226]], atol=5e-5)
