@@ -21,6 +21,22 @@ from mpcism_mj.nominal import zoh
 from mpcism_mj.rates import Schedule
 
 
+class Controller:
+    """The controller protocol of ``mpcism_mj.loop``, with the outputs' initial values.
+
+    A controller implements ``reset(x0, trace)``, ``step(i, x)`` and ``counters()`` and has
+    a ``supervisor`` (``MPCSupervisor``); after each ``step`` the loop reads the outputs
+    below: u_MPC and u_ISM [N], the sliding variable, and ``update`` (1 when a state
+    reached the MPC at this step); ``n_up`` counts those updates.
+    """
+
+    u_mpc: float = 0.0
+    u_ism: float = 0.0
+    sigma: float = 0.0
+    update: int = 0
+    n_up: int = 0
+
+
 class MPCSupervisor:
     """Calls the MPC and falls back when it fails: the previous plan shifted, then -K x.
 
@@ -92,7 +108,7 @@ class NominalPropagator:
         return self.powers[: steps + 1] @ x_start + self.inputs[: steps + 1] * u
 
 
-class HierarchicalController:
+class HierarchicalController(Controller):
     """Periodic MPC (28) + continuous-time ISM (10)-(13), stepped per physics step.
 
     ``x_nom`` is the nominal trajectory the ISM enforces: the nominal model (2) driven by
@@ -114,11 +130,6 @@ class HierarchicalController:
         self._trace_nom: np.ndarray | None = None
         self.monitor = PeriodMonitor()
         self._x_pred = np.zeros(n)  # nominal x(t_{k+1}) predicted at t_k
-        self.u_mpc = 0.0
-        self.u_ism = 0.0
-        self.sigma = 0.0
-        self.update = 0
-        self.n_up = 0
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start from x0 (n,); ``trace`` holds the run's preallocated per-sample arrays."""

@@ -52,7 +52,7 @@ from collections.abc import Callable
 import numpy as np
 
 from mpcism_mj.config import Config
-from mpcism_mj.controller import MPCSupervisor
+from mpcism_mj.controller import Controller, MPCSupervisor
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.ism import ContinuousISM
 from mpcism_mj.mpc import LinearMPC
@@ -255,7 +255,7 @@ class SmartActuator:
         self.events.append((i, m))
 
 
-class EventTriggeredController:
+class EventTriggeredController(Controller):
     """Smart sensor + network + model-based controller + smart actuator + ISM (Sec. 6).
 
     Follows the controller protocol of ``mpcism_mj.loop``. Trace arrays it owns:
@@ -286,11 +286,6 @@ class EventTriggeredController:
         self.plan_link = plan_link
         self.u_max = u_max
         self.drive_total = nominal_input == "total"
-        self.u_mpc = 0.0
-        self.u_ism = 0.0
-        self.sigma = 0.0
-        self.update = 0
-        self.n_up = 0
         self.stale_plans = 0
         self.update_steps: list[int] = []
         self._trace: dict[str, np.ndarray] = {}

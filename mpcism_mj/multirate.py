@@ -22,7 +22,7 @@ from mpcism_mj.allocation import (
     derived_delta,
     residual_design,
 )
-from mpcism_mj.controller import MPCSupervisor, NominalPropagator
+from mpcism_mj.controller import Controller, MPCSupervisor, NominalPropagator
 from mpcism_mj.discrete_ism import DiscreteISM, LinearNominalMap
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.monitor import TOLERANCE, PeriodMonitor, ratio
@@ -73,7 +73,7 @@ class ResidualMonitor:
         }
 
 
-class MultirateController:
+class MultirateController(Controller):
     """Periodic MPC with dynamic allocation + bounded discrete ISM, stepped per physics step.
 
     Extra trace fields it writes: ``residual`` (observed |d - d_hat| per ISM step, recorded
@@ -106,11 +106,6 @@ class MultirateController:
         self._trace: dict[str, np.ndarray] = {}
         self.U_ism = 0.0
         self._gamma = 0.0
-        self.u_mpc = 0.0
-        self.u_ism = 0.0
-        self.sigma = 0.0
-        self.update = 0
-        self.n_up = 0
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start from x0 (n,); adds ``residual`` and ``u_ism_bound`` to ``trace``."""

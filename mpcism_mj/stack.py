@@ -14,7 +14,7 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj.config import Config
-from mpcism_mj.controller import HierarchicalController
+from mpcism_mj.controller import Controller, HierarchicalController
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.event_triggered import EventTriggeredController, build_event_triggered
 from mpcism_mj.ism import ContinuousISM
@@ -35,7 +35,7 @@ class Stack:
     plant: Plant
     nominal: NominalModel
     design: MPCDesign
-    controller: Any  # HierarchicalController or another scheme's controller (same protocol)
+    controller: Controller  # HierarchicalController or another scheme's
     schedule: Schedule
     x0: np.ndarray  # (n,) initial state [m, m/s]
     x_max: np.ndarray  # (n,) true state bounds
