@@ -40,11 +40,15 @@ class Controller:
 class MPCSupervisor:
     """Calls the MPC and falls back when it fails: the previous plan shifted, then -K x.
 
-    Counts solves, fallbacks (by reason) and solve times; warns once per run.
+    The shift is one period per failed call, which is right only when calls are one MPC
+    period apart; ``shift_plans = False`` (the asynchronous MPC, called at trigger times)
+    falls back to the auxiliary law -K x at once. Counts solves, fallbacks (by reason) and
+    solve times; warns once per run.
     """
 
-    def __init__(self, mpc: LinearMPC) -> None:
+    def __init__(self, mpc: LinearMPC, shift_plans: bool = True) -> None:
         self.mpc = mpc
+        self.shift_plans = shift_plans
         self.n_solves = 0
         self.fallbacks = 0
         self.fallback_reasons: dict[str, int] = {}
@@ -72,7 +76,7 @@ class MPCSupervisor:
         self.fallback_reasons[reason] = self.fallback_reasons.get(reason, 0) + 1
         d = self.mpc.design
         self._age += 1
-        if self._plan is not None and self._age < d.horizon:
+        if self.shift_plans and self._plan is not None and self._age < d.horizon:
             shifted = self._plan[self._age :]
             return np.vstack([shifted, np.repeat(shifted[-1:], self._age, axis=0)])
         u_aux = np.clip(-d.K @ x, -d.u_bar, d.u_bar)

@@ -276,7 +276,7 @@ class EventTriggeredController(Controller):
         nominal_input: str,
     ) -> None:
         d = mpc.design
-        self.supervisor = MPCSupervisor(mpc)
+        self.supervisor = MPCSupervisor(mpc, shift_plans=False)  # calls are asynchronous
         self.ism = ism
         self.schedule = schedule
         self.sensor = sensor

@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 
 from mpcism_mj import run
+from mpcism_mj.controller import MPCSupervisor
 from mpcism_mj.event_triggered import AUX
 from mpcism_mj.mpc import LinearMPC
 
@@ -169,3 +170,25 @@ def test_constraints_hold_under_20_percent_packet_loss(seed, enabled):
     assert in_flight == 0  # zero delay: nothing is left in flight at the end
     if not enabled:
         assert m["plan_packets_delivered"] == 51 - lost
+
+
+def test_an_infeasible_state_falls_back_and_is_counted_without_time_shifting():
+    with pytest.warns(RuntimeWarning, match="MPC solve failed"):
+        stack, _, m = run("cart_event_triggered", ["sim.x0=[2.9, 2.9]", "sim.duration=2.0"])
+    assert m["mpc_fallbacks"] >= 1 and m["status"] == "ok"
+    # Calls come at trigger times, so "one period per failed call" would be wrong here.
+    assert stack.controller.supervisor.shift_plans is False
+
+
+def test_supervisor_fallback_shifts_only_when_calls_are_periodic(design):
+    feasible, infeasible = np.array([-2.2, 1.7]), np.array([2.95, 2.95])
+    plans = {}
+    for shift in (True, False):
+        supervisor = MPCSupervisor(LinearMPC(design, "daqp"), shift_plans=shift)
+        first = supervisor.plan(feasible)
+        with pytest.warns(RuntimeWarning):
+            plans[shift] = supervisor.plan(infeasible)
+        assert supervisor.fallbacks == 1
+    np.testing.assert_allclose(plans[True][:2], first[1:])  # the old plan, one period on
+    aux = np.clip(-design.K @ infeasible, -design.u_bar, design.u_bar)
+    np.testing.assert_allclose(plans[False], np.repeat(aux[None, :], 3, axis=0))
