@@ -201,8 +201,7 @@ class AllocatedMPC:
 
     def select(self, x: np.ndarray) -> int:
         """The level for the measured x (n,): last row with threshold <= |x|."""
-        norm = float(np.sqrt(x.dot(x)))
-        self.selected = self.used = bisect.bisect_right(self._thresholds, norm) - 1
+        self.selected = self.used = self.level_of(x)
         return self.selected
 
     def solve(self, x0: np.ndarray, first_period: float | None = None) -> MPCSolution:
@@ -241,4 +240,4 @@ class AllocatedMPC:
 
     def level_of(self, x0: np.ndarray) -> int:
         """The level |x0| selects, without changing the state."""
-        return bisect.bisect_right(self._thresholds, float(np.linalg.norm(x0))) - 1
+        return bisect.bisect_right(self._thresholds, float(np.sqrt(x0.dot(x0)))) - 1

@@ -79,10 +79,7 @@ class DiscreteISM:
         self._d_hat = np.zeros(n)
         self.d_prev = np.zeros(n)
         self._u_prev = 0.0
-        self._started = False
-        self.s = 0.0
-        self.u_ism = 0.0
-        self.estimate_error = math.nan
+        self.reset(np.zeros(n))
 
     def reset(self, x0: np.ndarray) -> None:
         """Start of a run: no residual observed yet, so d_hat_0 = 0."""

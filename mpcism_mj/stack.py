@@ -9,7 +9,6 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 
@@ -113,7 +112,7 @@ def _build_event_triggered(
 
 
 # scheme name (config key ``scheme``) -> builder of (controller, MPC design)
-SCHEME_BUILDERS: dict[str, Callable[[Config, Parts], tuple[Any, MPCDesign]]] = {
+SCHEME_BUILDERS: dict[str, Callable[[Config, Parts], tuple[Controller, MPCDesign]]] = {
     "ism_mpc": _build_ism_mpc,
     "multirate": build_multirate,
     "event_triggered": _build_event_triggered,
