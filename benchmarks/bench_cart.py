@@ -31,9 +31,9 @@ import mujoco
 import numpy as np
 
 from mpcism_mj import config as config_mod
-from mpcism_mj.loop import simulate
-from mpcism_mj.mpc import LinearMPC
-from mpcism_mj.stack import build
+from mpcism_mj.control.mpc import LinearMPC
+from mpcism_mj.running.build import build
+from mpcism_mj.running.loop import simulate
 
 BACKENDS = ("daqp", "qrqp", "qpoases", "osqp", "proxqp", "highs")
 X0 = np.array([-2.2, 1.7])
@@ -93,8 +93,8 @@ def do_mpc_times(design, repeats: int) -> tuple[np.ndarray, float] | None:
         return None
     N = design.horizon
     reference = build_do_mpc(
-        design.A_d, design.B_d, design.Q, design.R, design.P, N, design.u_bar,
-        [design.x_bound(k) for k in range(1, N + 1)], design.terminal_H, design.terminal_h,
+        design.A_d, design.B_d, design.Q, design.R, design.P, N, design.u_bounds[0, 1],
+        [design.x_box(k)[1] for k in range(1, N + 1)], design.terminal_H, design.terminal_h,
         design.period,
     )  # fmt: skip
     first = float(np.asarray(reference.make_step(X0.reshape(-1, 1))).ravel()[0])

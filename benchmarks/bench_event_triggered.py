@@ -17,8 +17,8 @@ import mujoco
 import numpy as np
 
 from mpcism_mj import config as config_mod
-from mpcism_mj.loop import simulate
-from mpcism_mj.stack import build
+from mpcism_mj.running.build import build
+from mpcism_mj.running.loop import simulate
 
 CASES = (
     ("cart_event_triggered", []),

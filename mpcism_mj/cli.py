@@ -17,12 +17,13 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from mpcism_mj import config as config_mod
-from mpcism_mj import metrics as metrics_mod
-from mpcism_mj import reproduce, results
+from mpcism_mj import reproduce
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.loop import simulate
 from mpcism_mj.resources import shipped_names
-from mpcism_mj.stack import build
+from mpcism_mj.running import metrics as metrics_mod
+from mpcism_mj.running import results
+from mpcism_mj.running.build import build
+from mpcism_mj.running.loop import simulate
 
 
 class _Parser(argparse.ArgumentParser):

@@ -23,10 +23,11 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj import config as config_mod
-from mpcism_mj import metrics as metrics_mod
-from mpcism_mj import results
-from mpcism_mj.loop import Result, simulate
-from mpcism_mj.stack import Stack, build
+from mpcism_mj.running import metrics as metrics_mod
+from mpcism_mj.running import results
+from mpcism_mj.running.build import build
+from mpcism_mj.running.loop import Result, simulate
+from mpcism_mj.running.stack import Stack
 
 # (label, scheme, overrides): the file's multirate-only sections are dropped for 'ism_mpc'.
 VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
@@ -67,7 +68,7 @@ def period_residual(stack: Stack, result: Result) -> float:
     if len(x) < 2:
         return float("nan")
     d = stack.design
-    predicted = x[:-1] @ d.A_d.T + np.outer(u[:-1], d.B_d[:, 0])
+    predicted = x[:-1] @ d.A_d.T + u[:-1] @ d.B_d.T
     return float(np.linalg.norm(x[1:] - predicted, axis=1).max())
 
 
@@ -98,34 +99,41 @@ def table(rows: list[Row]) -> str:
 
 
 def figure(rows: list[Row], path: Path) -> Path:
-    """States of every variant on shared axes, then each variant's applied u."""
-    from mpcism_mj.plots import plt  # the package's headless (Agg) pyplot
+    """Every state of every variant on shared axes, then each variant's applied inputs."""
+    from mpcism_mj.running.plots import plt  # the package's headless (Agg) pyplot
 
-    fig, axes = plt.subplots(2 + len(rows), 1, figsize=(7, 2.0 * (2 + len(rows))), sharex=True)
+    stack = rows[0].stack
+    info, n = stack.info, stack.info.n
+    panels = n + len(rows)
+    fig, axes = plt.subplots(panels, 1, figsize=(8, 1.9 * panels), sharex=True,
+                             layout="constrained")  # fmt: skip
+    axes = np.atleast_1d(axes)
     for row in rows:
         t, x = row.result.trace["t"], row.result.trace["x"]
-        for j in range(2):
+        for j in range(n):
             axes[j].plot(t, x[:, j], lw=1.0, label=row.label)
-    x_max = rows[0].stack.x_max
-    for j in range(2):
-        for sign in (1, -1):
-            axes[j].axhline(sign * x_max[j], color="r", lw=0.8, ls=":")
-        axes[j].set_ylabel(f"$x_{j + 1}$")
+    for j in range(n):
+        for bound in stack.x_bounds[j]:
+            axes[j].axhline(bound, color="r", lw=0.8, ls=":")
+        axes[j].set_ylabel(f"{info.state_names[j]} [{info.state_units[j]}]", fontsize=8)
         axes[j].grid(alpha=0.3)
-    axes[0].legend(loc="lower right", fontsize=7)
-    u_max = rows[0].stack.u_max
-    for ax, row in zip(axes[2:], rows, strict=True):
+    axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
+    u_lo, u_hi = stack.u_bounds[:, 0].min(), stack.u_bounds[:, 1].max()
+    for ax, row in zip(axes[n:], rows, strict=True):
         tr = row.result.trace
-        ax.plot(tr["t"], tr["u"], "k-", lw=0.5, label=f"u, {row.label}")
-        ax.plot(tr["t"], tr["u_mpc"], color="tab:blue", lw=1.0, label="$u_{MPC}$")
-        for sign in (1, -1):
-            ax.axhline(sign * u_max, color="r", lw=0.8, ls=":")
-        ax.set_ylim(-1.1 * u_max, 1.1 * u_max)
-        ax.set_ylabel("u [N]")
-        ax.legend(loc="upper right", fontsize=7)
+        for j in range(tr["u"].shape[1]):
+            name = info.input_names[j]
+            ax.plot(tr["t"], tr["u"][:, j], lw=0.5, label=f"u[{name}]")
+            ax.plot(tr["t"], tr["u_mpc"][:, j], lw=1.2, label=f"u_MPC[{name}]")
+        for bound in (u_lo, u_hi):
+            ax.axhline(bound, color="r", lw=0.8, ls=":")
+        ax.set_ylim(1.1 * u_lo, 1.1 * u_hi)
+        ax.set_ylabel(f"u [{info.input_units[0]}]", fontsize=8)
+        ax.set_title(row.label, fontsize=8, loc="left")
+        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
         ax.grid(alpha=0.3)
     axes[-1].set_xlabel("t [s]")
-    fig.tight_layout()
+    fig.suptitle(f"{stack.config.name}: ISM variants, seed {stack.config.sim.seed}")
     fig.savefig(path, dpi=110)
     plt.close(fig)
     return path

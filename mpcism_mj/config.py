@@ -19,9 +19,10 @@ from pathlib import Path
 from typing import Any
 
 from mpcism_mj.errors import ConfigError
+from mpcism_mj.registry import SCENARIOS
+from mpcism_mj.registry import SCHEMES as SCHEME_REGISTRY
 from mpcism_mj.resources import controller_path
 
-SCHEMES = ("ism_mpc", "multirate", "event_triggered")
 # Sections only one scheme reads; setting them for another scheme is an error.
 SCHEME_SECTIONS = {
     "discrete_ism": "multirate",
@@ -30,11 +31,11 @@ SCHEME_SECTIONS = {
     "network": "event_triggered",
 }
 ISM_VARIANTS = ("sign", "boundary", "filtered")
-DISTURBANCE_KINDS = ("paper", "friction", "constant", "none")
 TERMINAL_SETS = ("polytope", "ellipsoid", "none")
 NOMINAL_INPUTS = ("total", "mpc")
 DELAY_KINDS = ("fixed", "uniform")
 QP_SOLVERS = ("daqp", "qrqp", "osqp", "qpoases", "proxqp", "highs")
+REFERENCE_KINDS = ("none", "setpoint", "step", "sinusoid", "min_jerk")
 
 
 def _positive(key: str, value: float) -> None:
@@ -61,12 +62,18 @@ class PlantConfig:
 
 @dataclass(frozen=True)
 class SimConfig:
-    """Run length [s], random seed, initial state x0 (n,) [m, m/s] and progress display."""
+    """Run length [s], random seed, initial state x0 (n,) [q, v] and progress display.
+
+    ``x0`` empty: the origin. An x0 outside the true state bounds is refused unless
+    ``allow_infeasible_x0`` (a run that starts violating its constraints says nothing about
+    the controller).
+    """
 
     duration: float = 10.0
     seed: int = 0
-    x0: tuple[float, ...] = (-2.2, 1.7)
+    x0: tuple[float, ...] = ()
     progress: bool = True
+    allow_infeasible_x0: bool = False
 
     def __post_init__(self) -> None:
         _positive("sim.duration", self.duration)
@@ -87,15 +94,19 @@ class RatesConfig:
 
 @dataclass(frozen=True)
 class ConstraintsConfig:
-    """True constraints (6)-(7): |x_j| <= x_max[j] (box), |u| <= u_max [N]."""
+    """True constraints (6)-(7), per state and per input.
 
-    x_max: tuple[float, ...] = (3.0, 3.0)
-    u_max: float = 2.0
+    States: ``x_min[j] <= x_j <= x_max[j]``; ``x_max`` empty takes the MJCF's ``jnt_range``
+    for the positions (velocities must then be bounded by the file); ``x_min`` empty is
+    -x_max. Inputs: ``u_min[j] <= u_j <= u_max[j]`` [N, N m], one value for every input or
+    one per input; empty takes the MJCF's ``actuator_ctrlrange``; ``u_min`` empty is
+    -u_max. The file may tighten the MJCF's limits, never loosen them.
+    """
 
-    def __post_init__(self) -> None:
-        for j, bound in enumerate(self.x_max):
-            _positive(f"constraints.x_max[{j}]", bound)
-        _positive("constraints.u_max", self.u_max)
+    x_max: tuple[float, ...] = ()
+    x_min: tuple[float, ...] = ()
+    u_max: tuple[float, ...] = ()
+    u_min: tuple[float, ...] = ()
 
 
 @dataclass(frozen=True)
@@ -107,8 +118,8 @@ class MPCConfig:
     """
 
     horizon: int = 3
-    Q: tuple[tuple[float, ...], ...] = ((1.0, 0.0), (0.0, 1.0))
-    R: tuple[tuple[float, ...], ...] = ((1.0,),)
+    Q: tuple[tuple[float, ...], ...] = ()  # empty: identity (n, n)
+    R: tuple[tuple[float, ...], ...] = ()  # empty: identity (m, m)
     solver: str = "daqp"
     terminal: str = "polytope"
     tighten: bool = True
@@ -127,27 +138,33 @@ class MPCConfig:
         _one_of("mpc.solver", self.solver, QP_SOLVERS)
         _one_of("mpc.terminal", self.terminal, TERMINAL_SETS)
         for key, matrix in (("mpc.Q", self.Q), ("mpc.R", self.R)):
-            if any(len(row) != len(matrix) for row in matrix):
+            if matrix and any(len(row) != len(matrix) for row in matrix):
                 raise ConfigError(f"{key} must be a square matrix (list of rows), got {matrix}")
 
 
 @dataclass(frozen=True)
 class ISMConfig:
-    """Continuous-time ISM (10)-(13): u_ISM = -Umax sgn(Sigma), Sigma = G x - phi.
+    """Continuous-time ISM (10)-(13): u_ISM = -Umax sgn((G B)^-1 Sigma), Sigma = G x - phi.
 
-    ``variant``: 'sign' (13), 'boundary' (sat(Sigma/delta)), 'filtered' (first-order filter
-    of the sign with time constant ``filter_tau`` [s], the equivalent control).
+    ``Umax`` [N, N m]: one value for every input or one per input. ``G`` (m, n): the sliding
+    rows, a list of m rows (or, for one input, one row as a flat list); empty: G = B' (the
+    choice that does not amplify unmatched terms). ``variant``: 'sign' (13), 'boundary'
+    (sat(Sigma/delta)), 'filtered' (first-order filter of the sign with time constant
+    ``filter_tau`` [s], the equivalent control).
     """
 
     enabled: bool = True
-    Umax: float = 1.0
-    G: tuple[float, ...] = (1.0, 1.0)
+    Umax: tuple[float, ...] = (1.0,)
+    G: tuple[Any, ...] = ()
     variant: str = "sign"
     delta: float = 0.01
     filter_tau: float = 0.005
 
     def __post_init__(self) -> None:
-        _positive("ism.Umax", self.Umax)
+        for j, value in enumerate(self.Umax):
+            _positive(f"ism.Umax[{j}]" if len(self.Umax) > 1 else "ism.Umax", value)
+        if not self.Umax:
+            raise ConfigError("ism.Umax must be a number or a list of numbers, got []")
         _one_of("ism.variant", self.variant, ISM_VARIANTS)
         _positive("ism.delta", self.delta)
         _positive("ism.filter_tau", self.filter_tau)
@@ -155,40 +172,62 @@ class ISMConfig:
 
 @dataclass(frozen=True)
 class DisturbanceConfig:
-    """What the controller does not know.
+    """What the controller does not know (``mpcism_mj.plant.disturbances``).
 
-    'paper': matched w_m = matched_amplitude * sin(x2) [N] as a generalized force, and
-    unmatched |w_u| <= unmatched_bound [m/s] added to the position derivative, uniform
-    random per physics step from ``sim.seed``. 'friction': Coulomb friction
-    (MuJoCo ``frictionloss`` [N]) as the matched disturbance, plus the same unmatched term.
-    'constant': a constant matched force w_m = matched_amplitude [N], plus the same unmatched
-    term. 'none': the plant is the nominal model.
+    ``kind``: a registered disturbance kind ('paper': matched w_m_j = matched_amplitude_j *
+    sin(v_j) as a generalized force through the actuation; 'friction': MuJoCo Coulomb
+    friction ``frictionloss`` [N, N m] per joint as the matched disturbance; 'constant': a
+    constant matched force w_m = matched_amplitude; 'none'). Every kind but 'none' adds the
+    unmatched |w_u| <= unmatched_bound [m/s, rad/s] on each position derivative, uniform
+    random per physics step from ``sim.seed``. ``damping`` [N s/m, N m s/rad] is extra
+    viscous damping on the joints, in the plant only. Each value: one for every channel or
+    one per channel.
     """
 
     kind: str = "paper"
-    matched_amplitude: float = 1.0
-    unmatched_bound: float = 0.02
-    frictionloss: float = 0.3
+    matched_amplitude: tuple[float, ...] = (1.0,)
+    unmatched_bound: tuple[float, ...] = (0.02,)
+    frictionloss: tuple[float, ...] = (0.3,)
+    damping: tuple[float, ...] = (0.0,)
 
     def __post_init__(self) -> None:
-        _one_of("disturbance.kind", self.kind, DISTURBANCE_KINDS)
-        _nonnegative("disturbance.matched_amplitude", self.matched_amplitude)
-        _nonnegative("disturbance.unmatched_bound", self.unmatched_bound)
-        _nonnegative("disturbance.frictionloss", self.frictionloss)
+        for key in ("matched_amplitude", "unmatched_bound", "frictionloss", "damping"):
+            values = getattr(self, key)
+            if not values:
+                raise ConfigError(f"disturbance.{key} must be a number or a list, got []")
+            for value in values:
+                _nonnegative(f"disturbance.{key}", value)
 
-    @property
-    def matched_bound(self) -> float:
-        """Bound of |w_m| [N] for the scenario."""
-        return {
-            "paper": self.matched_amplitude,
-            "friction": self.frictionloss,
-            "constant": self.matched_amplitude,
-        }.get(self.kind, 0.0)
 
-    @property
-    def unmatched(self) -> float:
-        """Bound of |w_u| [m/s] for the scenario."""
-        return 0.0 if self.kind == "none" else self.unmatched_bound
+@dataclass(frozen=True)
+class ReferenceConfig:
+    """The reference the MPC tracks (regulation to the origin when ``kind = 'none'``).
+
+    Values are per state (n entries) or per position (nq entries, velocities then follow):
+    'setpoint': x_ref = ``value``; 'step': ``initial`` (default 0) until ``start`` [s], then
+    ``value``; 'sinusoid': q_ref = ``offset`` + ``amplitude`` sin(2 pi ``frequency`` t +
+    ``phase``) per position (frequency [Hz], phase [rad]), v_ref its derivative;
+    'min_jerk': point to point from ``initial`` (default: the positions of sim.x0) to ``value``
+    over [``start``, ``start`` + ``duration``], q = q0 + (q1 - q0)(10 s^3 - 15 s^4 + 6 s^5),
+    v_ref its derivative. The MPC's input reference is the nominal input that holds x_ref.
+    """
+
+    kind: str = "none"
+    value: tuple[float, ...] = ()
+    initial: tuple[float, ...] = ()
+    start: float = 0.0
+    duration: float = 1.0
+    amplitude: tuple[float, ...] = ()
+    frequency: tuple[float, ...] = ()
+    phase: tuple[float, ...] = ()
+    offset: tuple[float, ...] = ()
+
+    def __post_init__(self) -> None:
+        _one_of("reference.kind", self.kind, REFERENCE_KINDS)
+        _nonnegative("reference.start", self.start)
+        _positive("reference.duration", self.duration)
+        for j, f in enumerate(self.frequency):
+            _nonnegative(f"reference.frequency[{j}]", f)
 
 
 @dataclass(frozen=True)
@@ -224,26 +263,28 @@ class AllocationConfig:
 
     def __post_init__(self) -> None:
         for j, row in enumerate(self.table):
-            if len(row) != 2:
+            if len(row) < 2 or (j and len(row) != len(self.table[0])):
                 raise ConfigError(
-                    f"allocation.table[{j}] must be [threshold, U_ism], got {list(row)}"
+                    f"allocation.table[{j}] must be [threshold, U_ism] or [threshold, U_1, ..., "
+                    f"U_m] like the other rows, got {list(row)}"
                 )
-            r, u_ism = row
-            if u_ism < 0:
-                raise ConfigError(f"allocation.table[{j}]: U_ism must be >= 0, got {u_ism}")
+            r, levels = row[0], row[1:]
+            if min(levels) < 0:
+                raise ConfigError(f"allocation.table[{j}]: U_ism must be >= 0, got {min(levels)}")
             if j == 0 and r != 0:
                 raise ConfigError(f"allocation.table[0]: the first threshold must be 0, got {r}")
             if j > 0:
-                r_prev, u_prev = self.table[j - 1]
+                r_prev, prev = self.table[j - 1][0], self.table[j - 1][1:]
                 if r <= r_prev:
                     raise ConfigError(
                         f"allocation.table[{j}]: thresholds must increase, got {r} after {r_prev}"
                     )
-                if u_ism > u_prev:
-                    raise ConfigError(
-                        f"allocation.table[{j}]: U_ism must not increase with |x| (monotone "
-                        f"non-increasing), got {u_ism} after {u_prev}"
-                    )
+                for u_ism, u_prev in zip(levels, prev, strict=True):
+                    if u_ism > u_prev:
+                        raise ConfigError(
+                            f"allocation.table[{j}]: U_ism must not increase with |x| (monotone "
+                            f"non-increasing), got {u_ism} after {u_prev}"
+                        )
 
 
 @dataclass(frozen=True)
@@ -319,6 +360,7 @@ class Config:
     mpc: MPCConfig = field(default_factory=MPCConfig)
     ism: ISMConfig = field(default_factory=ISMConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     discrete_ism: DiscreteISMConfig = field(default_factory=DiscreteISMConfig)
     allocation: AllocationConfig = field(default_factory=AllocationConfig)
     trigger: TriggerConfig = field(default_factory=TriggerConfig)
@@ -327,29 +369,10 @@ class Config:
     source: Path | None = field(default=None, compare=False)
 
     def __post_init__(self) -> None:
-        _one_of("scheme", self.scheme, SCHEMES)
-        if self.ism.enabled and self.ism.Umax >= self.constraints.u_max:
+        if self.scheme not in SCHEME_REGISTRY:
             raise ConfigError(
-                f"ism.Umax must be < constraints.u_max ({self.constraints.u_max}), "
-                f"got {self.ism.Umax}: the MPC would have no input left (18)"
+                f"scheme must be one of {SCHEME_REGISTRY.names()}, got '{self.scheme}'"
             )
-        n = len(self.constraints.x_max)
-        for key, size in (("sim.x0", len(self.sim.x0)), ("ism.G", len(self.ism.G))):
-            if size != n:
-                raise ConfigError(f"{key} must have {n} entries (one per state), got {size}")
-        if len(self.mpc.Q) != n:
-            raise ConfigError(f"mpc.Q must be {n}x{n}, got {len(self.mpc.Q)} rows")
-        if self.discrete_ism.C and len(self.discrete_ism.C) != n:
-            raise ConfigError(
-                f"discrete_ism.C must have {n} entries (one per state), "
-                f"got {len(self.discrete_ism.C)}"
-            )
-        for j, (_, u_ism) in enumerate(self.allocation.table):
-            if u_ism >= self.constraints.u_max:
-                raise ConfigError(
-                    f"allocation.table[{j}]: U_ism must be in [0, constraints.u_max) = "
-                    f"[0, {self.constraints.u_max}), got {u_ism}: the MPC would have no input left"
-                )
         for section, scheme in SCHEME_SECTIONS.items():  # settings that would be ignored
             if self.scheme == scheme:
                 continue
@@ -393,11 +416,35 @@ def _describe(tp: Any) -> str:
     )
 
 
+def _number(key: str, value: Any) -> float:
+    if not isinstance(value, int | float) or isinstance(value, bool):
+        raise ConfigError(f"{key} must be a number, got {value!r}")
+    if not math.isfinite(value):
+        raise ConfigError(f"{key} must be a finite number, got {value!r}")
+    return float(value)
+
+
 def _coerce(key: str, value: Any, tp: Any) -> Any:
-    """Check ``value`` against the annotated type ``tp``; return it in that type."""
+    """Check ``value`` against the annotated type ``tp``; return it in that type.
+
+    A number where a list of numbers is expected is a one-entry list (a per-channel value
+    given once for every channel); ``tuple[Any, ...]`` is a matrix given as a list of rows,
+    or as one row.
+    """
     origin = typing.get_origin(tp)
     if origin is tuple:
         inner = typing.get_args(tp)[0]
+        if inner is Any:
+            if not isinstance(value, list):
+                raise ConfigError(f"{key} must be a list of numbers or of rows, got {value!r}")
+            if all(isinstance(v, list) for v in value) and value:
+                return tuple(
+                    tuple(_number(f"{key}[{i}][{j}]", x) for j, x in enumerate(row))
+                    for i, row in enumerate(value)
+                )
+            return tuple(_number(f"{key}[{i}]", v) for i, v in enumerate(value))
+        if inner is float and isinstance(value, int | float) and not isinstance(value, bool):
+            return (_number(key, value),)
         if not isinstance(value, list):
             raise ConfigError(f"{key} must be {_describe(tp)}, got {value!r}")
         return tuple(_coerce(f"{key}[{i}]", v, inner) for i, v in enumerate(value))
@@ -432,6 +479,7 @@ def _build_section(section: str, cls: type, table: Any) -> Any:
 def from_dict(raw: dict[str, Any], name: str = "config", source: Path | None = None) -> Config:
     """Validate raw TOML tables into a ``Config``."""
     sections = _section_classes()
+    raw = with_scenario(raw)
     kwargs: dict[str, Any] = {}
     for key, value in raw.items():
         if key == "scheme":
@@ -442,6 +490,25 @@ def from_dict(raw: dict[str, Any], name: str = "config", source: Path | None = N
             valid = ["scheme", *sorted(sections)]
             raise ConfigError(f"unknown key '{key}'. Valid top-level keys: {valid}")
     return Config(**kwargs, name=name, source=source)
+
+
+def with_scenario(raw: dict[str, Any]) -> dict[str, Any]:
+    """``raw`` with the plant's default scenario filled in where the file is silent.
+
+    The defaults of a shipped plant (``mpcism_mj.plant.scenarios``: the cart's are the
+    paper's Sec. 7 values) are registered by its MJCF name; a file's own values win.
+    """
+    plant = raw.get("plant", {})
+    model = plant.get("model", PlantConfig.model) if isinstance(plant, dict) else None
+    if not isinstance(model, str) or model not in SCENARIOS:
+        return raw
+    out = {k: dict(v) if isinstance(v, dict) else v for k, v in raw.items()}
+    for dotted, value in SCENARIOS.get(model).items():
+        section, key = dotted.split(".")
+        table = out.setdefault(section, {})
+        if isinstance(table, dict):
+            table.setdefault(key, value)
+    return out
 
 
 def parse_override(text: str) -> tuple[list[str], Any]:
@@ -482,6 +549,10 @@ def read_toml(path: Path) -> dict[str, Any]:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: malformed TOML: {exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(
+            f"{path}: not UTF-8 text (byte {exc.start}): a TOML file is UTF-8"
+        ) from None
     except OSError as exc:
         raise ConfigError(f"{path}: cannot read: {exc.strerror}") from None
 

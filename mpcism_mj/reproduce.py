@@ -18,11 +18,12 @@ import casadi as ca
 import numpy as np
 
 from mpcism_mj import config as config_mod
-from mpcism_mj import metrics as metrics_mod
-from mpcism_mj import results
-from mpcism_mj.loop import Result, simulate
 from mpcism_mj.nominal import zoh
-from mpcism_mj.stack import Stack, build
+from mpcism_mj.running import metrics as metrics_mod
+from mpcism_mj.running import results
+from mpcism_mj.running.build import build
+from mpcism_mj.running.loop import Result, simulate
+from mpcism_mj.running.stack import Stack
 
 CONFIG = "cart_event_triggered"
 ROWS = ("on", "off")
@@ -158,7 +159,10 @@ def table1(
         rows[name] = _row(stack, result, metrics)
     # u alone (|u| <= u_bar), and u plus the largest matched disturbance helping it.
     cfg, d = configs["on"], stacks["on"].design
-    forces = (cfg.constraints.u_max, cfg.constraints.u_max + cfg.disturbance.matched_bound)
+    stack_on = stacks["on"]
+    u_max = float(stack_on.u_bounds[0, 1])
+    matched = float(stack_on.plant.disturbances.bounds(1, 1).matched[0])
+    forces = (u_max, u_max + matched)
     bounds = {
         f: min_x_rms(d.A_c, d.B_c, stacks["on"].x0, f, cfg.sim.duration, 0.01) for f in forces
     }

@@ -3,13 +3,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpcism_mj.mpc import MPCDesign, design_mpc
+from mpcism_mj.control.mpc import MPCDesign, design_mpc
 from mpcism_mj.nominal import NominalModel
 from mpcism_mj.resources import model_path
 
 DATA = Path(__file__).parent / "data"
 CART = model_path("cart_spring_damper")
 X0 = np.array([-2.2, 1.7])
+# |u_MPC| <= 1 (u_bar - U_max), |x_i| <= 3: the paper's boxes as (rows, [lo, hi]).
+U_BOX = np.array([[-1.0, 1.0]])
+X_BOX = np.array([[-3.0, 3.0], [-3.0, 3.0]])
 
 
 @pytest.fixture(scope="session")
@@ -21,6 +24,5 @@ def cart_nominal() -> NominalModel:
 def design(cart_nominal) -> MPCDesign:
     """The paper's FHOCP: T = 0.2 s, Q = I, R = 1, N = 3, u_bar_MPC = 1, |x| <= 3, gamma 0.004."""
     return design_mpc(
-        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, 1.0,
-        np.array([3.0, 3.0]), 0.004,
+        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, U_BOX, X_BOX, 0.004,
     )  # fmt: skip

@@ -6,8 +6,8 @@ import pytest
 
 from mpcism_mj import config, run
 from mpcism_mj.cli import main
-from mpcism_mj.mpc import tightening_radii
-from mpcism_mj.stack import build
+from mpcism_mj.control.mpc import tightening_radii
+from mpcism_mj.running.build import build
 
 
 @pytest.fixture(scope="module")
@@ -20,14 +20,14 @@ def test_level_is_the_last_row_whose_threshold_is_below_the_state_norm(paper_sta
     for x, level in (([0.1, 0.0], 0), ([0.0, -0.999], 0), ([1.0, 0.0], 1), ([1.2, 1.2], 1),
                      ([0.0, 2.0], 2), ([-2.2, 1.7], 2)):  # fmt: skip
         assert mpc.select(np.array(x)) == level
-    assert [lv.U_ism for lv in mpc.levels] == [1.5, 1.2, 0.5]
+    assert [float(lv.U_ism[0]) for lv in mpc.levels] == [1.5, 1.2, 0.5]
 
 
 def test_each_level_has_its_input_bound_and_the_radii_of_its_gamma(paper_stack):
     levels = paper_stack.controller.mpc.levels
     residual_gamma = [lv.gamma for lv in levels]
     for lv in levels:
-        assert lv.design.u_bar == pytest.approx(2.0 - lv.U_ism)
+        assert lv.design.u_bounds[0, 1] == pytest.approx(2.0 - lv.U_ism[0])
         np.testing.assert_allclose(
             lv.design.radii, tightening_radii(lv.gamma, lv.design.lipschitz, 3)
         )
@@ -36,7 +36,7 @@ def test_each_level_has_its_input_bound_and_the_radii_of_its_gamma(paper_stack):
 
 
 def test_residual_bound_formula_on_the_cart(paper_stack):
-    from mpcism_mj.allocation import derived_delta, residual_design
+    from mpcism_mj.control.allocation import derived_delta, residual_design
 
     nominal, dt = paper_stack.nominal, paper_stack.schedule.dt
     x_max = np.array([3.0, 3.0])
@@ -88,7 +88,7 @@ def test_an_infeasible_level_is_retried_with_less_ism(paper_stack):
     assert mpc.select(x) == 0
     solution = mpc.solve(x)
     assert mpc.used == 1 and mpc.retries == 1
-    assert mpc.design.u_bar == 2.0
+    assert mpc.design.u_bounds[0, 1] == 2.0
     assert np.abs(solution.plan).max() <= 2.0 + 1e-9
 
 
@@ -135,7 +135,7 @@ def test_monitor_flags_an_mpc_tightened_for_too_small_a_gamma():
         (["--set", "allocation.table=[[0.5, 1.0]]"],
          "allocation.table[0]: the first threshold must be 0, got 0.5"),
         (["--set", "allocation.table=[[0.0, 1.0, 2.0]]"],
-         "allocation.table[0] must be [threshold, U_ism]"),
+         "allocation.table[0] must give 1 or 1 U_ism values, got 2"),
         (["--set", "discrete_ism.estimate=1"], "discrete_ism.estimate must be true or false"),
         (["--set", "ism.Umax=2.5", "--set", "allocation.table=[]"],
          "ism.Umax must be < constraints.u_max"),
@@ -153,8 +153,8 @@ def test_bad_multirate_input_is_one_line_exit_2(tmp_path, capsys, args, message)
 
 def test_ism_umax_caps_every_allocation_level():
     stack = build(config.load("cart_multirate", ["ism.Umax=1.0"]))
-    assert [lv.U_ism for lv in stack.controller.mpc.levels] == [1.0, 1.0, 0.5]
-    assert [lv.design.u_bar for lv in stack.controller.mpc.levels] == [1.0, 1.0, 1.5]
+    assert [float(lv.U_ism[0]) for lv in stack.controller.mpc.levels] == [1.0, 1.0, 0.5]
+    assert [lv.design.u_bounds[0, 1] for lv in stack.controller.mpc.levels] == [1.0, 1.0, 1.5]
 
 
 @pytest.mark.parametrize("seed", range(3, 11))

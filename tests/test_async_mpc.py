@@ -5,8 +5,8 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from mpcism_mj.control.mpc import LinearMPC
 from mpcism_mj.errors import SolverError
-from mpcism_mj.mpc import LinearMPC
 from mpcism_mj.nominal import zoh
 
 
@@ -21,8 +21,8 @@ def _multiple_shooting(design, x0, first_period):
     for k in range(N):
         A, B = (A0, B0) if k == 0 else (d.A_d, d.B_d)
         opti.subject_to(X[:, k + 1] == A @ X[:, k] + B @ U[:, k])
-        opti.subject_to(opti.bounded(-d.u_bar, U[:, k], d.u_bar))
-        bound = d.x_bound(k + 1)
+        opti.subject_to(opti.bounded(-d.u_bounds[0, 1], U[:, k], d.u_bounds[0, 1]))
+        bound = d.x_box(k + 1)[1]
         opti.subject_to(opti.bounded(-bound, X[:, k + 1], bound))
         cost += ca.bilin(d.Q, X[:, k]) + ca.bilin(d.R, U[:, k])
     opti.subject_to(d.terminal_H @ X[:, N] <= d.terminal_h)

@@ -48,8 +48,10 @@ def test_an_infeasible_start_falls_back_and_is_counted():
     with pytest.warns(RuntimeWarning, match="MPC solve failed"):
         _, _, m = run("cart_ism_mpc", ["sim.x0=[2.9, 2.9]", "sim.duration=2.0"])
     assert m["mpc_fallbacks"] >= 1
-    assert m["status"] == "ok"
     assert m["n_mpc_solves"] == 11
+    # From there no input keeps x1 <= 3: the run says so in its status, with the count.
+    assert m["status"] == "constraint_violated"
+    assert m["state_violation_steps"] > 0 and m["max_state_violation"] > 0
 
 
 def test_residual_monitor_holds_on_the_paper_run_and_flags_a_slow_ism():

@@ -6,7 +6,7 @@ import pytest
 
 from mpcism_mj import run
 from mpcism_mj.compare import period_residual
-from mpcism_mj.discrete_ism import DiscreteISM, LinearNominalMap
+from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
 from mpcism_mj.errors import ConfigError
 from tests.conftest import X0
 
@@ -21,7 +21,7 @@ CONSTANT = [
 def _exact_plant_run(cart_nominal, estimate: bool, steps: int = 60, mpc_every: int = 20):
     """The discrete ISM on an exact discrete plant x+ = A_d x + B_d (u + D), u_MPC = -0.2."""
     nominal_map = LinearNominalMap(cart_nominal.A, cart_nominal.B0, TAU)
-    ism = DiscreteISM(nominal_map, np.array([0.0, 1.0]), estimate, u_bar=2.0)
+    ism = DiscreteISM(nominal_map, np.array([0.0, 1.0]), estimate, np.array([[-2.0, 2.0]]))
     A_d, B_d = nominal_map.A_d, nominal_map.B_d[:, 0]
     x = X0.copy()
     ism.reset(x)
@@ -29,8 +29,8 @@ def _exact_plant_run(cart_nominal, estimate: bool, steps: int = 60, mpc_every: i
     for t in range(steps):
         if t % mpc_every == 0:
             ism.reset_prediction(x)
-        u = -0.2 + ism.update(x, -0.2, 1.0)
-        s.append(ism.s)
+        u = -0.2 + ism.update(x, np.array([-0.2]), np.array([1.0]))[0]
+        s.append(ism.s[0])
         x = A_d @ x + B_d * (u + D)
     return np.array(s), float(ism.CB)
 
@@ -92,10 +92,12 @@ def test_discrete_ism_chatters_far_less_than_the_sign_ism_at_the_same_period():
 def test_c_b_d_singular_is_a_config_error(cart_nominal):
     nominal_map = LinearNominalMap(cart_nominal.A, cart_nominal.B0, TAU)
     with pytest.raises(ConfigError, match=r"discrete_ism\.C: C B_d = 0 is singular"):
-        DiscreteISM(nominal_map, np.array([0.0, 0.0]), True, 2.0)
+        DiscreteISM(nominal_map, np.array([0.0, 0.0]), True, np.array([[-2.0, 2.0]]))
     B_d = nominal_map.B_d[:, 0]
     with pytest.raises(ConfigError, match=r"discrete_ism\.C: C B_d = .* is singular"):
-        DiscreteISM(nominal_map, np.array([B_d[1], -B_d[0]]), True, 2.0)  # C orthogonal to B_d
+        DiscreteISM(
+            nominal_map, np.array([B_d[1], -B_d[0]]), True, np.array([[-2.0, 2.0]])
+        )  # C orthogonal to B_d
 
 
 def test_same_seed_same_multirate_trace():

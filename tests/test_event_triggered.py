@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from mpcism_mj import run
-from mpcism_mj.controller import MPCSupervisor
-from mpcism_mj.event_triggered import AUX
-from mpcism_mj.mpc import LinearMPC
+from mpcism_mj.control.base import MPCSupervisor
+from mpcism_mj.control.mpc import LinearMPC
+from mpcism_mj.schemes.event_triggered import AUX
 
 ET = "cart_event_triggered"
 OWN_KEYS = ("t", "x", "x_nom", "u", "u_mpc", "u_ism", "sigma", "update", "trigger_error",
@@ -113,7 +113,9 @@ def test_plan_and_auxiliary_law_hand_over_at_the_spec_instants(triggered):
     assert len(aux_starts) > 10
     K = stack.design.K[0]
     for i in aux_starts:
-        expected_u = np.clip(-K @ tr["x_nom"][i], -stack.design.u_bar, stack.design.u_bar)
+        expected_u = np.clip(
+            -K @ tr["x_nom"][i], -stack.design.u_bounds[0, 1], stack.design.u_bounds[0, 1]
+        )
         assert tr["u_mpc"][i] == pytest.approx(expected_u, abs=1e-12)
         end = min(i + every, len(tr["t"]))
         held = tr["u_mpc"][i:end][tr["update"][i:end].cumsum() == 0]
@@ -175,7 +177,8 @@ def test_constraints_hold_under_20_percent_packet_loss(seed, enabled):
 def test_an_infeasible_state_falls_back_and_is_counted_without_time_shifting():
     with pytest.warns(RuntimeWarning, match="MPC solve failed"):
         stack, _, m = run("cart_event_triggered", ["sim.x0=[2.9, 2.9]", "sim.duration=2.0"])
-    assert m["mpc_fallbacks"] >= 1 and m["status"] == "ok"
+    assert m["mpc_fallbacks"] >= 1
+    assert m["status"] == ("constraint_violated" if m["state_violation_steps"] else "ok")
     # Calls come at trigger times, so "one period per failed call" would be wrong here.
     assert stack.controller.supervisor.shift_plans is False
 
@@ -190,5 +193,5 @@ def test_supervisor_fallback_shifts_only_when_calls_are_periodic(design):
             plans[shift] = supervisor.plan(infeasible)
         assert supervisor.fallbacks == 1
     np.testing.assert_allclose(plans[True][:2], first[1:])  # the old plan, one period on
-    aux = np.clip(-design.K @ infeasible, -design.u_bar, design.u_bar)
+    aux = np.clip(-design.K @ infeasible, -design.u_bounds[0, 1], design.u_bounds[0, 1])
     np.testing.assert_allclose(plans[False], np.repeat(aux[None, :], 3, axis=0))

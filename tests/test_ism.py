@@ -4,16 +4,16 @@ import numpy as np
 import pytest
 
 from mpcism_mj import run
+from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.ism import ContinuousISM
 from tests.conftest import X0
 
 
 def test_sigma_is_zero_at_t0(cart_nominal):
     ism = ContinuousISM(cart_nominal.A, cart_nominal.B0, np.array([1.0, 1.0]), 1.0, 5e-4)
     ism.reset(X0)
-    assert ism.update(X0, 0.3) == 0.0
-    assert ism.sigma == 0.0
+    assert ism.update(X0, np.array([0.3]))[0] == 0.0
+    assert ism.sigma[0] == 0.0
 
 
 def test_sigma_is_zero_at_t0_in_a_closed_loop_run():
@@ -29,9 +29,9 @@ def test_singular_g_b_is_a_clear_error(cart_nominal):
 def test_sign_law_opposes_sigma(cart_nominal):
     ism = ContinuousISM(cart_nominal.A, cart_nominal.B0, np.array([1.0, 1.0]), 1.0, 5e-4)
     ism.reset(X0)
-    assert ism.update(X0 + np.array([0.0, 0.01]), 0.0) == -1.0
+    assert ism.update(X0 + np.array([0.0, 0.01]), np.zeros(1))[0] == -1.0
     ism.reset(X0)
-    assert ism.update(X0 - np.array([0.0, 0.01]), 0.0) == 1.0
+    assert ism.update(X0 - np.array([0.0, 0.01]), np.zeros(1))[0] == 1.0
 
 
 def test_ism_keeps_the_plant_on_the_nominal_trajectory():

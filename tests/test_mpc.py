@@ -3,9 +3,9 @@
 import numpy as np
 import pytest
 
+from mpcism_mj.control.mpc import LinearMPC, design_mpc, maximal_admissible_set, tightening_radii
 from mpcism_mj.errors import SolverError
-from mpcism_mj.mpc import LinearMPC, design_mpc, maximal_admissible_set, tightening_radii
-from tests.conftest import X0
+from tests.conftest import U_BOX, X0, X_BOX
 
 
 def test_dare_and_lqr_reproduce_33_34(design):
@@ -23,7 +23,7 @@ def test_first_move_at_x0_is_the_unconstrained_lqr_move(design):
 def test_backends_agree_on_an_active_constrained_problem(design, solver):
     x = np.array([-2.8, 0.5])  # the input bound is active over two steps
     reference = LinearMPC(design, "daqp").solve(x).plan
-    assert np.abs(reference).max() == pytest.approx(design.u_bar, abs=1e-9)
+    assert np.abs(reference).max() == pytest.approx(design.u_bounds[0, 1], abs=1e-9)
     np.testing.assert_allclose(LinearMPC(design, solver).solve(x).plan, reference, atol=1e-5)
 
 
@@ -44,8 +44,8 @@ def test_terminal_polytope_is_invariant_and_admissible(design):
     assert len(inside) > 1000
     nxt = inside @ A_K.T
     assert (nxt @ H.T <= h + 1e-9).all(), "A_K maps the terminal set into itself"
-    assert (np.abs(inside @ design.K.T) <= design.u_bar + 1e-9).all()
-    assert (np.abs(inside) <= design.x_bound(3) + 1e-9).all()
+    assert (np.abs(inside @ design.K.T) <= design.u_bounds[0, 1] + 1e-9).all()
+    assert (np.abs(inside) <= design.x_box(3)[1] + 1e-9).all()
 
 
 def test_maximal_admissible_set_of_a_contraction_is_the_constraint_set():
@@ -66,13 +66,13 @@ def test_shorter_first_step_changes_the_plan(design):
     full = mpc.solve(X0).plan
     short = mpc.solve(X0, first_period=0.05).plan
     assert not np.allclose(full, short)
-    assert np.abs(short).max() <= design.u_bar + 1e-9
+    assert np.abs(short).max() <= design.u_bounds[0, 1] + 1e-9
 
 
 def _ellipsoid_design(cart_nominal, horizon):
     return design_mpc(
-        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), horizon, 1.0,
-        np.array([3.0, 3.0]), 0.004, terminal="ellipsoid",
+        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), horizon, U_BOX, X_BOX, 0.004,
+        terminal="ellipsoid",
     )  # fmt: skip
 
 
@@ -86,7 +86,7 @@ def test_ellipsoid_19_makes_the_papers_problem_infeasible_at_x0(cart_nominal):
     solution = LinearMPC(design).solve(X0)
     x_N = solution.predicted[-1]
     assert x_N @ design.P @ x_N <= design.rho_f + 1e-6
-    assert np.abs(solution.plan).max() <= design.u_bar + 1e-8
+    assert np.abs(solution.plan).max() <= design.u_bounds[0, 1] + 1e-8
 
 
 def test_polytope_terminal_set_contains_the_ellipsoid(design):
@@ -101,8 +101,8 @@ def test_polytope_terminal_set_contains_the_ellipsoid(design):
 
 def test_without_a_terminal_set_the_qp_has_only_the_stage_constraints(cart_nominal):
     design = design_mpc(
-        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, 1.0,
-        np.array([3.0, 3.0]), 0.004, terminal="none",
+        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, U_BOX, X_BOX, 0.004,
+        terminal="none",
     )  # fmt: skip
     assert design.terminal_H.shape == (0, 2)
     # From x = [2.5, 0.3] the terminal polytope (|K x_3| <= 1) cannot be reached in three
@@ -110,10 +110,9 @@ def test_without_a_terminal_set_the_qp_has_only_the_stage_constraints(cart_nomin
     x = np.array([2.5, 0.3])
     with pytest.raises(SolverError):
         LinearMPC(design_mpc(
-            cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, 1.0,
-            np.array([3.0, 3.0]), 0.004,
+            cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, U_BOX, X_BOX, 0.004,
         )).solve(x)  # fmt: skip
     solution = LinearMPC(design, "daqp").solve(x)
     for k in range(1, 4):
-        assert (np.abs(solution.predicted[k]) <= design.x_bound(k) + 1e-9).all()
+        assert (np.abs(solution.predicted[k]) <= design.x_box(k)[1] + 1e-9).all()
     np.testing.assert_allclose(solution.plan.ravel(), [-1.0, -1.0, -1.0], atol=1e-9)

@@ -1,13 +1,15 @@
 """The network links and what the plant side does when packets are late or lost."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
 from mpcism_mj import config, run
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.event_triggered import AUX, SmartActuator, SmartSensor
-from mpcism_mj.network import NEVER, Channel, delay_steps
-from mpcism_mj.stack import build
+from mpcism_mj.running.build import build
+from mpcism_mj.schemes.event_triggered import AUX, SmartActuator, SmartSensor2
+from mpcism_mj.schemes.network import NEVER, Channel, delay_steps
 
 ET = "cart_event_triggered"
 
@@ -66,7 +68,9 @@ def test_the_network_stream_leaves_the_plants_disturbances_alone():
     ideal = build(config.load(ET))
     lossy = build(config.load(ET, ["network.state_loss=0.5", "network.delay='uniform'",
                                    "network.plan_delay_max=0.01"]))  # fmt: skip
-    np.testing.assert_array_equal(ideal.plant.unmatched_steps, lossy.plant.unmatched_steps)
+    noise = [next(d.steps for d in s.plant.disturbances.items if d.name == "unmatched")
+             for s in (ideal, lossy)]  # fmt: skip
+    np.testing.assert_array_equal(noise[0], noise[1])
 
 
 def test_delayed_plan_is_entered_at_the_element_that_covers_its_arrival():
@@ -130,37 +134,46 @@ def test_random_network_is_reproducible_from_the_seed():
 
 
 def test_actuator_enters_a_late_plan_at_the_right_element_or_the_auxiliary_law():
-    act = SmartActuator(np.array([[0.5, 1.0]]), 1.0, 3, 400)
-    act.start(0.2, -0.1)  # no plan yet: the auxiliary law on x_hat(0), held to t = T
+    design = SimpleNamespace(K=np.array([[0.5, 1.0]]), u_bounds=np.array([[-1.0, 1.0]]), horizon=3)
+    act = SmartActuator(design, 400)
+
+    def copy(c1, c2):  # the sensor's confirmed copy, which the actuator reads
+        return SimpleNamespace(c1=c1, c2=c2)
+
+    act.start(copy(0.2, -0.1))  # no plan yet: the auxiliary law on x_hat(0), held to t = T
     assert (act.element, act.next_switch) == (AUX, 400)
     assert act.u_mpc == pytest.approx(-(0.5 * 0.2 - 1.0 * 0.1))
     plan = (0.1, 0.2, 0.3)  # sent for a state at step 100: t_kj = 400
-    act.deliver(150, 400, plan, 0.0, 0.0)  # on time: u_0 until t_kj
+    act.deliver(150, 400, plan, copy(0.0, 0.0))  # on time: u_0 until t_kj
     assert (act.element, act.u_mpc, act.next_switch) == (0, 0.1, 400)
-    act.deliver(650, 400, plan, 0.0, 0.0)  # 550 steps late: inside u_1's period
+    act.deliver(650, 400, plan, copy(0.0, 0.0))  # 550 steps late: inside u_1's period
     assert (act.element, act.u_mpc, act.next_switch) == (1, 0.2, 800)
-    act.advance(800, 0.0, 0.0)
+    act.advance(800, copy(0.0, 0.0))
     assert (act.element, act.u_mpc, act.next_switch) == (2, 0.3, 1200)
-    act.advance(1200, 4.0, 0.0)  # horizon over: -K x_hat(t_k), clipped to u_bar
+    act.advance(1200, copy(4.0, 0.0))  # horizon over: -K x_hat(t_k), clipped to u_bar
     assert (act.element, act.u_mpc, act.next_switch) == (AUX, -1.0, 1600)
-    act.deliver(1300, 400, plan, 0.2, 0.0)  # its horizon already over: auxiliary law now
+    act.deliver(1300, 400, plan, copy(0.2, 0.0))  # its horizon already over: auxiliary law now
     assert (act.element, act.next_switch) == (AUX, 1600)
     assert act.u_mpc == pytest.approx(-0.1)
 
 
 def test_sensor_candidate_copy_is_confirmed_by_the_plan_or_dropped_at_the_timeout():
     A, B = np.array([[0.0, 1.0], [-0.33, -1.1]]), np.array([[0.0], [1.0]])
-    sensor = SmartSensor(A, B, 5e-4, 0.5, 0.05, 1, 0, round_trip=10)
+    sensor = SmartSensor2(A, B, 5e-4, 0.5, 0.05, 1, 0, round_trip=10)
     sensor.reset(np.array([1.0, 0.0]), 100)
-    assert sensor.check(0, 1.0, 0.0)  # t = 0 is always sent
+    assert sensor.check(0, np.array([1.0, 0.0]))  # t = 0 is always sent
     assert sensor.pending == 0 and sensor.deadline == 10
     assert sensor.acknowledge(0) and sensor.pending == -1
-    assert not sensor.check(1, 1.0, 0.0)
-    assert sensor.check(2, 3.0, 0.0)  # |e| ~ 2 > 0.5 * 3: sent; the candidate starts at x
+    assert not sensor.check(1, np.array([1.0, 0.0]))
+    assert sensor.check(
+        2, np.array([3.0, 0.0])
+    )  # |e| ~ 2 > 0.5 * 3: sent; the candidate starts at x
     assert (sensor.p1, sensor.p2) == (3.0, 0.0)
     assert abs(sensor.c1 - 1.0) < 1e-3  # the confirmed (actuator's) copy is untouched
-    assert not sensor.check(3, 3.0, 0.0)  # checked against the candidate: nothing to send
+    assert not sensor.check(
+        3, np.array([3.0, 0.0])
+    )  # checked against the candidate: nothing to send
     assert not sensor.acknowledge(1)  # a plan for another state confirms nothing
     sensor.expire()  # lost: back to the confirmed copy, which (29) now finds violated
     assert sensor.timeouts == 1 and sensor.pending == -1
-    assert sensor.check(4, 3.0, 0.0)
+    assert sensor.check(4, np.array([3.0, 0.0]))

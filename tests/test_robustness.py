@@ -10,9 +10,9 @@ import scipy.linalg
 from mpcism_mj import config as config_mod
 from mpcism_mj import run
 from mpcism_mj.cli import main
-from mpcism_mj.loop import simulate
-from mpcism_mj.mpc import residual_bound
-from mpcism_mj.stack import build
+from mpcism_mj.control.mpc import residual_bound
+from mpcism_mj.running.build import build
+from mpcism_mj.running.loop import simulate
 
 
 def test_a_stack_runs_once():
@@ -95,7 +95,9 @@ def test_a_path_model_is_saved_absolute_in_the_resolved_config(tmp_path):
     controller = tmp_path / "ctrl.toml"
     model = tmp_path / "cart.xml"
     model.write_text(CART.read_text())
-    controller.write_text("[plant]\nmodel = 'cart.xml'\n[sim]\nduration = 0.2\n")
+    controller.write_text(
+        "[plant]\nmodel = 'cart.xml'\n[sim]\nduration = 0.2\n[constraints]\nx_max = [3.0, 3.0]\n"
+    )
     out = tmp_path / "run"
     assert main(["run", str(controller), "--out", str(out), "--quiet"]) == 0
     saved = (out / "config.toml").read_text()

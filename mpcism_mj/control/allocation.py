@@ -57,9 +57,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from mpcism_mj.control.mpc import LinearMPC, MPCDesign, MPCSolution, residual_bound
 from mpcism_mj.errors import SolverError
-from mpcism_mj.mpc import LinearMPC, MPCDesign, MPCSolution, residual_bound
-from mpcism_mj.nominal import zoh
+from mpcism_mj.nominal.linear import zoh
 
 
 @dataclass(frozen=True)
@@ -68,14 +68,14 @@ class ResidualBound:
 
     ism: bool  # False: no ISM at all, gamma is the open-loop bound over T
     estimate: bool  # d_hat = d_{t-1} (True) or 0
-    W: float  # matched bound [N]
-    delta_m: float  # matched change between two ISM steps [N]
-    b: float  # |B_d| over tau
+    W: np.ndarray  # (m,) matched bound per input [N, N m]
+    delta_m: np.ndarray  # (m,) matched change between two ISM steps
+    b: float  # ||B_d||_F over tau
     gamma_u: float  # unmatched effect over tau (state norm)
     pi_norm: float  # ||Pi||_2
     pb_norm: float  # ||P_B||_2
     growth: float  # sum_{j<M} ||(Pi A_d)^j||_2
-    g_T: float  # effect of a unit matched force over T (state norm per N)
+    g_T: np.ndarray  # (m,) effect of a unit matched force on each input over T (state norm)
     gamma_u_T: float  # unmatched effect over T
     e_int: float  # plant integrator vs exact nominal map over tau
     e_int_T: float  # the same over T
@@ -84,13 +84,13 @@ class ResidualBound:
     def estimate_error(self) -> float:
         """Delta_d: design bound of the observed |d_t - d_hat_t| per ISM step (state norm)."""
         if self.estimate:
-            return self.b * self.delta_m + 2.0 * (self.gamma_u + self.e_int)
+            return self.b * _norm(self.delta_m) + 2.0 * (self.gamma_u + self.e_int)
         return self.first_step
 
     @property
     def first_step(self) -> float:
         """Delta_0: bound of |d_t| itself, the estimate error when d_hat = 0."""
-        return self.b * self.W + self.gamma_u + self.e_int
+        return self.b * _norm(self.W) + self.gamma_u + self.e_int
 
     @property
     def rho_bar(self) -> float:
@@ -99,11 +99,23 @@ class ResidualBound:
             return self.pi_norm * (self.gamma_u + self.e_int) + self.pb_norm * self.estimate_error
         return self.estimate_error
 
-    def gamma(self, U_ism: float) -> float:
-        """One-MPC-period residual bound for ISM authority U_ism [N] (used in (27))."""
+    def gamma(self, U_ism: np.ndarray) -> float:
+        """One-MPC-period residual bound for ISM authority U_ism (m,) (used in (27))."""
         if not self.ism:
-            return self.gamma_u_T + self.g_T * self.W + self.e_int_T
-        return self.growth * self.rho_bar + self.g_T * max(0.0, self.W - U_ism)
+            return self.gamma_u_T + _dot(self.g_T, self.W) + self.e_int_T
+        unrejected = np.maximum(0.0, self.W - np.asarray(U_ism, dtype=float))
+        return self.growth * self.rho_bar + _dot(self.g_T, unrejected)
+
+
+def _norm(v: np.ndarray) -> float:
+    """Euclidean norm; |v| itself for one entry (the single-input formula, exactly)."""
+    v = np.atleast_1d(v)
+    return abs(float(v[0])) if v.size == 1 else float(np.linalg.norm(v))
+
+
+def _dot(a: np.ndarray, b: np.ndarray) -> float:
+    a, b = np.atleast_1d(a), np.atleast_1d(b)
+    return float(a[0] * b[0]) if a.size == 1 else float(a @ b)
 
 
 def residual_design(
@@ -113,21 +125,28 @@ def residual_design(
     nq: int,
     ism_period: float,
     mpc_every_ism: int,
-    W: float,
-    delta_m: float,
-    unmatched: float,
+    W: np.ndarray,
+    delta_m: np.ndarray,
+    unmatched: np.ndarray,
     estimate: bool,
     physics_dt: float,
     x_max: np.ndarray,
-    u_bar: float,
+    u_bar: np.ndarray,
     ism: bool = True,
 ) -> ResidualBound:
-    """Evaluate the norms of the residual-bound formula for the nominal (A_c (n, n), B_c (n, 1)),
-    sliding row C (n,), ISM period tau [s], M = T / tau, physics step dt [s], state box
-    x_max (n,) and input bound u_bar [N]."""
-    n = A_c.shape[0]
+    """Evaluate the norms of the residual-bound formula for the nominal (A_c (n, n), B_c (n, m)),
+    sliding rows C (m, n), ISM period tau [s], M = T / tau, matched bounds W (m,), changes
+    delta_m (m,), unmatched bounds (nq,), physics step dt [s], state box half-widths x_max
+    (n,) and input bounds u_bar (m,) (the largest |u_j|)."""
+    n, m = B_c.shape
+    C = np.atleast_2d(np.asarray(C, dtype=float))
+    W, delta_m = np.atleast_1d(np.asarray(W, float)), np.atleast_1d(np.asarray(delta_m, float))
+    u_bar = np.atleast_1d(np.asarray(u_bar, float))
     A_d, B_d = zoh(A_c, B_c, ism_period)
-    P_B = np.outer(B_d[:, 0], C) / float(C @ B_d[:, 0])
+    if m == 1:
+        P_B = np.outer(B_d[:, 0], C[0]) / float(C[0] @ B_d[:, 0])
+    else:
+        P_B = B_d @ np.linalg.solve(C @ B_d, C)
     Pi = np.eye(n) - P_B
     step = Pi @ A_d
     power, growth = np.eye(n), 0.0
@@ -137,34 +156,44 @@ def residual_design(
     rate_u = np.zeros(n)
     rate_u[:nq] = unmatched
     period = ism_period * mpc_every_ism
-    rate = np.abs(A_c) @ np.asarray(x_max) + np.abs(B_c[:, 0]) * (u_bar + W)
+    if m == 1:
+        rate = np.abs(A_c) @ np.asarray(x_max) + np.abs(B_c[:, 0]) * float(u_bar[0] + W[0])
+    else:
+        rate = np.abs(A_c) @ np.asarray(x_max) + np.abs(B_c) @ (u_bar + W)
     accel = float(np.linalg.norm(np.abs(A_c) @ rate))
+    g_T = np.array([residual_bound(A_c, np.abs(B_c[:, j]), period) for j in range(m)])
     return ResidualBound(
         ism=ism, estimate=estimate, W=W, delta_m=delta_m, b=float(np.linalg.norm(B_d)),
         gamma_u=residual_bound(A_c, rate_u, ism_period), pi_norm=float(np.linalg.norm(Pi, 2)),
-        pb_norm=float(np.linalg.norm(P_B, 2)), growth=growth,
-        g_T=residual_bound(A_c, np.abs(B_c[:, 0]), period),
+        pb_norm=float(np.linalg.norm(P_B, 2)), growth=growth, g_T=g_T,
         gamma_u_T=residual_bound(A_c, rate_u, period),
         e_int=0.5 * ism_period * physics_dt * accel, e_int_T=0.5 * period * physics_dt * accel,
     )  # fmt: skip
 
 
 def derived_delta(
-    kind: str, W: float, A_c: np.ndarray, B_c: np.ndarray, nq: int, x_max, u_bar, tau
-) -> float:
-    """Delta_m [N] for a disturbance kind: the largest change of w_m between two ISM steps.
+    kind: str, W: np.ndarray, A_c: np.ndarray, B_c: np.ndarray, nq: int, x_max, u_bar, tau
+) -> np.ndarray:
+    """Delta_m (m,) for a disturbance kind: the largest change of w_m between two ISM steps.
 
-    'paper' (W sin(x2)): |d/dt w_m| <= W |x2'| <= W a_max, a_max = max over the velocity
-    rows of sum_j |A_ij| x_max_j + |B_i| (u_bar + W); 'friction': 2 W (a reversal);
-    'constant', 'none': 0.
+    'paper' (W sin(v)): |d/dt w_m_j| <= W_j |v_j'| <= W_j a_max, a_max = max over the velocity
+    rows of sum_j |A_ij| x_max_j + sum_k |B_ik| (u_bar_k + W_k); 'friction' and a user's
+    kind without a stated change bound: 2 W (a reversal); 'constant', 'none': 0.
     """
+    W = np.atleast_1d(np.asarray(W, dtype=float))
+    u_bar = np.atleast_1d(np.asarray(u_bar, dtype=float))
     if kind == "paper":
         rows = slice(nq, A_c.shape[0])
-        a_max = np.abs(A_c[rows]) @ np.asarray(x_max) + np.abs(B_c[rows, 0]) * (u_bar + W)
-        return float(W * np.max(a_max) * tau)
-    if kind == "friction":
-        return 2.0 * W
-    return 0.0
+        if B_c.shape[1] == 1:
+            a_max = np.abs(A_c[rows]) @ np.asarray(x_max) + np.abs(B_c[rows, 0]) * float(
+                u_bar[0] + W[0]
+            )
+        else:
+            a_max = np.abs(A_c[rows]) @ np.asarray(x_max) + np.abs(B_c[rows]) @ (u_bar + W)
+        return W * float(np.max(a_max)) * tau
+    if kind in ("constant", "none"):
+        return np.zeros_like(W)
+    return 2.0 * W
 
 
 @dataclass(frozen=True)
@@ -172,7 +201,7 @@ class AllocationLevel:
     """One row of the allocation table, with the MPC built for it."""
 
     threshold: float  # |x| from which this level applies
-    U_ism: float  # ISM authority [N]
+    U_ism: np.ndarray  # (m,) ISM authority per input
     gamma: float  # one-MPC-period residual bound for the tightening
     design: MPCDesign  # u_bar = u_bar_true - U_ism
     mpc: LinearMPC
@@ -189,6 +218,7 @@ class AllocatedMPC:
 
     def __init__(self, levels: list[AllocationLevel]) -> None:
         self.levels = levels
+        self.tracking = levels[0].mpc.tracking
         self._thresholds = [level.threshold for level in levels]
         self.selected = 0
         self.used = 0
@@ -198,6 +228,18 @@ class AllocatedMPC:
     @property
     def design(self) -> MPCDesign:
         return self.levels[self.used].design
+
+    @property
+    def x_ref(self) -> np.ndarray:
+        return self.levels[self.used].mpc.x_ref
+
+    @property
+    def u_ref(self) -> np.ndarray:
+        return self.levels[self.used].mpc.u_ref
+
+    def set_reference(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
+        for level in self.levels:
+            level.mpc.set_reference(x_ref, u_ref)
 
     def select(self, x: np.ndarray) -> int:
         """The level for the measured x (n,): last row with threshold <= |x|."""
@@ -229,8 +271,8 @@ class AllocatedMPC:
         return [
             {
                 "threshold": lv.threshold,
-                "U_ism": lv.U_ism,
-                "u_bar_mpc": lv.design.u_bar,
+                "U_ism": _scalar_or_list(lv.U_ism),
+                "u_bar_mpc": _scalar_or_list(lv.design.u_bounds[:, 1]),
                 "gamma": lv.gamma,
                 "radii": [float(r) for r in lv.design.radii],
                 "mpc_instants": count,
@@ -241,3 +283,8 @@ class AllocatedMPC:
     def level_of(self, x0: np.ndarray) -> int:
         """The level |x0| selects, without changing the state."""
         return bisect.bisect_right(self._thresholds, float(np.sqrt(x0.dot(x0)))) - 1
+
+
+def _scalar_or_list(values: np.ndarray) -> float | list[float]:
+    values = np.atleast_1d(values)
+    return float(values[0]) if values.size == 1 else [float(v) for v in values]

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from mpcism_mj.loop import Result
-from mpcism_mj.stack import Stack
+from mpcism_mj.running.loop import Result
+from mpcism_mj.running.stack import Stack
 
 
 def _percentiles(values: np.ndarray) -> dict[str, float]:
@@ -26,29 +26,56 @@ def _percentiles(values: np.ndarray) -> dict[str, float]:
 
 
 def chattering(u: np.ndarray, duration: float) -> float:
-    """Total variation of the applied input per second, sum_i |u_{i+1} - u_i| / duration [N/s]."""
-    return float(np.abs(np.diff(u)).sum() / duration) if duration > 0 else float("nan")
+    """Total variation of the applied input per second, sum_i |u_{i+1} - u_i| / duration,
+    summed over the inputs [N/s]."""
+    return float(np.abs(np.diff(u, axis=0)).sum() / duration) if duration > 0 else float("nan")
+
+
+def _rms(values: np.ndarray) -> float:
+    """sqrt(mean_i sum_j v_ij^2) over the rows (NaN for none)."""
+    if not len(values):
+        return float("nan")
+    return float(np.sqrt(np.mean(np.sum(values.reshape(len(values), -1) ** 2, axis=1))))
+
+
+def box_excess(values: np.ndarray, bounds: np.ndarray) -> np.ndarray:
+    """(rows, k) excess over the box [lo, hi] per entry, <= 0 inside."""
+    return np.maximum(values - bounds[:, 1], bounds[:, 0] - values)
 
 
 def compute(stack: Stack, result: Result) -> dict[str, Any]:
-    """The run's metrics as a flat, JSON-able dict (see SPEC 5, run folder)."""
+    """The run's metrics as a flat, JSON-able dict (see SPEC 5, run folder).
+
+    ``status`` is the run's ('ok', 'diverged ...') unless a true constraint was violated:
+    then 'constraint_violated' (a diverged run stays 'diverged ...').
+    """
     tr = result.trace
-    x, sigma, u = tr["x"][1:], tr["sigma"][1:], tr["u"]
-    d = stack.design
-    state_excess = np.abs(tr["x"]) - stack.x_max
-    input_excess = np.abs(u) - stack.u_max
-    return {
-        "status": result.status,
-        "x_rms": float(np.sqrt(np.mean(np.sum(x**2, axis=1)))) if len(x) else float("nan"),
-        "sigma_rms": float(np.sqrt(np.mean(sigma**2))) if len(sigma) else float("nan"),
+    x_all, u = tr["x"], tr["u"]
+    x = x_all[1:]
+    state_excess = box_excess(x_all, stack.x_bounds)
+    input_excess = box_excess(u, stack.u_bounds)
+    x_ref = tr.get("x_ref")
+    error = x - x_ref[1:] if x_ref is not None else x
+    status = result.status
+    state_steps = int(np.count_nonzero((state_excess > 0).any(axis=1)))
+    input_steps = int(np.count_nonzero((input_excess > 0).any(axis=1)))
+    if status == "ok" and (state_steps or input_steps):
+        status = "constraint_violated"
+    out: dict[str, Any] = {
+        "status": status,
+        "x_rms": _rms(x),
+        "sigma_rms": _rms(tr["sigma"][1:]) if "sigma" in tr else float("nan"),
+        "tracking_rms": _rms(error),
+        "max_tracking_error": float(np.linalg.norm(error, axis=1).max(initial=0.0)),
         **result.counters,
         "max_state_violation": float(max(0.0, state_excess.max(initial=0.0))),
         "max_input_violation": float(max(0.0, input_excess.max(initial=0.0))),
+        "state_violation_steps": state_steps,
+        "input_violation_steps": input_steps,
         "min_state_margin": float(-state_excess.max(initial=-np.inf)),
         "max_abs_u": float(np.abs(u).max(initial=0.0)),
-        "min_input_margin": float(stack.u_max - np.abs(u).max(initial=0.0)),
+        "min_input_margin": float(-input_excess.max(initial=-np.inf)),
         "u_tv_per_s": chattering(u, result.sim_s),
-        "max_dev_nominal": float(np.abs(tr["x"] - tr["x_nom"]).max(initial=0.0)),
         "mpc_solve_us": _percentiles(result.solve_us),
         "wall_s": float(result.wall_s),
         "sim_s": float(result.sim_s),
@@ -57,22 +84,18 @@ def compute(stack: Stack, result: Result) -> dict[str, Any]:
         "physics_dt": stack.schedule.dt,
         "ism_period": stack.schedule.ism_period,
         "mpc_period": stack.schedule.mpc_period,
-        "mpc_u_bar": d.u_bar,
-        "tightening_gamma": d.gamma,
-        "tightening_lipschitz": d.lipschitz,
-        "tightening_radii": [float(r) for r in d.radii],
-        "terminal_rho_f": d.rho_f,
-        "terminal_polytope_rows": int(d.terminal_H.shape[0]),
-        "K": d.K.tolist(),
-        "P": d.P.tolist(),
     }
+    if "x_nom" in tr:
+        out["max_dev_nominal"] = float(np.abs(tr["x"] - tr["x_nom"]).max(initial=0.0))
+    out.update(stack.controller.design_metrics())
+    return out
 
 
 SUMMARY_KEYS = (
-    "status", "x_rms", "sigma_rms", "n_up", "n_mpc_solves", "mpc_fallbacks",
-    "max_state_violation", "max_input_violation", "min_state_margin", "max_dev_nominal",
-    "mpc_solve_us", "tightening_radii", "terminal_rho_f", "wall_s", "rtf",
-    "u_tv_per_s",
+    "status", "x_rms", "sigma_rms", "tracking_rms", "n_up", "n_mpc_solves", "mpc_fallbacks",
+    "max_state_violation", "max_input_violation", "state_violation_steps",
+    "input_violation_steps", "min_state_margin", "max_dev_nominal", "mpc_solve_us",
+    "tightening_radii", "terminal_rho_f", "wall_s", "rtf", "u_tv_per_s",
 )  # fmt: skip
 # Printed only when a scheme reports them: the multirate scheme's allocation and residual
 # monitor, the event-triggered scheme's network counters.
@@ -87,8 +110,10 @@ OPTIONAL_KEYS = (
 def format_table(metrics: dict[str, Any]) -> str:
     """A two-column text table of the headline metrics."""
     lines = []
-    for key in (*SUMMARY_KEYS, *(k for k in OPTIONAL_KEYS if k in metrics)):
-        value = metrics.get(key)
+    for key in (*SUMMARY_KEYS, *OPTIONAL_KEYS):
+        if key not in metrics:
+            continue
+        value = metrics[key]
         if isinstance(value, dict):
             text = ", ".join(f"{k} {v:.1f}" for k, v in value.items())
             key = f"{key} [us]" if key.endswith("_us") else key

@@ -5,7 +5,9 @@ after the ISM. ``PeriodMonitor`` measures that residual on the run: at every MPC
 t_{k+1}, |x(t_{k+1}) - x_hat(t_{k+1} | t_k)|, the gap between the measured state and the
 nominal one-period prediction from the measured x(t_k) under the applied u_MPC, against
 the gamma of the FHOCP solved at t_k. A ratio above 1 means the design assumption did not
-hold on this plant (the constraints may still have been kept, by margin or by luck).
+hold on this plant (the constraints may still have been kept, by margin or by luck). A
+gamma of 0 means no design bound (no tightening): there is nothing to hold the residual
+to, so no alarm is raised and the ratio is reported as NaN (null in metrics.json).
 """
 
 from __future__ import annotations
@@ -29,11 +31,15 @@ class PeriodMonitor:
         self.periods = self.periods_above = 0
         self.max = 0.0
         self.worst_ratio = 0.0
+        self.unbounded = False
 
     def observe(self, value: float, gamma: float) -> None:
         """One MPC period: the residual ``value`` [state norm] against its ``gamma``."""
         self.periods += 1
         self.max = max(self.max, value)
+        if gamma <= 0:  # no design bound: nothing to check against
+            self.unbounded = True
+            return
         self.worst_ratio = max(self.worst_ratio, ratio(value, gamma))
         if value > gamma + TOLERANCE:
             self.periods_above += 1
@@ -41,7 +47,7 @@ class PeriodMonitor:
     def counters(self) -> dict:
         return {
             "mpc_residual_max": self.max,
-            "mpc_residual_worst_ratio": self.worst_ratio,
+            "mpc_residual_worst_ratio": math.nan if self.unbounded else self.worst_ratio,
             "mpc_residual_periods_above": self.periods_above,
             "mpc_residual_periods": self.periods,
         }

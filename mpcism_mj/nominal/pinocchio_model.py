@@ -11,20 +11,19 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import pinocchio as pin
-import scipy.linalg
 
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.mjcf import load_mujoco
+from mpcism_mj.nominal.linear import zoh
+from mpcism_mj.plant.mjcf import actuation_matrix, load_mujoco
 
 
 class NominalModel:
     """x' = h(x) + B(x) u for the MJCF at ``path``, unmodelled terms left out."""
 
-    def __init__(self, path: Path) -> None:
-        mj = load_mujoco(path)
+    def __init__(self, path: Path, mj=None) -> None:
+        mj = mj if mj is not None else load_mujoco(path)
         try:
             self.pin_model = pin.buildModelFromMJCF(str(path))
         except Exception as exc:  # Pinocchio raises bare RuntimeErrors / ValueErrors
@@ -40,7 +39,7 @@ class NominalModel:
         self.stiffness = np.array([mj.jnt_stiffness[mj.dof_jntid[i]] for i in range(mj.nv)])
         self.springref = mj.qpos_spring.copy()
         self.damping = np.asarray(self.pin_model.damping, dtype=float).copy()
-        self.actuation = _actuation_matrix(mj, path)
+        self.actuation = actuation_matrix(mj, path)
         self.A, self.B0 = self._linearize()
         self.is_linear = self._check_linear()
 
@@ -99,27 +98,3 @@ class NominalModel:
     def discretize(self, period: float) -> tuple[np.ndarray, np.ndarray]:
         """Zero-order-hold discretisation of the linearisation: (A_d (n, n), B_d (n, nu))."""
         return zoh(self.A, self.B0, period)
-
-
-def zoh(A: np.ndarray, B: np.ndarray, period: float) -> tuple[np.ndarray, np.ndarray]:
-    """Exact zero-order-hold discretisation of x' = A x + B u over ``period`` [s]."""
-    n, m = B.shape
-    block = np.zeros((n + m, n + m))
-    block[:n, :n], block[:n, n:] = A, B
-    phi = scipy.linalg.expm(block * period)
-    return phi[:n, :n], phi[:n, n:]
-
-
-def _actuation_matrix(mj: mujoco.MjModel, path: Path) -> np.ndarray:
-    """S (nv, nu): generalized force per unit control, for joint-transmission motors."""
-    S = np.zeros((mj.nv, mj.nu))
-    for a in range(mj.nu):
-        if mj.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
-            raise ConfigError(f"{path}: actuator {a} must act on a joint")
-        if mj.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE or mj.actuator_biastype[a] != 0:
-            raise ConfigError(f"{path}: actuator {a} must be a plain <motor>")
-        joint = mj.actuator_trnid[a, 0]
-        S[mj.jnt_dofadr[joint], a] = mj.actuator_gear[a, 0] * mj.actuator_gainprm[a, 0]
-    if mj.nu == 0:
-        raise ConfigError(f"{path}: the model has no actuator")
-    return S

@@ -41,30 +41,31 @@ plan, a lost plan means the actuator keeps playing what it has, and neither can 
 sensor checking against a model the actuator does not hold. With trigger off, an MPC
 instant that finds a packet still in flight is skipped (counted), never queued.
 
-Only two-state plants (one slide joint: position, velocity), the paper's example: the
-per-step sensor arithmetic is written out in Python floats to keep the hot loop cheap.
+Any number of states and inputs. The paper's example (two states, one input) is the hot
+path of Table 1: for it the per-step sensor and actuator arithmetic is written out in
+Python floats (``SmartSensor2``), bit for bit the same law as the general NumPy version.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
-
 import numpy as np
 
 from mpcism_mj.config import Config
-from mpcism_mj.controller import Controller, MPCSupervisor
+from mpcism_mj.control.base import Controller, MPCSupervisor, mpc_design_metrics
+from mpcism_mj.control.ism import ContinuousISM
+from mpcism_mj.control.mpc import LinearMPC
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.ism import ContinuousISM
-from mpcism_mj.mpc import LinearMPC
-from mpcism_mj.network import NEVER, Channel, delay_steps
-from mpcism_mj.nominal import zoh
-from mpcism_mj.rates import Schedule, ratio
+from mpcism_mj.nominal.linear import zoh
+from mpcism_mj.registry import SCHEMES
+from mpcism_mj.running.rates import Schedule, ratio
+from mpcism_mj.schemes.common import Parts, mpc_and_ism, reference_window
+from mpcism_mj.schemes.network import NEVER, Channel, delay_steps
 
 AUX = -1  # ``mpc_source`` value while the auxiliary law acts (plan elements are 0..N-1)
 
 
-class SmartSensor:
-    """Nominal copies and the triggering condition (29), for a 2-state nominal model.
+class SmartSensor2:
+    """Nominal copies and the triggering condition (29), for a 2-state, 1-input model.
 
     A_c (2, 2), B_c (2, 1): continuous nominal model; dt [s] physics step; eps1, eps2 of (29).
     ``check_every``: physics steps between checks; ``periodic_every``: MPC period in steps
@@ -83,11 +84,6 @@ class SmartSensor:
         periodic_every: int,
         round_trip: int,
     ) -> None:
-        if A_c.shape != (2, 2):
-            raise ConfigError(
-                f"scheme 'event_triggered' needs a 2-state plant (one slide joint), "
-                f"got {A_c.shape[0]} states"
-            )
         A_dt, B_dt = zoh(A_c, B_c, dt)
         # (a11, a12, a21, a22, b1, b2): one exact ZOH step of the nominal model at dt.
         self.coef = (*A_dt.ravel().tolist(), *B_dt[:, 0].tolist())
@@ -119,11 +115,22 @@ class SmartSensor:
         self.nom1 = [0.0] * n_rows
         self.nom2 = [0.0] * n_rows
 
-    def check(self, i: int, x1: float, x2: float) -> bool:
-        """Step i with measured x = (x1, x2): True when x must be transmitted now.
+    @property
+    def c(self) -> np.ndarray:
+        """The confirmed copy (n,) (the actuator's)."""
+        return np.array([self.c1, self.c2])
+
+    @property
+    def p(self) -> np.ndarray:
+        """The candidate copy (n,)."""
+        return np.array([self.p1, self.p2])
+
+    def check(self, i: int, x: np.ndarray) -> bool:
+        """Step i with measured x (2,): True when x must be transmitted now.
 
         First advances the copies from step i - 1 under the input ``u`` held over it.
         """
+        x1, x2 = x.tolist()
         if i:
             a11, a12, a21, a22, b1, b2 = self.coef
             u = self.u
@@ -178,39 +185,139 @@ class SmartSensor:
         self.timeouts += 1
 
 
+class SmartSensor:
+    """Nominal copies and the triggering condition (29), for any n states and m inputs.
+
+    The same law as ``SmartSensor2``, in NumPy: A_c (n, n), B_c (n, m); ``u`` (m,) is the
+    input driving the copies over the current physics step; ``c`` the confirmed copy (the
+    actuator's), ``p`` the candidate copy of the state in flight.
+    """
+
+    def __init__(
+        self,
+        A_c: np.ndarray,
+        B_c: np.ndarray,
+        dt: float,
+        eps1: float,
+        eps2: float,
+        check_every: int,
+        periodic_every: int,
+        round_trip: int,
+    ) -> None:
+        self.A_dt, self.B_dt = zoh(A_c, B_c, dt)
+        n, m = B_c.shape
+        self.eps1_sq, self.eps2_sq = eps1 * eps1, eps2 * eps2
+        self.check_every = check_every
+        self.periodic_every = periodic_every
+        self.round_trip = round_trip
+        self.c, self.p = np.zeros(n), np.zeros(n)
+        self.pending = -1
+        self.deadline = NEVER
+        self.u = np.zeros(m)
+        self.timeouts = self.suppressed = 0
+
+    def reset(self, x0: np.ndarray, n_rows: int) -> None:
+        self.c = np.array(x0, dtype=float)
+        self.p = self.c.copy()
+        self.pending, self.deadline = -1, NEVER
+        self.timeouts = self.suppressed = 0
+        self.u[:] = 0.0
+        self.error_sq = np.zeros(n_rows)
+        self.threshold_sq = np.zeros(n_rows)
+        self.nominal = np.zeros((n_rows, self.c.size))
+
+    def check(self, i: int, x: np.ndarray) -> bool:
+        """Step i with measured x (n,): True when x must be transmitted now."""
+        if i:
+            drive = self.B_dt @ self.u
+            self.c = self.A_dt @ self.c + drive
+            h = self.c
+            if self.pending >= 0:
+                self.p = self.A_dt @ self.p + drive
+                h = self.p
+        else:
+            h = self.p if self.pending >= 0 else self.c
+        e = h - x
+        err = float(e @ e)
+        thr = max(self.eps1_sq * float(x @ x), self.eps2_sq)
+        self.error_sq[i] = err
+        self.threshold_sq[i] = thr
+        if self.periodic_every:
+            due = i % self.periodic_every == 0
+        else:
+            due = i == 0 or (i % self.check_every == 0 and err > thr)
+        if due and self.pending >= 0:
+            self.suppressed += 1
+            due = False
+        if due:
+            self.p = h = x.copy()
+            self.pending = i
+            self.deadline = i + self.round_trip
+        self.nominal[i] = h
+        return due
+
+    def acknowledge(self, stamp: int) -> bool:
+        if stamp != self.pending:
+            return False
+        self.c = self.p.copy()
+        self.pending, self.deadline = -1, NEVER
+        return True
+
+    def expire(self) -> None:
+        self.pending, self.deadline = -1, NEVER
+        self.timeouts += 1
+
+
 class ModelBasedController:
     """The asynchronous MPC (Sec. 6.2): one FHOCP per received state, the whole plan out."""
 
-    def __init__(self, supervisor: MPCSupervisor, mpc_every: int, dt: float) -> None:
+    def __init__(
+        self, supervisor: MPCSupervisor, mpc_every: int, dt: float, parts: Parts | None = None
+    ) -> None:
         self.supervisor = supervisor
         self.mpc_every = mpc_every
         self.dt = dt
+        self.parts = parts
+        self.scalar = supervisor.mpc.m == 1
 
     def first_sample(self, stamp: int) -> int:
         """t_kj: the first sampling instant strictly after the step ``stamp``, in steps."""
         return (stamp // self.mpc_every + 1) * self.mpc_every
 
-    def on_state(self, stamp: int, x: tuple[float, float]) -> tuple[float, ...]:
-        """The plan (u_0..u_{N-1}) [N] for x(t_j) (n,), t_j = step ``stamp``."""
+    def on_state(self, stamp: int, x: np.ndarray) -> tuple[float, ...] | np.ndarray:
+        """The plan u_0..u_{N-1} for x(t_j) (n,), t_j = step ``stamp``: a tuple of floats for
+        one input, an (N, m) array otherwise."""
         first_period = (self.first_sample(stamp) - stamp) * self.dt
-        plan = self.supervisor.plan(np.array(x), first_period)
-        return tuple(plan[:, 0].tolist())
+        mpc = self.supervisor.mpc
+        if mpc.tracking:
+            mpc.set_reference(*reference_window(self.parts, mpc, stamp * self.dt, first_period))
+        plan = self.supervisor.plan(np.asarray(x, dtype=float), first_period)
+        return tuple(plan[:, 0].tolist()) if self.scalar else plan.copy()
 
 
 class SmartActuator:
     """Plays the plan as SPEC 4.4 decides, then the auxiliary law u = -K x_hat(t_k) (33).
 
-    K (1, 2); u_bar = u_bar_MPC [N]; N = horizon; ``mpc_every`` = T in physics steps.
-    ``u_mpc`` is what it applies now; ``next_switch`` the step of its next change.
-    ``events`` lists (step, source) at every change, source = element index or ``AUX``.
+    ``design``: the MPC design (K (m, n), the MPC's input bounds, N); ``mpc_every`` = T in
+    physics steps. ``u_mpc`` is what it applies now (a float for one input, (m,) otherwise);
+    ``next_switch`` the step of its next change. ``events`` lists (step, source) at every
+    change, source = element index or ``AUX``. The auxiliary law reads the sensor's
+    confirmed copy (one storage, see the module docstring); with a reference it is
+    u_ref - K (x_hat - x_ref) at the sampling instant.
     """
 
-    def __init__(self, K: np.ndarray, u_bar: float, horizon: int, mpc_every: int) -> None:
-        self.k1, self.k2 = (float(v) for v in K[0])
-        self.u_bar = u_bar
-        self.horizon = horizon
+    def __init__(self, design, mpc_every: int, parts: Parts | None = None) -> None:
+        self.K = design.K
+        self.design = design
+        self.scalar = design.K.shape[0] == 1 and (parts is None or parts.reference.is_zero)
+        if self.scalar:
+            self.k = tuple(float(v) for v in design.K[0])
+            self.lo, self.hi = (float(v) for v in design.u_bounds[0])
+        self.horizon = design.horizon
         self.mpc_every = mpc_every
-        self.plan: tuple[float, ...] = ()
+        self.parts = parts
+        self.dt = parts.schedule.dt if parts is not None else 0.0
+        self.plan = ()
         self.first = 0  # t_kj of the current plan [steps]
         self.element = AUX
         self.u_mpc = 0.0
@@ -218,36 +325,51 @@ class SmartActuator:
         self.aux_evaluations = 0
         self.events: list[tuple[int, int]] = []
 
-    def _aux(self, i: int, c1: float, c2: float) -> None:
-        u = -(self.k1 * c1 + self.k2 * c2)
-        self.u_mpc = self.u_bar if u > self.u_bar else (-self.u_bar if u < -self.u_bar else u)
+    def _aux(self, i: int, sensor) -> None:
+        if self.scalar:
+            if len(self.k) == 2:
+                u = -(self.k[0] * sensor.c1 + self.k[1] * sensor.c2)
+            else:
+                u = -float(np.dot(self.k, sensor.c))
+            self.u_mpc = self.hi if u > self.hi else (self.lo if u < self.lo else u)
+        else:
+            c = sensor.c
+            ref = self.parts.reference if self.parts is not None else None
+            if ref is not None and not ref.is_zero:
+                t = np.array([i * self.dt])
+                x_ref = ref.states(t)[0]
+                u_ref = ref.inputs(t, self.parts.nominal.A, self.parts.nominal.B0)[0]
+                u = u_ref - self.K @ (c - x_ref)
+            else:
+                u = -self.K @ c
+            self.u_mpc = self.design.clip_input(u)
         self.element = AUX
         self.next_switch = (i // self.mpc_every + 1) * self.mpc_every
         self.aux_evaluations += 1
         self.events.append((i, AUX))
 
-    def start(self, c1: float, c2: float) -> None:
+    def start(self, sensor) -> None:
         """No plan yet: the auxiliary law on the copy x_hat(0)."""
         self.plan, self.events, self.aux_evaluations = (), [], 0
-        self._aux(0, c1, c2)
+        self._aux(0, sensor)
 
-    def deliver(self, i: int, first: int, plan: tuple[float, ...], c1: float, c2: float) -> None:
+    def deliver(self, i: int, first: int, plan, sensor) -> None:
         """A plan whose first sampling instant is step ``first`` arrives at step i."""
         self.plan, self.first = plan, first
         m = 0 if i < first else 1 + (i - first) // self.mpc_every
         if m >= self.horizon:
-            self._aux(i, c1, c2)
+            self._aux(i, sensor)
             return
         self.element = m
         self.u_mpc = plan[m]
         self.next_switch = first + m * self.mpc_every
         self.events.append((i, m))
 
-    def advance(self, i: int, c1: float, c2: float) -> None:
+    def advance(self, i: int, sensor) -> None:
         """Step i is ``next_switch``: the next plan element, or the auxiliary law."""
         m = self.element + 1 if self.element != AUX else self.horizon
         if m >= self.horizon:
-            self._aux(i, c1, c2)
+            self._aux(i, sensor)
             return
         self.element = m
         self.u_mpc = self.plan[m]
@@ -258,10 +380,11 @@ class SmartActuator:
 class EventTriggeredController(Controller):
     """Smart sensor + network + model-based controller + smart actuator + ISM (Sec. 6).
 
-    Follows the controller protocol of ``mpcism_mj.loop``. Trace arrays it owns:
-    ``x_nom`` (the sensor's copy that (29) is checked against), ``trigger_error`` |e|,
-    ``threshold`` max(eps1 |x|, eps2), ``mpc_source`` (plan element 0..N-1 or -1 for the
-    auxiliary law), all filled from the per-step records in ``finish``.
+    Trace fields it writes: ``u_mpc`` (rows, m), ``u_ism``/``sigma`` (rows, m) when the ISM is
+    on, ``update``, ``x_nom`` (the sensor's copy that (29) is checked against),
+    ``trigger_error`` |e|, ``threshold`` max(eps1 |x|, eps2), ``mpc_source`` (plan element
+    0..N-1 or -1 for the auxiliary law); the sensor's per-step records are moved into the
+    trace in ``finish``.
     """
 
     def __init__(
@@ -269,67 +392,103 @@ class EventTriggeredController(Controller):
         mpc: LinearMPC,
         ism: ContinuousISM | None,
         schedule: Schedule,
-        sensor: SmartSensor,
+        sensor: SmartSensor | SmartSensor2,
         state_link: Channel,
         plan_link: Channel,
-        u_max: float,
+        u_bounds: np.ndarray,
         nominal_input: str,
+        parts: Parts | None = None,
     ) -> None:
         d = mpc.design
+        self.m = d.B_d.shape[1]
         self.supervisor = MPCSupervisor(mpc, shift_plans=False)  # calls are asynchronous
         self.ism = ism
         self.schedule = schedule
         self.sensor = sensor
-        self.controller = ModelBasedController(self.supervisor, schedule.mpc_every, schedule.dt)
-        self.actuator = SmartActuator(d.K, d.u_bar, d.horizon, schedule.mpc_every)
+        self.controller = ModelBasedController(self.supervisor, schedule.mpc_every, schedule.dt,
+                                               parts)  # fmt: skip
+        self.actuator = SmartActuator(d, schedule.mpc_every, parts)
         self.state_link = state_link
         self.plan_link = plan_link
-        self.u_max = u_max
+        self.u_bounds = np.asarray(u_bounds, dtype=float)
+        self._lo, self._hi = float(self.u_bounds[0, 0]), float(self.u_bounds[0, 1])
         self.drive_total = nominal_input == "total"
+        self.fast = isinstance(sensor, SmartSensor2) and self.actuator.scalar
         self.stale_plans = 0
+        self.n_up = 0
         self.update_steps: list[int] = []
-        self._trace: dict[str, np.ndarray] = {}
         self._ism_every = schedule.ism_every
         self._next_event = 0
+        self.u_mpc = np.zeros(self.m)
+        self._u = np.zeros(self.m)
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start from x0 (n,); adds this scheme's arrays to the preallocated ``trace``."""
-        n_rows = len(trace["t"])
+        n_rows, m = len(trace["t"]), self.m
+        trace["u_mpc"] = np.zeros((n_rows, m))
+        trace["x_nom"] = np.zeros_like(trace["x"])
+        trace["update"] = np.zeros(n_rows, dtype=np.int8)
         for key in ("trigger_error", "threshold"):
             trace[key] = np.zeros(n_rows)
         trace["mpc_source"] = np.zeros(n_rows, dtype=np.int8)
-        self._trace = trace
+        if self.ism is not None:
+            trace["u_ism"] = np.zeros((n_rows, m))
+            trace["sigma"] = np.zeros((n_rows, m))
+            self.ism.reset(x0)
+        self.trace = trace
+        self._tum, self._tui, self._ts = trace["u_mpc"], trace.get("u_ism"), trace.get("sigma")
+        self._tup = trace["update"]
         self.sensor.reset(x0, n_rows)
-        self.actuator.start(self.sensor.c1, self.sensor.c2)
-        self.u_mpc, self.u_ism, self.sigma = self.actuator.u_mpc, 0.0, 0.0
+        self.actuator.start(self.sensor)
+        self._u_mpc_now = self.actuator.u_mpc
+        self._u_ism0 = self._sigma0 = 0.0
         self.n_up, self.stale_plans, self.update_steps = 0, 0, []
         self._next_event = 0
-        if self.ism is not None:
-            self.ism.reset(x0)
 
-    def step(self, i: int, x: np.ndarray) -> None:
-        """Run what is due at physics step i for the measured x (2,)."""
+    def step(self, i: int, x: np.ndarray) -> np.ndarray:
+        """Run what is due at physics step i for the measured x (n,); the command u (m,)."""
         sensor = self.sensor
-        x1, x2 = x.tolist()
-        if sensor.check(i, x1, x2):
-            self.update = 1
+        if sensor.check(i, x):
+            self._tup[i] = 1
             self.n_up += 1
             self.update_steps.append(i)
-            self.state_link.send(i, (i, (x1, x2)))
+            self.state_link.send(i, (i, x.copy()))
             self._next_event = i
-        else:
-            self.update = 0
         if i >= self._next_event:
             self._events(i)
-        u_mpc = self.u_mpc
-        if self.ism is not None and i % self._ism_every == 0:
-            self.u_ism = self.ism.update(x, u_mpc)
-            self.sigma = self.ism.sigma
-        if self.drive_total:
-            u = u_mpc + self.u_ism
-            sensor.u = self.u_max if u > self.u_max else (-self.u_max if u < -self.u_max else u)
+        ism = self.ism
+        if self.fast:  # the paper's cart: floats
+            u_mpc = self._u_mpc_now
+            self._tum[i, 0] = u_mpc
+            if ism is not None and i % self._ism_every == 0:
+                self.u_mpc[0] = u_mpc
+                ism.update(x, self.u_mpc)
+                self._u_ism0, self._sigma0 = ism.u_ism[0], ism.sigma[0]
+            if ism is not None:
+                self._tui[i, 0] = self._u_ism0
+                self._ts[i, 0] = self._sigma0
+            u = u_mpc + self._u_ism0
+            if self.drive_total:
+                sensor.u = self._hi if u > self._hi else (self._lo if u < self._lo else u)
+            else:
+                sensor.u = u_mpc
+            self._u[0] = u
+            return self._u
+        self.u_mpc[:] = self._u_mpc_now
+        self._tum[i] = self.u_mpc
+        if ism is not None:
+            if i % self._ism_every == 0:
+                ism.update(x, self.u_mpc)
+            self._tui[i] = ism.u_ism
+            self._ts[i] = ism.sigma
+            np.add(self.u_mpc, ism.u_ism, out=self._u)
         else:
-            sensor.u = u_mpc
+            self._u[:] = self.u_mpc
+        if self.drive_total:
+            sensor.u = np.clip(self._u, self.u_bounds[:, 0], self.u_bounds[:, 1])
+        else:
+            sensor.u = self.u_mpc.copy()
+        return self._u
 
     def _events(self, i: int) -> None:
         """Packets arriving, the actuator's switches and the sensor's timeout at step i."""
@@ -342,15 +501,15 @@ class EventTriggeredController(Controller):
             for stamp, plan in self.plan_link.receive(i):
                 if sensor.acknowledge(stamp):
                     first = self.controller.first_sample(stamp)
-                    actuator.deliver(i, first, plan, sensor.c1, sensor.c2)
+                    actuator.deliver(i, first, plan, sensor)
                     delivered = True
                 else:
                     self.stale_plans += 1
         if not delivered and i >= actuator.next_switch:
-            actuator.advance(i, sensor.c1, sensor.c2)
+            actuator.advance(i, sensor)
         if i >= sensor.deadline:
             sensor.expire()
-        self.u_mpc = actuator.u_mpc
+        self._u_mpc_now = actuator.u_mpc
         # One comparison per step in ``step``: the earliest of everything that can happen.
         self._next_event = min(
             self.state_link.next_arrival,
@@ -361,9 +520,12 @@ class EventTriggeredController(Controller):
 
     def finish(self, samples: int) -> None:
         """After the loop: move the per-step records into the trace's arrays."""
-        s, tr = self.sensor, self._trace
-        tr["x_nom"][:samples, 0] = s.nom1[:samples]
-        tr["x_nom"][:samples, 1] = s.nom2[:samples]
+        s, tr = self.sensor, self.trace
+        if isinstance(s, SmartSensor2):
+            tr["x_nom"][:samples, 0] = s.nom1[:samples]
+            tr["x_nom"][:samples, 1] = s.nom2[:samples]
+        else:
+            tr["x_nom"][:samples] = s.nominal[:samples]
         tr["trigger_error"][:samples] = np.sqrt(s.error_sq[:samples])
         tr["threshold"][:samples] = np.sqrt(s.threshold_sq[:samples])
         source = tr["mpc_source"]
@@ -384,17 +546,22 @@ class EventTriggeredController(Controller):
             "update_times": [round(i * dt, 9) for i in self.update_steps],
         }
 
+    def design_metrics(self) -> dict:
+        return mpc_design_metrics(self.supervisor.mpc.design)
 
-def build_event_triggered(
-    config: Config,
-    schedule: Schedule,
-    make_mpc: Callable[[], tuple[LinearMPC, ContinuousISM | None]],
-) -> EventTriggeredController:
-    """The scheme from the ``[trigger]`` and ``[network]`` sections.
+    @property
+    def solve_us(self) -> list[float]:
+        return self.supervisor.solve_us
 
-    Their periods are checked against the physics step first, then ``make_mpc`` builds the
-    MPC and the ISM (the slow part), so bad input fails fast.
+
+@SCHEMES.add("event_triggered")
+def build_event_triggered(config: Config, parts: Parts) -> EventTriggeredController:
+    """Sec. 6 from the ``[trigger]`` and ``[network]`` sections.
+
+    Their periods are checked against the physics step first, then the MPC and the ISM are
+    built (the slow part), so bad input fails fast.
     """
+    schedule = parts.schedule
     trig, net, dt = config.trigger, config.network, schedule.dt
     check_every = 1
     if trig.check_period:
@@ -405,19 +572,27 @@ def build_event_triggered(
         high = low
         if net.delay == "uniform":
             high = delay_steps(f"network.{link}_delay_max", getattr(net, f"{link}_delay_max"), dt)
+        elif getattr(net, f"{link}_delay_max"):
+            raise ConfigError(
+                f"network.{link}_delay_max applies to network.delay = 'uniform' only, not "
+                f"'{net.delay}'"
+            )
         bounds[link] = (low, high)
-    mpc, ism = make_mpc()
+    mpc, ism = mpc_and_ism(config, parts)
     links = [
         # Each link's own stream: switching the network on leaves the plant's draws alone.
         Channel(link, *bounds[link], getattr(net, f"{link}_loss"),
                 np.random.default_rng([config.sim.seed, 1, k]))
         for k, link in enumerate(("state", "plan"))
     ]  # fmt: skip
-    sensor = SmartSensor(
-        mpc.design.A_c, mpc.design.B_c, dt, trig.eps1, trig.eps2, check_every,
+    d = mpc.design
+    n, m = d.B_d.shape
+    sensor_cls = SmartSensor2 if (n, m) == (2, 1) else SmartSensor
+    sensor = sensor_cls(
+        d.A_c, d.B_c, dt, trig.eps1, trig.eps2, check_every,
         0 if trig.enabled else schedule.mpc_every, bounds["state"][1] + bounds["plan"][1],
     )  # fmt: skip
     return EventTriggeredController(
-        mpc, ism, schedule, sensor, links[0], links[1], config.constraints.u_max,
-        trig.nominal_input,
+        mpc, ism, schedule, sensor, links[0], links[1], parts.u_bounds, trig.nominal_input,
+        parts,
     )  # fmt: skip

@@ -19,10 +19,10 @@ from typing import Any
 import numpy as np
 import tomli_w
 
-from mpcism_mj import plots
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.loop import Result
-from mpcism_mj.stack import Stack
+from mpcism_mj.running import plots
+from mpcism_mj.running.loop import Result
+from mpcism_mj.running.stack import Stack
 
 
 def default_folder(name: str) -> Path:
@@ -81,9 +81,30 @@ def write_into(folder: Path, stack: Stack, result: Result, metrics: dict[str, An
     write_json(folder / "metrics.json", metrics)
     np.savez_compressed(folder / "trace.npz", **result.trace)
     if result.samples > 1:
-        plots.all_figures(
-            result.trace, stack.x_max, stack.u_max, np.array(stack.config.ism.G), folder
-        )
+        plots.all_figures(result.trace, figure_info(stack), folder)
+
+
+def figure_info(stack: Stack) -> plots.FigureInfo:
+    """What the figures need besides the trace: names, units, bounds, title."""
+    cfg, info, design = stack.config, stack.info, stack.design
+    x_tight = u_mpc = None
+    if design is not None:
+        lo, hi = design.x_box(design.horizon)
+        x_tight = np.column_stack([lo, hi])
+        u_mpc = design.u_bounds
+    scheme = cfg.scheme if not _custom(stack) else type(stack.controller).__name__
+    sigma = "s = C (x − x̂)" if cfg.scheme == "multirate" else "Σ = G x − φ"
+    return plots.FigureInfo(
+        title=f"{cfg.name} · scheme {scheme} · seed {cfg.sim.seed}",
+        state_names=info.state_names, state_units=info.state_units,
+        input_names=info.input_names, input_units=info.input_units,
+        x_bounds=stack.x_bounds, u_bounds=stack.u_bounds, x_tight=x_tight, u_mpc_bounds=u_mpc,
+        sigma_label=sigma,
+    )  # fmt: skip
+
+
+def _custom(stack: Stack) -> bool:
+    return type(stack.controller).__module__.split(".")[0] != "mpcism_mj"
 
 
 def _portable_model(name: str, resolved: Path) -> str:

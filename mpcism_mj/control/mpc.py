@@ -3,8 +3,9 @@
 Design (done once, ``design_mpc``):
   * A_d, B_d: zero-order hold of the nominal linearisation at the MPC period T;
   * Pi = P and K from the DARE / discrete LQR (the paper's (33)-(34); u = -K x);
-  * input bound u_bar_MPC = u_bar - U_max (18);
-  * tightened state constraints X_k = X (-) B(r_k) (15), r_k = gamma * sum_{i<k} L^i
+  * input bounds per input [lo + U_max, hi - U_max], the (18) u_bar_MPC = u_bar - U_max;
+  * tightened state constraints X_k = X (-) B(r_k) (15): every bound of the box
+    [lo, hi] moves inwards by r_k, r_k = gamma * sum_{i<k} L^i
     (23)/(27), L = ||A_d||_2 the Lipschitz constant of the nominal map, gamma the one-step
     residual bound left after the ISM;
   * terminal set: the maximal output-admissible polytope of u = -K x (Gilbert & Tan 1991)
@@ -13,12 +14,18 @@ Design (done once, ``design_mpc``):
 
 Solve (every MPC instant, ``LinearMPC.solve``): the condensed QP over U = (u_0..u_{N-1})
 with a CasADi ``conic`` built once. The first prediction step may span a shorter interval
-(asynchronous MPC, Sec. 6.2): its map is an input of the same build.
+(asynchronous MPC, Sec. 6.2): its map is an input of the same build. A tracking MPC
+(``reference=True``) takes the reference window x_ref (N + 1, n), u_ref (N, m) as further
+inputs of the same build (do-mpc's time-varying parameters): no rebuild per step.
 """
 
 from __future__ import annotations
 
+import contextlib
+import os
+import sys
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import casadi as ca
@@ -27,7 +34,7 @@ import scipy.linalg
 import scipy.optimize
 
 from mpcism_mj.errors import ConfigError, SolverError
-from mpcism_mj.nominal import zoh
+from mpcism_mj.nominal.linear import zoh
 
 
 @dataclass(frozen=True)
@@ -44,8 +51,8 @@ class MPCDesign:
     P: np.ndarray  # (n, n) terminal weight Pi, DARE solution (34)
     K: np.ndarray  # (m, n) auxiliary law u = -K x (33)
     horizon: int  # N
-    u_bar: float  # MPC input bound u_bar - U_max (18) [N]
-    x_max: np.ndarray  # (n,) true state box
+    u_bounds: np.ndarray  # (m, 2) MPC input bounds [lo, hi], the true ones less U_max (18)
+    x_bounds: np.ndarray  # (n, 2) true state box [lo, hi]
     gamma: float  # one-step residual bound used by the tightening
     lipschitz: float  # L = ||A_d||_2
     radii: np.ndarray  # (N + 1,) r_k, r_0 = 0
@@ -54,9 +61,13 @@ class MPCDesign:
     rho_f: float  # ellipsoid level of (19), reported
     terminal: str = "polytope"  # 'polytope' (QP), 'ellipsoid' (19) (NLP) or 'none'
 
-    def x_bound(self, k: int) -> np.ndarray:
-        """Tightened box half-widths of X_k (15): (n,)."""
-        return self.x_max - self.radii[k]
+    def x_box(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """Tightened box X_k (15): (lo + r_k, hi - r_k), each (n,)."""
+        return self.x_bounds[:, 0] + self.radii[k], self.x_bounds[:, 1] - self.radii[k]
+
+    def clip_input(self, u: np.ndarray) -> np.ndarray:
+        """u (m,) clipped to the MPC's input bounds."""
+        return np.clip(u, self.u_bounds[:, 0], self.u_bounds[:, 1])
 
 
 def dlqr(A: np.ndarray, B: np.ndarray, Q: np.ndarray, R: np.ndarray):
@@ -126,26 +137,30 @@ def design_mpc(
     Q: np.ndarray,
     R: np.ndarray,
     horizon: int,
-    u_bar: float,
-    x_max: np.ndarray,
+    u_bounds: np.ndarray,
+    x_bounds: np.ndarray,
     gamma: float,
     terminal: str = "polytope",
 ) -> MPCDesign:
-    """Build the FHOCP data for the nominal linearisation (A_c, B_c) at period T [s]."""
+    """Build the FHOCP data for the nominal linearisation (A_c (n, n), B_c (n, m)) at period
+    T [s]; ``u_bounds`` (m, 2) the MPC's input box, ``x_bounds`` (n, 2) the true state box."""
     A_d, B_d = zoh(A_c, B_c, period)
     P, K = dlqr(A_d, B_d, Q, R)
     lipschitz = float(np.linalg.norm(A_d, 2))
     radii = tightening_radii(gamma, lipschitz, horizon)
-    x_bound_N = x_max - radii[horizon]
-    if np.any(x_bound_N <= 0):
+    u_bounds = np.asarray(u_bounds, dtype=float)
+    x_bounds = np.asarray(x_bounds, dtype=float)
+    lo_N, hi_N = x_bounds[:, 0] + radii[horizon], x_bounds[:, 1] - radii[horizon]
+    if np.any(hi_N <= lo_N) or np.any(hi_N <= 0) or np.any(lo_N >= 0):
         raise ConfigError(
-            f"mpc: the tightened state box X_N is empty (r_N = {radii[horizon]:.4g} >= "
-            f"constraints.x_max); lower mpc.gamma or mpc.horizon"
+            f"mpc: the tightened state box X_N does not contain the origin (r_N = "
+            f"{radii[horizon]:.4g} against constraints.x_max); lower mpc.gamma or mpc.horizon"
         )
-    n, m = B_d.shape
+    n = B_d.shape[0]
     eye = np.eye(n)
+    # |u| <= u_bar for u = -K x, and the box: rows in the order K, -K, I, -I.
     H = np.vstack([K, -K, eye, -eye])
-    h = np.concatenate([np.full(2 * m, u_bar), x_bound_N, x_bound_N])
+    h = np.concatenate([-u_bounds[:, 0], u_bounds[:, 1], hi_N, -lo_N])
     rho_f = ellipsoid_level(P, H, h)
     if terminal == "polytope":
         H_f, h_f = maximal_admissible_set(A_d - B_d @ K, H, h)
@@ -153,7 +168,7 @@ def design_mpc(
         H_f, h_f = np.zeros((0, n)), np.zeros(0)
     return MPCDesign(
         A_d=A_d, B_d=B_d, A_c=A_c, B_c=B_c, period=period, Q=Q, R=R, P=P, K=K,
-        horizon=horizon, u_bar=u_bar, x_max=x_max, gamma=gamma, lipschitz=lipschitz,
+        horizon=horizon, u_bounds=u_bounds, x_bounds=x_bounds, gamma=gamma, lipschitz=lipschitz,
         radii=radii, terminal_H=H_f, terminal_h=h_f, rho_f=rho_f, terminal=terminal,
     )  # fmt: skip
 
@@ -183,45 +198,65 @@ def _solver_options(name: str) -> dict:
 class LinearMPC:
     """The FHOCP (28) as a condensed QP in U, CasADi ``conic`` built once.
 
-    min_U  sum_{k<N} x_k' Q x_k + u_k' R u_k + x_N' P x_N
-    s.t.   x_{k+1} = A_k x_k + B_k u_k,  |u_k| <= u_bar,  |x_k| <= x_max - r_k (k = 1..N),
-           H_f x_N <= h_f.
+    min_U  sum_{k<N} (x_k - r_k)' Q (x_k - r_k) + (u_k - v_k)' R (u_k - v_k)
+             + (x_N - r_N)' P (x_N - r_N)
+    s.t.   x_{k+1} = A_k x_k + B_k u_k,  u_lo <= u_k <= u_hi,  x_k in X_k (k = 1..N),
+           H_f x_N <= h_f,
+    with the reference window r_0..r_N, v_0..v_{N-1} (0 without ``reference``: regulation).
     (A_0, B_0) is the map over the first interval: T for a periodic MPC, the time to the
     next sampling instant for the asynchronous one (Sec. 6.2). One CasADi Function of
-    (x0, A_0, B_0, warm start) does the condensing symbolically and calls the QP, so every
-    first-interval length shares one build; it is evaluated through preallocated NumPy
-    buffers (``Function.buffer``), which skips CasADi's per-call argument conversion (most
-    of the cost of a call for a QP this small). With ``design.terminal == 'ellipsoid'`` the
-    terminal constraint is the ellipsoid (19) x_N' Pi x_N <= rho_f instead of the polytope,
-    which makes the problem an NLP, solved by IPOPT behind the same interface.
+    (x0, A_0, B_0, warm start[, x_ref, u_ref]) does the condensing symbolically and calls the
+    QP, so every first-interval length and every reference share one build; it is evaluated
+    through preallocated NumPy buffers (``Function.buffer``), which skips CasADi's per-call
+    argument conversion (most of the cost of a call for a QP this small). With
+    ``design.terminal == 'ellipsoid'`` the terminal constraint is the ellipsoid (19)
+    x_N' Pi x_N <= rho_f instead of the polytope, which makes the problem an NLP, solved by
+    IPOPT behind the same interface (regulation only).
     """
 
-    def __init__(self, design: MPCDesign, solver: str = "daqp") -> None:
+    def __init__(self, design: MPCDesign, solver: str = "daqp", reference: bool = False) -> None:
         self.design = d = design
         self.solver_name = "ipopt" if d.terminal == "ellipsoid" else solver
+        self.tracking = reference
         n, m, N = d.A_d.shape[0], d.B_d.shape[1], d.horizon
         self.n, self.m = n, m
         x0, warm = ca.MX.sym("x0", n), ca.MX.sym("warm", N * m)
         A0, B0 = ca.MX.sym("A0", n, n), ca.MX.sym("B0", n, m)
+        x_ref, u_ref = ca.MX.sym("x_ref", (N + 1) * n), ca.MX.sym("u_ref", N * m)
         terms = self._terms(A0, B0, x0)
+        if reference:
+            terms = self._track(terms, x_ref, u_ref)
         if d.terminal == "ellipsoid":
+            if reference:
+                raise ConfigError("mpc.terminal: the ellipsoid (19) is for regulation only")
             U, excess, objective = self._nlp(terms, x0, A0, B0, warm)
         else:
             U, excess, objective = self._qp(terms, warm, solver)
         Gamma, free, q_bar = terms[0], terms[1], terms[4]
-        # The solvers minimise U'(Gamma' Qb Gamma + Rb) U + 2 free' Qb Gamma U; the FHOCP's
-        # cost (28) adds the terms without U.
-        cost = objective + ca.bilin(ca.DM(d.Q), x0) + ca.bilin(q_bar, free)
+        # The solvers minimise U'(Gamma' Qb Gamma + Rb) U + 2 l' U; the FHOCP's cost (28)
+        # adds the terms without U.
+        if reference:
+            e0, e_free = x0 - x_ref[:n], free - x_ref[n:]
+            cost = objective + ca.bilin(ca.DM(d.Q), e0) + ca.bilin(q_bar, e_free)
+            cost += ca.bilin(ca.DM(np.kron(np.eye(N), d.R)), u_ref)
+            inputs = [x0, A0, B0, warm, x_ref, u_ref]
+        else:
+            cost = objective + ca.bilin(ca.DM(d.Q), x0) + ca.bilin(q_bar, free)
+            inputs = [x0, A0, B0, warm]
         self._function = ca.Function(
-            "fhocp_step", [x0, A0, B0, warm], [U, excess, free + ca.mtimes(Gamma, U), cost]
+            "fhocp_step", inputs, [U, excess, free + ca.mtimes(Gamma, U), cost]
         )
         # Buffers: inputs and outputs are dense, column-major, owned here for the run.
         self._x0, self._warm = np.zeros(n), np.zeros(N * m)
         self._A0, self._B0 = np.zeros(n * n), np.zeros(n * m)
+        self.x_ref, self.u_ref = np.zeros((N + 1) * n), np.zeros(N * m)
         self._U, self._states = np.zeros(N * m), np.zeros(N * n)
         self._excess, self._cost = np.zeros(1), np.zeros(1)
         self._buffer, self._evaluate = self._function.buffer()
-        for j, arg in enumerate((self._x0, self._A0, self._B0, self._warm)):
+        args = [self._x0, self._A0, self._B0, self._warm]
+        if reference:
+            args += [self.x_ref, self.u_ref]
+        for j, arg in enumerate(args):
             self._buffer.set_arg(j, memoryview(arg))
         for j, out in enumerate((self._U, self._excess, self._states, self._cost)):
             self._buffer.set_res(j, memoryview(out))
@@ -229,7 +264,8 @@ class LinearMPC:
         # The first call allocates the solver's work memory (milliseconds): do it here, at
         # build time, so that no solve in the loop pays for it.
         self._set_first_step(d.period)
-        self._evaluate()
+        with _quiet_c_stdout():
+            self._evaluate()
         self._warm[:] = 0.0
 
     def _terms(self, A0, B0, x0) -> tuple:
@@ -253,10 +289,27 @@ class LinearMPC:
         weight = ca.mtimes([Gamma.T, q_bar, Gamma]) + ca.DM(np.kron(np.eye(N), d.R))
         return Gamma, free, weight, ca.mtimes([Gamma.T, q_bar, free]), q_bar
 
-    def _x_limits(self) -> ca.DM:
-        """Half-widths of the tightened boxes X_1..X_N (15), stacked: (N n,)."""
+    def _track(self, terms: tuple, x_ref: ca.MX, u_ref: ca.MX) -> tuple:
+        """The linear term of the tracking cost: Gamma' Qb (free - r_1..N) - Rb v."""
+        Gamma, free, weight, _, q_bar = terms
+        d, n, N = self.design, self.n, self.design.horizon
+        r_bar = ca.DM(np.kron(np.eye(N), d.R))
+        linear = ca.mtimes([Gamma.T, q_bar, free - x_ref[n:]]) - ca.mtimes(r_bar, u_ref)
+        return Gamma, free, weight, linear, q_bar
+
+    def _x_limits(self) -> tuple[ca.DM, ca.DM]:
+        """The tightened boxes X_1..X_N (15), stacked: (lower (N n,), upper (N n,))."""
         d = self.design
-        return ca.DM(np.concatenate([d.x_bound(k) for k in range(1, d.horizon + 1)]))
+        boxes = [d.x_box(k) for k in range(1, d.horizon + 1)]
+        return ca.DM(np.concatenate([b[0] for b in boxes])), ca.DM(
+            np.concatenate([b[1] for b in boxes])
+        )
+
+    def _u_limits(self) -> tuple[ca.DM, ca.DM]:
+        d = self.design
+        return ca.DM(np.tile(d.u_bounds[:, 0], d.horizon)), ca.DM(
+            np.tile(d.u_bounds[:, 1], d.horizon)
+        )
 
     def _qp(self, terms: tuple, warm: ca.MX, solver: str):
         """The polytope (or no) terminal set: a QP with CasADi ``conic``."""
@@ -265,21 +318,23 @@ class LinearMPC:
         Gamma, free, weight, linear, _ = terms
         Hf = ca.DM(d.terminal_H)
         A = ca.vertcat(Gamma, ca.mtimes(Hf, Gamma[-n:, :]))
-        x_lim = self._x_limits()
-        upper = ca.vertcat(x_lim - free, ca.DM(d.terminal_h) - ca.mtimes(Hf, free[-n:]))
-        lower = ca.vertcat(-x_lim - free, ca.DM.ones(d.terminal_h.size) * -ca.inf)
+        x_lo, x_hi = self._x_limits()
+        upper = ca.vertcat(x_hi - free, ca.DM(d.terminal_h) - ca.mtimes(Hf, free[-n:]))
+        lower = ca.vertcat(x_lo - free, ca.DM.ones(d.terminal_h.size) * -ca.inf)
         try:
-            qp = ca.conic(
-                "fhocp",
-                solver,
-                {"h": ca.Sparsity.dense(N * m, N * m), "a": ca.Sparsity.dense(A.shape[0], N * m)},
-                _solver_options(solver),
-            )
+            with _quiet_c_stdout():
+                qp = ca.conic(
+                    "fhocp",
+                    solver,
+                    {"h": ca.Sparsity.dense(N * m, N * m),
+                     "a": ca.Sparsity.dense(A.shape[0], N * m)},
+                    _solver_options(solver),
+                )  # fmt: skip
         except RuntimeError as exc:
             raise ConfigError(f"mpc.solver: CasADi cannot load '{solver}': {exc}") from None
-        bound = ca.DM.ones(N * m) * d.u_bar
-        res = qp(h=2.0 * weight, g=2.0 * linear, a=A, lba=lower, uba=upper, lbx=-bound,
-                 ubx=bound, x0=warm)  # fmt: skip
+        u_lo, u_hi = self._u_limits()
+        res = qp(h=2.0 * weight, g=2.0 * linear, a=A, lba=lower, uba=upper, lbx=u_lo,
+                 ubx=u_hi, x0=warm)  # fmt: skip
         U = res["x"]
         excess = ca.mmax(ca.vertcat(ca.mtimes(A, U) - upper, lower - ca.mtimes(A, U)))
         return U, excess, res["cost"]
@@ -302,15 +357,15 @@ class LinearMPC:
         options = {"ipopt.print_level": 0, "ipopt.sb": "yes", "print_time": False,
                    "ipopt.tol": 1e-10, "error_on_fail": False}  # fmt: skip
         nlp = ca.nlpsol("fhocp_ellipsoid", "ipopt", problem, options)
-        x_lim = self._x_limits()
-        bound = ca.DM.ones(N * m) * d.u_bar
-        res = nlp(x0=warm, p=ca.vertcat(x0, ca.vec(A0), ca.vec(B0)), lbx=-bound, ubx=bound,
-                  lbg=ca.vertcat(-x_lim, -ca.inf), ubg=ca.vertcat(x_lim, d.rho_f))  # fmt: skip
+        x_lo, x_hi = self._x_limits()
+        u_lo, u_hi = self._u_limits()
+        res = nlp(x0=warm, p=ca.vertcat(x0, ca.vec(A0), ca.vec(B0)), lbx=u_lo, ubx=u_hi,
+                  lbg=ca.vertcat(x_lo, -ca.inf), ubg=ca.vertcat(x_hi, d.rho_f))  # fmt: skip
         U = res["x"]
         Gamma, free = terms[0], terms[1]
         X = free + ca.mtimes(Gamma, U)
         terminal_excess = ca.bilin(ca.DM(d.P), X[-n:]) - d.rho_f
-        excess = ca.mmax(ca.vertcat(X - x_lim, -x_lim - X, terminal_excess))
+        excess = ca.mmax(ca.vertcat(X - x_hi, x_lo - X, terminal_excess))
         return U, excess, res["f"]
 
     def _set_first_step(self, first_period: float) -> None:
@@ -324,9 +379,14 @@ class LinearMPC:
             self._maps[key] = (A0.ravel(order="F").copy(), B0.ravel(order="F").copy())
         self._A0[:], self._B0[:] = self._maps[key]
 
+    def set_reference(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
+        """The window for the next solve: x_ref (N + 1, n) at k = 0..N, u_ref (N, m)."""
+        self.x_ref[:] = x_ref.ravel()
+        self.u_ref[:] = u_ref.ravel()
+
     def solve(self, x0: np.ndarray, first_period: float | None = None) -> MPCSolution:
-        """Solve the FHOCP from x0 (n,) [m, m/s]; the first step spans ``first_period`` [s]
-        (default T). Raises SolverError when the solver fails or the problem is infeasible.
+        """Solve the FHOCP from x0 (n,); the first step spans ``first_period`` [s] (default
+        T). Raises SolverError when the solver fails or the problem is infeasible.
         """
         d = self.design
         self._set_first_step(d.period if first_period is None else first_period)
@@ -353,3 +413,22 @@ class LinearMPC:
             solve_us=solve_us,
             predicted=np.vstack([x0, self._states.reshape(d.horizon, self.n)]),
         )
+
+
+@contextlib.contextmanager
+def _quiet_c_stdout() -> Iterator[None]:
+    """Silence what solver libraries print from C (qpOASES' banner, OSQP's setup) at build."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, OSError, ValueError):  # no real stdout (e.g. captured): nothing to do
+        yield
+        return
+    sys.stdout.flush()
+    saved = os.dup(fd)
+    with open(os.devnull, "w") as devnull:
+        os.dup2(devnull.fileno(), fd)
+        try:
+            yield
+        finally:
+            os.dup2(saved, fd)
+            os.close(saved)

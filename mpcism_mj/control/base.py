@@ -1,0 +1,185 @@
+"""The controller protocol of the loop, and the blocks the MPC-based schemes share.
+
+``Controller`` is the declared base (dm_control's ``Environment`` calls hooks on an ABC,
+never ``getattr``). The loop (``mpcism_mj.running.loop``) calls, in order:
+
+* ``reset(x0, trace)`` once: x0 (n,) the initial state; ``trace`` the run's preallocated
+  per-sample arrays (``t`` (rows,), ``x`` (rows, n), ``u_cmd`` (rows, m)). A controller
+  adds the fields it records itself (``u_mpc``, ``u_ism``, ``sigma``, ``update``, ...).
+* ``step(i, x) -> u`` at every physics sample i = 0..n_steps with the measured x (n,):
+  returns the command u (m,) [N, N m] held over the next physics step. The plant
+  saturates it at the true input bounds; the loop records it in ``u_cmd``.
+* ``finish(samples)`` after the loop (``samples`` rows were simulated): move bulk records
+  into the trace.
+* ``counters()``: JSON-able counts of the run (MPC solves, fallbacks, monitors, ...);
+  ``design_metrics()``: what the controller was designed with (K, P, radii; empty for a
+  controller without an MPC); ``solve_us``: the MPC solve times [us] (empty without one).
+
+``SimpleController`` is the short way for a user's own law ``u = law(t, x)``.
+"""
+
+from __future__ import annotations
+
+import warnings
+from abc import ABC, abstractmethod
+from typing import Any
+
+import numpy as np
+
+from mpcism_mj.errors import SolverError
+from mpcism_mj.nominal.linear import zoh
+
+
+class Controller(ABC):
+    """The loop's controller protocol (see the module docstring)."""
+
+    #: inputs (m): set by the subclass
+    m: int = 1
+
+    def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
+        """Start a run from x0 (n,); keep ``trace`` to record into."""
+        self.trace = trace
+
+    @abstractmethod
+    def step(self, i: int, x: np.ndarray) -> np.ndarray:
+        """The command u (m,) for physics step i, from the measured x (n,)."""
+
+    def finish(self, samples: int) -> None:  # noqa: B027 (optional hook, default: nothing)
+        """After the loop: ``samples`` rows were simulated."""
+
+    def counters(self) -> dict[str, Any]:
+        return {}
+
+    def design_metrics(self) -> dict[str, Any]:
+        return {}
+
+    @property
+    def solve_us(self) -> list[float]:
+        return []
+
+
+class SimpleController(Controller):
+    """A user's law u = ``law(t, x)`` (m,), evaluated at every physics step.
+
+    Subclass and implement ``law``; ``dt`` [s] is the physics step (set by ``build``).
+    """
+
+    dt: float = 0.0
+
+    def __init__(self, m: int) -> None:
+        self.m = m
+        self._u = np.zeros(m)
+
+    @abstractmethod
+    def law(self, t: float, x: np.ndarray) -> np.ndarray:
+        """The input (m,) [N, N m] at time t [s] for the state x (n,)."""
+
+    def step(self, i: int, x: np.ndarray) -> np.ndarray:
+        self._u[:] = self.law(i * self.dt, x)
+        return self._u
+
+
+class MPCSupervisor:
+    """Calls the MPC and falls back when it fails: the previous plan shifted, then -K x.
+
+    The shift is one period per failed call, which is right only when calls are one MPC
+    period apart; ``shift_plans = False`` (the asynchronous MPC, called at trigger times)
+    falls back to the auxiliary law at once. With a reference the auxiliary law is
+    u_ref - K (x - x_ref). Counts solves, fallbacks (by reason) and solve times; warns once.
+    """
+
+    def __init__(self, mpc, shift_plans: bool = True) -> None:
+        self.mpc = mpc
+        self.shift_plans = shift_plans
+        self.n_solves = 0
+        self.fallbacks = 0
+        self.fallback_reasons: dict[str, int] = {}
+        self.solve_us: list[float] = []
+        self._plan: np.ndarray | None = None
+        self._age = 0
+
+    def plan(self, x: np.ndarray, first_period: float | None = None) -> np.ndarray:
+        """A plan (N, m) for the state x (n,): the FHOCP's, or the fallback's."""
+        self.n_solves += 1
+        try:
+            solution = self.mpc.solve(x, first_period)
+        except SolverError as exc:
+            return self._fallback(x, str(exc))
+        self.solve_us.append(solution.solve_us)
+        self._plan, self._age = solution.plan, 0
+        return solution.plan
+
+    def _fallback(self, x: np.ndarray, reason: str) -> np.ndarray:
+        if self.fallbacks == 0:
+            warnings.warn(
+                f"MPC solve failed ({reason}); falling back", RuntimeWarning, stacklevel=3
+            )
+        self.fallbacks += 1
+        self.fallback_reasons[reason] = self.fallback_reasons.get(reason, 0) + 1
+        d = self.mpc.design
+        self._age += 1
+        if self.shift_plans and self._plan is not None and self._age < d.horizon:
+            shifted = self._plan[self._age :]
+            return np.vstack([shifted, np.repeat(shifted[-1:], self._age, axis=0)])
+        if getattr(self.mpc, "tracking", False):
+            n, m = d.A_d.shape[0], d.B_d.shape[1]
+            u_aux = d.clip_input(self.mpc.u_ref[:m] - d.K @ (x - self.mpc.x_ref[:n]))
+        else:
+            u_aux = d.clip_input(-d.K @ x)
+        return np.repeat(u_aux[None, :], d.horizon, axis=0)
+
+    def counters(self) -> dict:
+        return {
+            "n_mpc_solves": self.n_solves,
+            "mpc_fallbacks": self.fallbacks,
+            "mpc_fallback_reasons": dict(self.fallback_reasons),
+        }
+
+
+def mpc_design_metrics(design) -> dict[str, Any]:
+    """What an MPC design reports in metrics.json (u bounds, tightening, terminal set, K, P)."""
+    u_lo, u_hi = design.u_bounds[:, 0], design.u_bounds[:, 1]
+    symmetric = np.allclose(-u_lo, u_hi)
+    return {
+        "mpc_u_bar": float(u_hi[0]) if symmetric and u_hi.size == 1 else design.u_bounds.tolist(),
+        "tightening_gamma": design.gamma,
+        "tightening_lipschitz": design.lipschitz,
+        "tightening_radii": [float(r) for r in design.radii],
+        "terminal_rho_f": design.rho_f,
+        "terminal_polytope_rows": int(design.terminal_H.shape[0]),
+        "K": design.K.tolist(),
+        "P": design.P.tolist(),
+    }
+
+
+class NominalPropagator:
+    """The nominal model (2) under a held input, over up to ``max_steps`` physics steps.
+
+    x(j) = A_dt^j x_start + (sum_{l<j} A_dt^l) B_dt u for j = 0..max_steps, precomputed so
+    that a whole hold interval costs one vectorised product instead of one per step.
+    """
+
+    def __init__(self, A_c: np.ndarray, B_c: np.ndarray, dt: float, max_steps: int) -> None:
+        A_dt, B_dt = zoh(A_c, B_c, dt)
+        n, m = B_c.shape
+        self.m = m
+        self.powers = np.empty((max_steps + 1, n, n))
+        self.powers[0] = np.eye(n)
+        for j in range(1, max_steps + 1):
+            self.powers[j] = A_dt @ self.powers[j - 1]
+        if m == 1:  # one input: the vector recursion, as the single-input code had it
+            self.inputs = np.empty((max_steps + 1, n))
+            self.inputs[0] = 0.0
+            for j in range(1, max_steps + 1):
+                self.inputs[j] = A_dt @ self.inputs[j - 1] + B_dt[:, 0]
+        else:
+            self.inputs = np.empty((max_steps + 1, n, m))
+            self.inputs[0] = 0.0
+            for j in range(1, max_steps + 1):
+                self.inputs[j] = A_dt @ self.inputs[j - 1] + B_dt
+
+    def block(self, x_start: np.ndarray, u: np.ndarray, steps: int) -> np.ndarray:
+        """States x(0..steps) (steps + 1, n) from x_start (n,) under the held input u (m,)."""
+        if self.m == 1:
+            return self.powers[: steps + 1] @ x_start + self.inputs[: steps + 1] * u[0]
+        return self.powers[: steps + 1] @ x_start + self.inputs[: steps + 1] @ u

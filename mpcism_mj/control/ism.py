@@ -1,0 +1,141 @@
+"""Continuous-time Integral Sliding Mode, Sec. 3.1 and 4 of the paper, for m inputs.
+
+Sigma = G x - phi (10)-(11), G (m, n), phi(t0) = G x(t0), phi' = G (h(x) + B u_MPC) on the
+measured x (12), u_ISM = -U_max sgn(Sigma) (13), componentwise with U_max (m,). Sampled:
+Sigma, phi and u_ISM are updated once per ISM period (explicit Euler for phi). Because
+Sigma' = G B (u_ISM + w_m) + G B_perp w_u, the sign is taken of (G B)^-1 Sigma, which
+decouples the channels and pushes Sigma towards 0 whatever the sign of G B; G B must be
+invertible.
+
+One input (the cart) is the hot path of every run: it is computed in Python floats and
+written into the (1,) output arrays, bit for bit the arithmetic of the scalar law.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from mpcism_mj.errors import ConfigError
+
+
+def sliding_rows(G: np.ndarray | tuple, B: np.ndarray, key: str = "ism.G") -> np.ndarray:
+    """G (m, n) from a config value: empty -> B' (does not amplify unmatched terms); one flat
+    row for one input; checked for shape and for G B invertible (a ConfigError naming ``key``).
+    """
+    n, m = B.shape
+    G = np.asarray(G, dtype=float)
+    if G.size == 0:
+        G = B.T.copy()
+    if G.ndim == 1:
+        G = G[None, :]
+    if G.shape != (m, n):
+        raise ConfigError(
+            f"{key} must be {m} row(s) of {n} entries (one per state), got shape {list(G.shape)}"
+        )
+    GB = G @ B
+    scale = max(1.0, float(np.linalg.norm(G)) * float(np.linalg.norm(B)))
+    singular = abs(np.linalg.det(GB)) < 1e-9 * scale**m or np.linalg.cond(GB) > 1e12
+    if singular:
+        text = f"{GB[0, 0]:.3g}" if m == 1 else f"{GB.round(6).tolist()}"
+        raise ConfigError(
+            f"{key}: G B = {text} is not invertible; choose G with G B invertible (e.g. G = B')"
+        )
+    return G
+
+
+class ContinuousISM:
+    """u_ISM for a nominal model with linear drift h(x) = A x and constant B.
+
+    A: (n, n), B: (n, m), G: (m, n) sliding rows, Umax (m,) [N, N m], period [s].
+    ``variant``: 'sign' (13); 'boundary' -Umax sat((G B)^-1 Sigma / delta); 'filtered' a
+    first-order filter (time constant ``filter_tau`` [s]) of the sign: its output is the
+    equivalent control, the average of the switching, applied instead of the switching.
+    After ``update`` the arrays ``sigma`` (m,) and ``u_ism`` (m,) hold this step's values.
+    """
+
+    def __init__(
+        self,
+        A: np.ndarray,
+        B: np.ndarray,
+        G: np.ndarray,
+        Umax: np.ndarray,
+        period: float,
+        variant: str = "sign",
+        delta: float = 0.01,
+        filter_tau: float = 0.005,
+    ) -> None:
+        self.G = sliding_rows(G, B)
+        m = B.shape[1]
+        self.m = m
+        GB = self.G @ B
+        self.GB = GB
+        self.Umax = np.broadcast_to(np.asarray(Umax, dtype=float), (m,)).copy()
+        self.period = period
+        self.variant = variant
+        # One product gives both G x and the phi increment period * G A x (12).
+        self._rows = np.vstack([self.G, period * (self.G @ A)])
+        self._phi_input = period * GB  # (m, m): phi increment per unit u_MPC
+        # The law acts on (G B)^-1 Sigma: fold the inverse and the layer width in once.
+        self._scale = np.linalg.inv(GB if variant != "boundary" else GB * delta)
+        self.alpha = 1.0 - math.exp(-period / filter_tau)
+        self.phi = np.zeros(m)
+        self.sigma = np.zeros(m)
+        self.u_ism = np.zeros(m)
+        self._scalar = m == 1
+        if self._scalar:  # the floats of the one-input law
+            self._s_scale = float(self._scale[0, 0])
+            self._s_phi_input = float(self._phi_input[0, 0])
+            self._s_umax = float(self.Umax[0])
+            self._s_phi = 0.0
+            self._s_u = 0.0
+
+    def reset(self, x0: np.ndarray) -> None:
+        """phi(t0) = G x(t0), hence Sigma(t0) = 0 (12)."""
+        self.phi[:] = self.G @ x0
+        self.sigma[:] = 0.0
+        self.u_ism[:] = 0.0
+        if self._scalar:
+            self._s_phi = float(self.G[0].dot(x0))
+            self._s_u = 0.0
+
+    def update(self, x: np.ndarray, u_mpc: np.ndarray) -> np.ndarray:
+        """One ISM period at measured x (n,) with the held u_MPC (m,); returns u_ISM (m,)."""
+        if self._scalar:  # the one-input law in floats, inlined: the hot path of every run
+            Gx, phi_rate = self._rows.dot(x).tolist()
+            sigma = Gx - self._s_phi
+            z = sigma * self._s_scale
+            U = self._s_umax
+            if self.variant == "sign":
+                u = -U if z > 0.0 else (U if z < 0.0 else 0.0)
+            elif self.variant == "boundary":
+                u = -U * (1.0 if z > 1.0 else (-1.0 if z < -1.0 else z))
+            else:
+                switching = -U if z > 0.0 else (U if z < 0.0 else 0.0)
+                u = self._s_u + self.alpha * (switching - self._s_u)
+            self.sigma[0] = sigma
+            self.u_ism[0] = u
+            self._s_u = u
+            self._s_phi += phi_rate + self._s_phi_input * u_mpc[0]
+            return self.u_ism
+        rows = self._rows @ x
+        m = self.m
+        sigma = rows[:m] - self.phi
+        z = self._scale @ sigma
+        U = self.Umax
+        if self.variant == "sign":
+            u = -U * np.sign(z)
+        elif self.variant == "boundary":
+            u = -U * np.clip(z, -1.0, 1.0)
+        else:
+            u = self.u_ism + self.alpha * (-U * np.sign(z) - self.u_ism)
+        self.sigma[:] = sigma
+        self.u_ism[:] = u
+        self.phi += rows[m:] + self._phi_input @ u_mpc
+        return self.u_ism
+
+    @property
+    def phi_now(self) -> np.ndarray:
+        """phi (m,) after the last update."""
+        return np.array([self._s_phi]) if self._scalar else self.phi.copy()

@@ -1,0 +1,115 @@
+"""References the MPC tracks: functions of time x_ref(t) (n,), with their derivatives.
+
+Kinds (``[reference]`` section): 'none' (regulation to the origin, the paper's problem),
+'setpoint', 'step', 'sinusoid' and 'min_jerk' (point to point, q = q0 + (q1 - q0)(10 s^3 -
+15 s^4 + 6 s^5), s = (t - t0) / T). The state is x = [q, v]: a value given per position
+(nq entries) sets q_ref, and v_ref is its time derivative; a value per state (n entries)
+sets both (setpoint and step only). The MPC's input reference is the nominal input that
+holds the reference, u_ref = B^+ (x_ref' - A x_ref) (least squares), so that a setpoint
+of the cart against its spring costs no input offset.
+
+A reference enters the QP as parameters (a window of N + 1 states and N inputs), never by
+rebuilding the problem (``mpcism_mj.control.mpc.LinearMPC``).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from mpcism_mj.errors import ConfigError
+
+
+def _values(key: str, values: tuple[float, ...], nq: int, n: int, allow_state: bool) -> np.ndarray:
+    """A per-position (nq) or per-state (n) list as (n,); one entry is broadcast to q."""
+    v = np.asarray(values, dtype=float)
+    if v.size == 1 and nq > 1:
+        v = np.full(nq, v[0])
+    if v.size == nq:
+        return np.concatenate([v, np.zeros(n - nq)])
+    if allow_state and v.size == n:
+        return v
+    sizes = f"{nq} (one per position) or {n} (one per state)" if allow_state else f"{nq}"
+    raise ConfigError(f"{key} must have {sizes} entries, got {v.size}")
+
+
+class Reference:
+    """x_ref(t) for one run: ``states(t)`` (k, n) and ``rates(t)`` (k, n) for times t (k,)."""
+
+    def __init__(self, section, nq: int, n: int, x0: np.ndarray) -> None:
+        self.kind = section.kind
+        self.nq, self.n = nq, n
+        self.start, self.duration = section.start, section.duration
+        k = self.kind
+        if k == "none":
+            self.is_zero = True
+            return
+        self.is_zero = False
+        if k in ("setpoint", "step"):
+            self.value = _values("reference.value", section.value, nq, n, allow_state=True)
+            initial = section.initial or (0.0,) * nq
+            self.initial = _values("reference.initial", initial, nq, n, allow_state=True)
+        elif k == "sinusoid":
+            self.amplitude = _values("reference.amplitude", section.amplitude, nq, n, False)[:nq]
+            freq = section.frequency or (0.0,)
+            self.omega = 2 * np.pi * _values("reference.frequency", freq, nq, n, False)[:nq]
+            self.phase = _values("reference.phase", section.phase or (0.0,), nq, n, False)[:nq]
+            self.offset = _values("reference.offset", section.offset or (0.0,), nq, n, False)[:nq]
+        elif k == "min_jerk":
+            self.q1 = _values("reference.value", section.value, nq, n, False)[:nq]
+            if section.initial:
+                self.q0 = _values("reference.initial", section.initial, nq, n, False)[:nq]
+            else:
+                self.q0 = np.asarray(x0[:nq], dtype=float)
+
+    def states(self, t: np.ndarray) -> np.ndarray:
+        """x_ref at the times t (k,) [s]: (k, n)."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if self.is_zero:
+            return np.zeros((t.size, self.n))
+        if self.kind == "setpoint":
+            return np.tile(self.value, (t.size, 1))
+        if self.kind == "step":
+            return np.where((t >= self.start)[:, None], self.value, self.initial)
+        q, v = self._positions(t)
+        return np.hstack([q, v])
+
+    def rates(self, t: np.ndarray) -> np.ndarray:
+        """d/dt x_ref at the times t (k,): (k, n); 0 for setpoints and steps."""
+        t = np.atleast_1d(np.asarray(t, dtype=float))
+        if self.is_zero or self.kind in ("setpoint", "step"):
+            return np.zeros((t.size, self.n))
+        _, v = self._positions(t)
+        return np.hstack([v, self._accelerations(t)])
+
+    def _phase(self, t: np.ndarray) -> np.ndarray:
+        return np.clip((t - self.start) / self.duration, 0.0, 1.0)[:, None]
+
+    def _positions(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self.kind == "sinusoid":
+            arg = self.omega * t[:, None] + self.phase
+            return self.offset + self.amplitude * np.sin(arg), self.amplitude * self.omega * np.cos(
+                arg
+            )
+        s = self._phase(t)
+        inside = ((t >= self.start) & (t <= self.start + self.duration))[:, None]
+        shape = 10 * s**3 - 15 * s**4 + 6 * s**5
+        dshape = (30 * s**2 - 60 * s**3 + 30 * s**4) / self.duration * inside
+        return self.q0 + (self.q1 - self.q0) * shape, (self.q1 - self.q0) * dshape
+
+    def _accelerations(self, t: np.ndarray) -> np.ndarray:
+        if self.kind == "sinusoid":
+            arg = self.omega * t[:, None] + self.phase
+            return -self.amplitude * self.omega**2 * np.sin(arg)
+        s = self._phase(t)
+        inside = ((t >= self.start) & (t <= self.start + self.duration))[:, None]
+        ddshape = (60 * s - 180 * s**2 + 120 * s**3) / self.duration**2 * inside
+        return (self.q1 - self.q0) * ddshape
+
+    def inputs(self, t: np.ndarray, A: np.ndarray, B: np.ndarray) -> np.ndarray:
+        """u_ref (k, m) = B^+ (x_ref' - A x_ref) for the nominal x' = A x + B u."""
+        residual = self.rates(t) - self.states(t) @ A.T
+        return residual @ np.linalg.pinv(B).T
+
+    def peak_speed(self, t: np.ndarray) -> np.ndarray:
+        """max |v_ref| over the times t, per position (nq,)."""
+        return np.abs(self.states(t)[:, self.nq :]).max(axis=0) if t.size else np.zeros(self.nq)

@@ -1,0 +1,327 @@
+"""What the controller does not know: disturbances injected into the MuJoCo plant, eq. (14).
+
+w = B w_m + B_perp w_u. The **matched** part w_m (m,) acts through the actuation, as a
+generalized force S w_m (S the MJCF's actuation matrix), so it never reaches an unactuated
+joint; its unit is the input's [N or N m]. The **unmatched** part w_u (nq,) is declared as
+such: a rate added to the position derivatives, qpos += dt w_u after each physics step
+[m/s or rad/s]. Every disturbance reports per-channel bounds (``Bounds``) to the design:
+the tightening's gamma, the multirate residual bound and the ISM's U_max check use them.
+
+The interface is small, so a user can write their own outside the package::
+
+    class Pulse(MatchedForce):
+        def force(self, t, x):          # (m,) [N], called before every physics step
+            return np.array([1.0]) if 5.0 <= t < 5.5 else np.zeros(1)
+        def bounds(self):
+            return Bounds(matched=np.array([1.0]), unmatched=np.zeros(self.plant.nq))
+
+and pass ``extra_disturbances=[Pulse()]`` to ``mpcism_mj.build``, or register a kind with
+``@DISTURBANCES.add("pulse")`` (its constructor takes the ``[disturbance]`` section) and name
+it in a controller file. Shipped kinds (``disturbance.kind``): ``paper`` (w_m_j = W_j sin(v_j),
+v_j the velocity of the joint input j drives: W_m sin(x2) on the cart, eq. (31)), ``constant``
+(w_m = W), ``friction`` (MuJoCo's Coulomb ``frictionloss`` [N or N m] on the joints), ``none``;
+each but ``none`` comes with the random unmatched w_u, uniform in [-bound, bound] per physics
+step from the run's seed (drawn up front, so a run is a function of its config).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Any
+
+import numpy as np
+
+from mpcism_mj.errors import ConfigError
+from mpcism_mj.registry import DISTURBANCES
+
+if TYPE_CHECKING:
+    from mpcism_mj.plant.mujoco_plant import Plant
+
+
+@dataclass(frozen=True)
+class Bounds:
+    """Per-channel bounds a disturbance promises to stay within (what the design assumes).
+
+    matched: (m,) bound of |w_m_j| [input units]; unmatched: (nq,) bound of |w_u_i| on the
+    position derivatives [m/s, rad/s]; matched_change: (m,) bound of the change of w_m_j
+    between two ISM steps [input units], None when not known (the multirate design then
+    derives it from the kind, ``control.allocation``).
+    """
+
+    matched: np.ndarray
+    unmatched: np.ndarray
+    matched_change: np.ndarray | None = None
+    kind: str = "custom"  # for the multirate design's derived change bound
+
+    def __add__(self, other: Bounds) -> Bounds:
+        change = None
+        if self.matched_change is not None and other.matched_change is not None:
+            change = self.matched_change + other.matched_change
+        kind = self.kind if not other.matched.any() else other.kind
+        if self.matched.any() and other.matched.any():
+            kind = "custom"
+        return Bounds(self.matched + other.matched, self.unmatched + other.unmatched, change, kind)
+
+
+def zero_bounds(m: int, nq: int) -> Bounds:
+    return Bounds(np.zeros(m), np.zeros(nq), np.zeros(m), kind="none")
+
+
+class Disturbance:
+    """Base class: a disturbance bound to one plant for one run.
+
+    Hooks, called by ``Plant``: ``bind(plant)`` once when the plant is built (the plant has
+    ``model``, ``data``, ``S`` (nv, m), ``dt``, ``n_steps``, ``nq``, ``nv``, ``nu``, ``rng``),
+    ``reset()`` after the state is set, ``before_step(i)`` and ``after_step(i)`` around
+    physics step i (override only those you need: the plant calls only overridden hooks),
+    and ``matched_trace(x)`` after the run: the w_m (rows, m) felt over each step, or None.
+    """
+
+    name = "custom"
+    plant: Plant
+
+    def bind(self, plant: Plant) -> None:
+        self.plant = plant
+
+    def bounds(self) -> Bounds:
+        raise NotImplementedError(f"{type(self).__name__} must report its bounds()")
+
+    def reset(self) -> None:
+        """Called after the plant's state is set (t = 0)."""
+
+    def before_step(self, i: int) -> None:
+        """Called before physics step i (write forces to ``self.plant.data``)."""
+
+    def after_step(self, i: int) -> None:
+        """Called after physics step i."""
+
+    def matched_trace(self, x: np.ndarray) -> np.ndarray | None:
+        """w_m felt over each physics step (rows, m), given the state trace x (rows, n)."""
+        return None
+
+
+class MatchedForce(Disturbance):
+    """A matched force w_m(t, x) (m,) [input units] applied through S before every step.
+
+    Subclass and implement ``force`` and ``bounds``. The force is recorded for the trace.
+    """
+
+    def bind(self, plant: Plant) -> None:
+        super().bind(plant)
+        self._record = np.zeros((plant.n_steps + 1, plant.nu))
+        self._x = np.zeros(plant.n)
+
+    def force(self, t: float, x: np.ndarray) -> np.ndarray:
+        raise NotImplementedError
+
+    def before_step(self, i: int) -> None:
+        p = self.plant
+        p.read(self._x)
+        w = np.asarray(self.force(i * p.dt, self._x), dtype=float)
+        self._record[i] = w
+        p.data.qfrc_applied[:] += p.S @ w
+
+    def after_step(self, i: int) -> None:
+        # qfrc_applied is an input MuJoCo keeps: take this step's force back out.
+        self.plant.data.qfrc_applied[:] -= self.plant.S @ self._record[i]
+
+    def matched_trace(self, x: np.ndarray) -> np.ndarray:
+        return self._record[: len(x)].copy()
+
+
+def _per_channel(key: str, values: tuple[float, ...], size: int, what: str) -> np.ndarray:
+    """One value for every channel, or one per channel."""
+    if len(values) == 1:
+        return np.full(size, values[0])
+    if len(values) != size:
+        raise ConfigError(
+            f"{key} must have 1 or {size} entries (one per {what}), got {len(values)}"
+        )
+    return np.array(values, dtype=float)
+
+
+class UnmatchedNoise(Disturbance):
+    """w_u uniform in [-bound, bound] on every position derivative, per physics step."""
+
+    name = "unmatched"
+
+    def __init__(self, bound: tuple[float, ...], key: str = "disturbance.unmatched_bound") -> None:
+        self._given, self._key = tuple(bound), key
+
+    def bind(self, plant: Plant) -> None:
+        super().bind(plant)
+        self.bound = b = _per_channel(self._key, self._given, plant.nq, "position")
+        high = float(b[0]) if np.all(b == b[0]) else b  # a scalar draws as before arrays did
+        # Position increments dt * w_u, one row per physics step.
+        self.steps = plant.dt * plant.rng.uniform(-high, high, size=(plant.n_steps + 1, plant.nq))
+        self._scalar = self.steps[:, 0].tolist() if plant.nq == 1 else None
+        self._qpos = plant.data.qpos
+
+    def bounds(self) -> Bounds:
+        p = self.plant
+        return Bounds(np.zeros(p.nu), self.bound.copy(), np.zeros(p.nu), kind="none")
+
+    def after_step(self, i: int) -> None:
+        if self._scalar is not None:
+            self._qpos[0] += self._scalar[i]
+        else:
+            self._qpos[:] += self.steps[i]
+
+
+def _driven_dofs(S: np.ndarray) -> np.ndarray:
+    """The dof each input drives (a plain motor drives one joint)."""
+    return np.array([int(np.flatnonzero(S[:, j])[0]) for j in range(S.shape[1])])
+
+
+@DISTURBANCES.add("paper")
+class SineOfVelocity(Disturbance):
+    """w_m_j = W_j sin(v_j): the paper's W_m sin(x2) of (31), per input channel."""
+
+    name = "paper"
+
+    def __init__(self, section: Any) -> None:
+        self.section = section
+
+    def bind(self, plant: Plant) -> None:
+        super().bind(plant)
+        self.W = _per_channel("disturbance.matched_amplitude", self.section.matched_amplitude,
+                              plant.nu, "input")  # fmt: skip
+        self.dofs = _driven_dofs(plant.S)
+        self.gain = plant.S[self.dofs, np.arange(plant.nu)]
+        d = plant.data
+        self._qfrc, self._qvel = d.qfrc_applied, d.qvel
+        # The cart: one dof, one input, unit gain: scalar arithmetic on the hot path.
+        self._scalar = plant.nv == 1 and plant.nu == 1 and self.gain[0] == 1.0
+        self._w0 = float(self.W[0])
+
+    def bounds(self) -> Bounds:
+        return Bounds(self.W.copy(), np.zeros(self.plant.nq), None, kind="paper")
+
+    def before_step(self, i: int) -> None:
+        if self._scalar:
+            self._qfrc[0] = self._w0 * math.sin(self._qvel[0])
+        else:
+            self._qfrc[self.dofs] = self.gain * self.W * np.sin(self._qvel[self.dofs])
+
+    def matched_trace(self, x: np.ndarray) -> np.ndarray:
+        v = x[:, self.plant.nq + self.dofs]
+        return self.W * np.sin(v)
+
+
+@DISTURBANCES.add("constant")
+class ConstantForce(Disturbance):
+    """w_m = W, constant over the run."""
+
+    name = "constant"
+
+    def __init__(self, section: Any) -> None:
+        self.section = section
+
+    def bind(self, plant: Plant) -> None:
+        super().bind(plant)
+        self.W = _per_channel("disturbance.matched_amplitude", self.section.matched_amplitude,
+                              plant.nu, "input")  # fmt: skip
+
+    def bounds(self) -> Bounds:
+        return Bounds(np.abs(self.W), np.zeros(self.plant.nq), np.zeros(self.plant.nu),
+                      kind="constant")  # fmt: skip
+
+    def reset(self) -> None:
+        if self.W.any():
+            p = self.plant
+            if p.nv == 1 and p.nu == 1 and p.S[0, 0] == 1.0:
+                p.data.qfrc_applied[:] = float(self.W[0])
+            else:
+                p.data.qfrc_applied[:] = p.S @ self.W
+
+    def matched_trace(self, x: np.ndarray) -> np.ndarray:
+        return np.tile(self.W, (len(x), 1))
+
+
+@DISTURBANCES.add("friction")
+class CoulombFriction(Disturbance):
+    """MuJoCo's own Coulomb friction (``frictionloss``) on the joints the inputs drive."""
+
+    name = "friction"
+
+    def __init__(self, section: Any) -> None:
+        self.section = section
+
+    def bind(self, plant: Plant) -> None:
+        super().bind(plant)
+        self.loss = _per_channel("disturbance.frictionloss", self.section.frictionloss, plant.nv,
+                                 "joint")  # fmt: skip
+        plant.model.dof_frictionloss[:] = self.loss
+        self._record = np.zeros((plant.n_steps + 1, plant.nv))
+        self._qfrc = plant.data.qfrc_constraint
+        self._scalar = plant.nv == 1
+        self.dofs = _driven_dofs(plant.S)
+
+    def bounds(self) -> Bounds:
+        p = self.plant
+        matched = self.loss[self.dofs] / np.abs(p.S[self.dofs, np.arange(p.nu)])
+        unactuated = np.setdiff1d(np.arange(p.nv), self.dofs)
+        if np.any(self.loss[unactuated] > 0):
+            raise ConfigError(
+                "disturbance.frictionloss: friction on an unactuated joint is not matched; "
+                "give 0 for those joints"
+            )
+        return Bounds(matched, np.zeros(p.nq), 2.0 * matched, kind="friction")
+
+    def after_step(self, i: int) -> None:
+        if self._scalar:
+            self._record[i, 0] = self._qfrc[0]
+        else:
+            self._record[i] = self._qfrc
+
+    def matched_trace(self, x: np.ndarray) -> np.ndarray:
+        forces = self._record[: len(x)]
+        p = self.plant
+        return forces[:, self.dofs] / p.S[self.dofs, np.arange(p.nu)]
+
+
+@DISTURBANCES.add("none")
+class NoDisturbance(Disturbance):
+    """The plant is the nominal model (up to MuJoCo's integrator)."""
+
+    name = "none"
+
+    def __init__(self, section: Any = None) -> None:
+        self.section = section
+
+    def bounds(self) -> Bounds:
+        return zero_bounds(self.plant.nu, self.plant.nq)
+
+
+@dataclass
+class DisturbanceSet:
+    """The run's disturbances: the file's kind, its unmatched noise, and any extra ones."""
+
+    items: list[Disturbance] = field(default_factory=list)
+
+    def bounds(self, m: int, nq: int) -> Bounds:
+        total = zero_bounds(m, nq)
+        for d in self.items:
+            total = total + d.bounds()
+        return total
+
+
+def from_section(section: Any, extra: list[Disturbance] | None = None) -> DisturbanceSet:
+    """The disturbances a ``[disturbance]`` section describes, plus ``extra`` (a user's)."""
+    cls = DISTURBANCES.get(section.kind)
+    items: list[Disturbance] = [cls(section)]
+    if section.kind != "none":
+        items.append(UnmatchedNoise(section.unmatched_bound))
+    return DisturbanceSet([*items, *(extra or [])])
+
+
+def overridden(disturbance: Disturbance, hook: str) -> bool:
+    """True when ``disturbance`` implements ``hook`` itself (the plant calls only those)."""
+    return getattr(type(disturbance), hook) is not getattr(Disturbance, hook)
+
+
+__all__ = [
+    "Bounds", "ConstantForce", "CoulombFriction", "Disturbance", "DisturbanceSet",
+    "MatchedForce", "NoDisturbance", "SineOfVelocity", "UnmatchedNoise", "from_section",
+]  # fmt: skip

@@ -1,0 +1,30 @@
+"""Default scenarios of the shipped plants, registered by MJCF name (``SCENARIOS``).
+
+A controller file for one of these plants needs to give only what differs. The values are
+dotted keys; a file's own values always win (``mpcism_mj.config.with_scenario``).
+"""
+
+from mpcism_mj.registry import SCENARIOS
+
+# The paper's Sec. 7 example: x(0) = [-2.2, 1.7], |x_i| <= 3, |u| <= 2 N, G = [m1, 1] = [1, 1],
+# Q = I2, R = 1, U_max = 1 N, T = 0.2 s, N = 3.
+SCENARIOS.add("cart_spring_damper")(
+    {
+        "sim.x0": [-2.2, 1.7],
+        "constraints.x_max": [3.0, 3.0],
+        "constraints.u_max": 2.0,
+        "ism.G": [1.0, 1.0],
+        "ism.Umax": 1.0,
+        "mpc.Q": [[1.0, 0.0], [0.0, 1.0]],
+        "mpc.R": [[1.0]],
+    }
+)
+
+# Two carts coupled by a spring, each with its own motor (models/two_carts.xml).
+SCENARIOS.add("two_carts")(
+    {
+        "sim.x0": [-1.5, 1.0, 0.8, -0.5],
+        "constraints.x_max": [2.5, 2.5, 2.5, 2.5],
+        "ism.Umax": 1.0,
+    }
+)

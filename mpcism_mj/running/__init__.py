@@ -1,0 +1,1 @@
+"""Running a stack: rates, build, loop, metrics, results and figures."""

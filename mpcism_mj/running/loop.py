@@ -1,0 +1,159 @@
+"""The multirate loop: read the plant, step the controller, record, step physics.
+
+Boring on purpose, and it knows no scheme: it drives any ``Controller``
+(``mpcism_mj.control.base``). All rates were checked when the stack was built; here only
+step counts are compared. MuJoCo resets itself on a non-finite or exploding state and
+reports a warning through its user-warning callback; the loop captures those messages
+(nothing is printed or logged to a file), looks at them after every physics step and
+stops the run at the step the bad state happened, before MuJoCo's reset state enters the
+trace: reported, never hidden.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import mujoco
+import numpy as np
+from tqdm import tqdm
+
+from mpcism_mj.plant.mujoco_plant import BAD_STATE_WARNINGS
+from mpcism_mj.running.stack import Stack
+
+
+@dataclass
+class Result:
+    """What a run produced: the per-sample trace and the controller's counters.
+
+    ``trace`` arrays have one row per physics sample i = 0..n_steps (t = 0..duration):
+    ``t`` (rows,) [s], ``x`` (rows, n), ``u_cmd`` (rows, m) the commanded input, ``u``
+    (rows, m) the applied (saturated) input, ``w_m`` (rows, m) the true matched disturbance,
+    ``x_ref`` (rows, n) with a reference, and the controller's own fields.
+    """
+
+    trace: dict[str, np.ndarray]
+    counters: dict
+    solve_us: np.ndarray  # successful MPC solve times [us]
+    wall_s: float  # simulation loop only
+    sim_s: float
+    status: str = "ok"  # or "diverged: ..."
+    samples: int = 0  # rows actually simulated (< n_steps + 1 only when diverged)
+    state_names: tuple[str, ...] = ()
+    state_units: tuple[str, ...] = ()
+    input_names: tuple[str, ...] = ()
+    input_units: tuple[str, ...] = ()
+    warnings: list[str] = field(default_factory=list)  # MuJoCo's, captured
+
+    def to_dataframe(self) -> Any:
+        """The trace as a pandas DataFrame: one named column per state, input and signal,
+        units in the names (``x[slide position] [m]``, ``u[force] [N]``, ``t [s]``)."""
+        import pandas as pd
+
+        columns: dict[str, np.ndarray] = {}
+        for key, value in self.trace.items():
+            if value.ndim == 1:
+                columns[f"{key} [s]" if key == "t" else key] = value
+                continue
+            if value.shape[1] == len(self.state_names):
+                names, units = self.state_names, self.state_units
+            elif value.shape[1] == len(self.input_names):
+                names, units = self.input_names, self.input_units
+            else:
+                names, units = tuple(str(j) for j in range(value.shape[1])), ("",) * value.shape[1]
+            for j in range(value.shape[1]):
+                unit = f" [{units[j]}]" if units[j] and key != "sigma" else ""
+                columns[f"{key}[{names[j]}]{unit}"] = value[:, j]
+        return pd.DataFrame(columns)
+
+
+def simulate(stack: Stack, progress: bool = False) -> Result:
+    """Run the stack from x0 over sim.duration; return the trace and counters.
+
+    A stack runs once (its controller, network and solvers carry the run's state): build a
+    new one for the next run. ``progress``: a bar on stderr for runs longer than a second,
+    only when stderr is a terminal (``"always"`` forces it).
+    """
+    if stack.ran:
+        raise RuntimeError("this Stack has already run; build a new one (mpcism_mj.build) per run")
+    stack.ran = True
+    messages: list[str] = []  # MuJoCo's warnings, kept instead of printed / logged to a file
+    previous = mujoco.get_mju_user_warning()
+    mujoco.set_mju_user_warning(messages.append)
+    try:
+        return _simulate(stack, progress, messages)
+    finally:
+        mujoco.set_mju_user_warning(previous)
+
+
+def _bad_state(stack: Stack, messages: list[str]) -> str | None:
+    """The reason if one of MuJoCo's bad-state warnings was raised, else None."""
+    counts = stack.plant.data.warning.number
+    if any(counts[w] for w in BAD_STATE_WARNINGS):
+        return messages[-1]
+    return None
+
+
+def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result:
+    plant, ctrl, sched = stack.plant, stack.controller, stack.schedule
+    n_steps, m = sched.n_steps, plant.nu
+    rows = n_steps + 1
+    trace = {
+        "t": np.arange(rows) * sched.dt,
+        "x": np.zeros((rows, plant.n)),
+        "u_cmd": np.zeros((rows, m)),
+    }
+    tx, tu = trace["x"], trace["u_cmd"]
+    plant.reset(stack.x0)
+    ctrl.reset(stack.x0, trace)
+    x = np.zeros(plant.n)
+    status, samples = "ok", rows
+    show = progress == "always" or (progress and sys.stderr.isatty())
+    bar = tqdm(total=n_steps, unit="step", delay=1.0, disable=not show, leave=False)
+    chunk = max(1, n_steps // 100)
+    seen = 0  # MuJoCo messages already looked at
+    start = time.perf_counter()
+    for i in range(rows):
+        plant.read(x)
+        u = ctrl.step(i, x)
+        tx[i] = x
+        tu[i] = u
+        if i < n_steps:
+            plant.step(u)
+            if len(messages) > seen:  # MuJoCo said something during this step
+                seen = len(messages)
+                reason = _bad_state(stack, messages)
+                if reason is not None:
+                    status = f"diverged before t = {(i + 1) * sched.dt:.4f} s: MuJoCo: {reason}"
+                    samples = i + 1  # the state after this step is MuJoCo's reset: drop it
+                    break
+        if i % chunk == 0 and show:
+            bar.n = i
+            bar.refresh()
+    wall = time.perf_counter() - start
+    bar.close()
+    ctrl.finish(samples)
+    if samples < rows:
+        trace = {k: v[:samples] for k, v in trace.items()}
+    # The applied input: the command saturated at the true bounds, as MuJoCo's ctrlrange does.
+    trace["u"] = np.clip(trace["u_cmd"], stack.u_bounds[:, 0], stack.u_bounds[:, 1])
+    trace["w_m"] = plant.matched_trace(trace["x"])
+    if not stack.reference.is_zero:
+        trace["x_ref"] = stack.reference.states(trace["t"])
+    info = stack.info
+    return Result(
+        trace=trace,
+        counters=ctrl.counters(),
+        solve_us=np.array(ctrl.solve_us),
+        wall_s=wall,
+        sim_s=max(samples - 1, 0) * sched.dt,
+        status=status,
+        samples=samples,
+        state_names=info.state_names,
+        state_units=info.state_units,
+        input_names=info.input_names,
+        input_units=info.input_units,
+        warnings=list(messages),
+    )

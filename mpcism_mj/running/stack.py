@@ -1,0 +1,39 @@
+"""A built run: everything ``simulate`` needs, checked (no scheme is imported here)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mpcism_mj.config import Config
+from mpcism_mj.control.base import Controller
+from mpcism_mj.control.reference import Reference
+from mpcism_mj.plant.mjcf import ModelInfo
+from mpcism_mj.plant.mujoco_plant import Plant
+from mpcism_mj.running.rates import Schedule
+
+
+@dataclass
+class Stack:
+    """Everything one run needs, built and checked; a stack runs once."""
+
+    config: Config
+    plant: Plant
+    controller: Controller
+    schedule: Schedule
+    x0: np.ndarray  # (n,) initial state
+    x_bounds: np.ndarray  # (n, 2) true state bounds [lo, hi]
+    u_bounds: np.ndarray  # (m, 2) true input bounds [lo, hi]
+    info: ModelInfo  # names, units, limits from the MJCF
+    reference: Reference
+    nominal: object | None = None  # the NominalModel the controller was designed on
+    model_path: Path | None = None  # the MJCF file the plant was built from
+    ran: bool = False  # set by loop.simulate: a stack runs once
+
+    @property
+    def design(self):
+        """The MPC design of an MPC-based controller (None for a controller without one)."""
+        sup = getattr(self.controller, "supervisor", None)
+        return sup.mpc.design if sup is not None else None

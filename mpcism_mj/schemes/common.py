@@ -1,0 +1,137 @@
+"""What every MPC/ISM scheme builds the same way: the parts, gamma, the MPC and the ISM.
+
+``Parts`` is built once per run from the common sections (``mpcism_mj.running.build``);
+a scheme's builder (registered in ``mpcism_mj.schemes``) turns it into a controller.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mpcism_mj.config import Config
+from mpcism_mj.control.ism import ContinuousISM
+from mpcism_mj.control.mpc import LinearMPC, design_mpc, residual_bound
+from mpcism_mj.control.reference import Reference
+from mpcism_mj.errors import ConfigError
+from mpcism_mj.nominal import NominalModel
+from mpcism_mj.plant.disturbances import Bounds
+from mpcism_mj.plant.mjcf import ModelInfo
+from mpcism_mj.running.rates import Schedule
+
+
+@dataclass(frozen=True)
+class Parts:
+    """What every scheme shares, built from the common sections before the controller."""
+
+    path: Path  # the MJCF file
+    info: ModelInfo  # limits, names and units from the MJCF
+    schedule: Schedule
+    nominal: NominalModel
+    Q: np.ndarray  # (n, n) MPC state weight
+    R: np.ndarray  # (m, m) MPC input weight
+    x_bounds: np.ndarray  # (n, 2) true state bounds [lo, hi]
+    u_bounds: np.ndarray  # (m, 2) true input bounds [lo, hi]
+    disturbance: Bounds  # what the disturbances promise, per channel
+    reference: Reference
+
+    @property
+    def x_max(self) -> np.ndarray:
+        """(n,) largest |x_j| inside the box."""
+        return np.max(np.abs(self.x_bounds), axis=1)
+
+    @property
+    def u_bar(self) -> np.ndarray:
+        """(m,) largest |u_j| inside the box."""
+        return np.max(np.abs(self.u_bounds), axis=1)
+
+
+def ism_umax(config: Config, m: int) -> np.ndarray:
+    """``ism.Umax`` per input (m,), or a ConfigError naming the key."""
+    values = config.ism.Umax
+    if len(values) not in (1, m):
+        raise ConfigError(f"ism.Umax must have 1 or {m} entries (one per input), got {len(values)}")
+    return np.full(m, values[0]) if len(values) == 1 else np.array(values, dtype=float)
+
+
+def mpc_input_bounds(u_bounds: np.ndarray, U: np.ndarray, key: str) -> np.ndarray:
+    """The MPC's share of the input box (18): [lo + U, hi - U]; must keep 0 inside."""
+    lo, hi = u_bounds[:, 0] + U, u_bounds[:, 1] - U
+    if np.any(lo >= 0) or np.any(hi <= 0):
+        j = int(np.flatnonzero((lo >= 0) | (hi <= 0))[0])
+        bound = min(-u_bounds[j, 0], u_bounds[j, 1])
+        raise ConfigError(
+            f"{key} must be < constraints.u_max ({bound:g}), got {U[j]:g}: the MPC would have no "
+            f"input left (18)"
+        )
+    return np.column_stack([lo, hi])
+
+
+def design_gamma(config: Config, parts: Parts, period: float) -> float:
+    """The one-step residual bound gamma the tightening (27) is designed for.
+
+    ``MPCConfig.select_gamma``: 0 without tightening, ``mpc.gamma`` if given (>= 0).
+    Otherwise derived from the disturbances' bounds: the unmatched |w_u_i| <= bound_i on
+    each position derivative always remains; the matched |w_m_j| <= W_j (through B)
+    remains too unless the ISM is on with U_max_j >= W_j, in which case the ISM rejects it
+    (22); with U_max = W the sliding condition U_max > |w_m(t)| fails only at isolated
+    instants (|sin x2| = 1). The sampled ISM's own chattering residual (about
+    U_max * T_ism in G x) is not included.
+    """
+    nominal, bounds = parts.nominal, parts.disturbance
+
+    def derived() -> float:
+        rate = np.zeros(nominal.n)
+        rate[: nominal.nq] = bounds.unmatched
+        W = bounds.matched
+        rejected = config.ism.enabled & (ism_umax(config, nominal.nu) >= W)
+        unrejected = np.where(rejected, 0.0, W)
+        if nominal.nu == 1:
+            rate[nominal.nq :] += np.abs(nominal.B0[nominal.nq :, 0]) * float(unrejected[0])
+        else:
+            rate[nominal.nq :] += np.abs(nominal.B0[nominal.nq :, :]) @ unrejected
+        return residual_bound(nominal.A, rate, period)
+
+    return config.mpc.select_gamma(derived)
+
+
+def check_terminal(config: Config, parts: Parts) -> None:
+    if not parts.reference.is_zero and config.mpc.terminal != "none":
+        raise ConfigError(
+            f"mpc.terminal = '{config.mpc.terminal}' is a set around the origin; a tracking MPC "
+            f"(reference.kind = '{parts.reference.kind}') needs mpc.terminal = 'none'"
+        )
+
+
+def mpc_and_ism(config: Config, parts: Parts) -> tuple[LinearMPC, ContinuousISM | None]:
+    """Robust MPC with the input bounds less U_max (18) and the continuous ISM."""
+    nominal, schedule = parts.nominal, parts.schedule
+    m = nominal.nu
+    Umax = ism_umax(config, m) if config.ism.enabled else np.zeros(m)
+    u_bounds = mpc_input_bounds(parts.u_bounds, Umax, "ism.Umax")
+    check_terminal(config, parts)
+    design = design_mpc(
+        nominal.A, nominal.B0, schedule.mpc_period, parts.Q, parts.R, config.mpc.horizon,
+        u_bounds, parts.x_bounds, design_gamma(config, parts, schedule.mpc_period),
+        config.mpc.terminal,
+    )  # fmt: skip
+    ism = None
+    if config.ism.enabled:
+        ism = ContinuousISM(
+            nominal.A, nominal.B0, np.array(config.ism.G, dtype=float), Umax,
+            schedule.ism_period, config.ism.variant, config.ism.delta, config.ism.filter_tau,
+        )  # fmt: skip
+    mpc = LinearMPC(design, config.mpc.solver, reference=not parts.reference.is_zero)
+    return mpc, ism
+
+
+def reference_window(
+    parts: Parts, mpc: LinearMPC, t0: float, first_period: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """x_ref at t0, t0 + first, t0 + first + T, ... (N + 1, n) and u_ref at the N step starts."""
+    N, T = mpc.design.horizon, mpc.design.period
+    times = t0 + np.concatenate([[0.0], first_period + T * np.arange(N)])
+    ref = parts.reference
+    return ref.states(times), ref.inputs(times[:-1], parts.nominal.A, parts.nominal.B0)
