@@ -4,7 +4,9 @@
 discrete ISM on the same file (``mpcism_mj.compare``).
 
 Exit status 0 on success, 2 on bad input (one line naming the key or file, nothing written),
-1 on an internal failure (a diverged run still writes its folder, for the post-mortem).
+1 on an internal failure (a diverged run still writes its folder, for the post-mortem), 3
+with ``--fail-on-violation`` when a true constraint was violated (status
+``constraint_violated``; without the flag such a run exits 0 and says so).
 """
 
 from __future__ import annotations
@@ -49,6 +51,10 @@ def _add_common(
                         metavar="KEY=VALUE", help=set_help)  # fmt: skip
     if quiet:
         parser.add_argument("--quiet", action="store_true", help="no progress bar")
+        parser.add_argument(
+            "--progress", action="store_true",
+            help="a progress bar even when stderr is not a terminal",
+        )  # fmt: skip
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -59,6 +65,10 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument("config", help=f"a name in controllers/ {names} or a path")
     _add_common(run, "run folder (default runs/<config>-<timestamp>)",
                 "override one dotted key with a TOML value, e.g. sim.x0=[1.2,-2.5]")  # fmt: skip
+    run.add_argument(
+        "--fail-on-violation", action="store_true",
+        help="exit 3 when a true state or input constraint was violated",
+    )  # fmt: skip
     compare = sub.add_parser("compare", help="no ISM vs sign ISM vs discrete ISM on one file")
     compare.add_argument("config", help=f"a name in controllers/ {names} or a path")
     _add_common(compare, "folder for comparison.{md,json,png} (default runs/compare-...)",
@@ -96,7 +106,7 @@ def _reproduce(args: argparse.Namespace) -> int:
     out = args.out or results.default_folder(args.target)
     with _run_warnings():
         text = reproduce.table1(
-            out, args.overrides, progress=not args.quiet, with_sweeps=args.sweeps
+            out, args.overrides, progress=_progress(args, True), with_sweeps=args.sweeps
         )
     print(text, end="")
     print(f"output folder: {out.resolve()}")
@@ -109,16 +119,29 @@ def _run(args: argparse.Namespace) -> int:
     results.check_target(out)
     stack = build(cfg)
     with _run_warnings():
-        result = simulate(stack, progress=cfg.sim.progress and not args.quiet)
+        result = simulate(stack, progress=_progress(args, cfg.sim.progress))
     metrics = metrics_mod.compute(stack, result)
     folder = results.write(stack, result, metrics, out)
     print(f"{cfg.name}: {cfg.sim.duration:g} s simulated, scheme {cfg.scheme}")
     print(metrics_mod.format_table(metrics))
     print(f"run folder: {folder}")
-    if result.status != "ok":
-        print(f"mpcism-mj: run {result.status}", file=sys.stderr)
+    status = metrics["status"]
+    if status == "constraint_violated":
+        steps = (metrics["state_violation_steps"], metrics["input_violation_steps"])
+        print(f"mpcism-mj: true constraints violated ({steps[0]} state, {steps[1]} input steps)",
+              file=sys.stderr)  # fmt: skip
+        return 3 if args.fail_on_violation else 0
+    if status != "ok":
+        print(f"mpcism-mj: run {status}", file=sys.stderr)
         return 1
     return 0
+
+
+def _progress(args: argparse.Namespace, enabled: bool) -> bool | str:
+    """The loop's ``progress``: off with --quiet, forced with --progress, else on a terminal."""
+    if args.quiet or not enabled:
+        return False
+    return "always" if args.progress else True
 
 
 def main(argv: list[str] | None = None) -> int:

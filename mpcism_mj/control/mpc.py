@@ -379,6 +379,12 @@ class LinearMPC:
             self._maps[key] = (A0.ravel(order="F").copy(), B0.ravel(order="F").copy())
         self._A0[:], self._B0[:] = self._maps[key]
 
+    def first_step_map(self, first_period: float) -> tuple[np.ndarray, np.ndarray]:
+        """(A_0 (n, n), B_0 (n, m)): the nominal map over the first interval (cached)."""
+        self._set_first_step(first_period)
+        n, m = self.n, self.m
+        return self._A0.reshape(n, n, order="F").copy(), self._B0.reshape(n, m, order="F").copy()
+
     def set_reference(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
         """The window for the next solve: x_ref (N + 1, n) at k = 0..N, u_ref (N, m)."""
         self.x_ref[:] = x_ref.ravel()

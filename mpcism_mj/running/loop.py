@@ -18,6 +18,7 @@ from typing import Any
 
 import mujoco
 import numpy as np
+from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from mpcism_mj.plant.mujoco_plant import BAD_STATE_WARNINGS
@@ -83,7 +84,8 @@ def simulate(stack: Stack, progress: bool = False) -> Result:
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(messages.append)
     try:
-        return _simulate(stack, progress, messages)
+        with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one thread (SPEC 6)
+            return _simulate(stack, progress, messages)
     finally:
         mujoco.set_mju_user_warning(previous)
 

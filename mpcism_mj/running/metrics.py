@@ -55,7 +55,8 @@ def compute(stack: Stack, result: Result) -> dict[str, Any]:
     state_excess = box_excess(x_all, stack.x_bounds)
     input_excess = box_excess(u, stack.u_bounds)
     x_ref = tr.get("x_ref")
-    error = x - x_ref[1:] if x_ref is not None else x
+    error_all = x_all - x_ref if x_ref is not None else x_all
+    error = error_all[1:]  # the RMS over i = 1..n_s, as x_RMS
     status = result.status
     state_steps = int(np.count_nonzero((state_excess > 0).any(axis=1)))
     input_steps = int(np.count_nonzero((input_excess > 0).any(axis=1)))
@@ -66,7 +67,7 @@ def compute(stack: Stack, result: Result) -> dict[str, Any]:
         "x_rms": _rms(x),
         "sigma_rms": _rms(tr["sigma"][1:]) if "sigma" in tr else float("nan"),
         "tracking_rms": _rms(error),
-        "max_tracking_error": float(np.linalg.norm(error, axis=1).max(initial=0.0)),
+        "max_tracking_error": float(np.linalg.norm(error_all, axis=1).max(initial=0.0)),
         **result.counters,
         "max_state_violation": float(max(0.0, state_excess.max(initial=0.0))),
         "max_input_violation": float(max(0.0, input_excess.max(initial=0.0))),

@@ -130,8 +130,22 @@ def mpc_and_ism(config: Config, parts: Parts) -> tuple[LinearMPC, ContinuousISM 
 def reference_window(
     parts: Parts, mpc: LinearMPC, t0: float, first_period: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """x_ref at t0, t0 + first, t0 + first + T, ... (N + 1, n) and u_ref at the N step starts."""
-    N, T = mpc.design.horizon, mpc.design.period
+    """x_ref at t0, t0 + first, t0 + first + T, ... (N + 1, n) and u_ref (N, m).
+
+    The input reference is the one the QP's own (zero-order-hold) model needs to go from
+    r_k to r_{k+1}: v_k = B_k^+ (r_{k+1} - A_k r_k), least squares. Exact for a reference
+    the nominal model can follow, and the steady input for a setpoint (against the cart's
+    spring, for instance); the continuous u_ref = B^+ (r' - A r) would leave a sampling
+    error that the cost then trades against the input.
+    """
+    d = mpc.design
+    N, T = d.horizon, d.period
     times = t0 + np.concatenate([[0.0], first_period + T * np.arange(N)])
-    ref = parts.reference
-    return ref.states(times), ref.inputs(times[:-1], parts.nominal.A, parts.nominal.B0)
+    r = parts.reference.states(times)
+    A0, B0 = mpc.first_step_map(first_period)
+    v = np.empty((N, d.B_d.shape[1]))
+    v[0] = np.linalg.lstsq(B0, r[1] - A0 @ r[0], rcond=None)[0]
+    if N > 1:
+        pinv = np.linalg.pinv(d.B_d)
+        v[1:] = (r[2:] - r[1:-1] @ d.A_d.T) @ pinv.T
+    return r, v

@@ -414,6 +414,7 @@ class EventTriggeredController(Controller):
         self._lo, self._hi = float(self.u_bounds[0, 0]), float(self.u_bounds[0, 1])
         self.drive_total = nominal_input == "total"
         self.fast = isinstance(sensor, SmartSensor2) and self.actuator.scalar
+        self._float_sensor = isinstance(sensor, SmartSensor2)  # its copies are floats
         self.stale_plans = 0
         self.n_up = 0
         self.update_steps: list[int] = []
@@ -484,10 +485,9 @@ class EventTriggeredController(Controller):
             np.add(self.u_mpc, ism.u_ism, out=self._u)
         else:
             self._u[:] = self.u_mpc
-        if self.drive_total:
-            sensor.u = np.clip(self._u, self.u_bounds[:, 0], self.u_bounds[:, 1])
-        else:
-            sensor.u = self.u_mpc.copy()
+        drive = self._u if self.drive_total else self.u_mpc
+        drive = np.clip(drive, self.u_bounds[:, 0], self.u_bounds[:, 1])
+        sensor.u = float(drive[0]) if self._float_sensor else drive
         return self._u
 
     def _events(self, i: int) -> None:
