@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import signal
 import sys
 import warnings
 from collections.abc import Iterator
@@ -104,12 +105,17 @@ def _compare(args: argparse.Namespace) -> int:
 
 def _reproduce(args: argparse.Namespace) -> int:
     out = args.out or results.default_folder(args.target)
+    results.check_target(out)
     with _run_warnings():
         text = reproduce.table1(
             out, args.overrides, progress=_progress(args, True), with_sweeps=args.sweeps
         )
     print(text, end="")
     print(f"output folder: {out.resolve()}")
+    failed = reproduce.failed_rows(out)
+    if failed:
+        print(f"mpcism-mj: reproduce: runs not ok: {failed}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -144,14 +150,40 @@ def _progress(args: argparse.Namespace, enabled: bool) -> bool | str:
     return "always" if args.progress else True
 
 
+class _Terminated(BaseException):
+    """SIGTERM or SIGHUP: unwinds like an exception, so partial outputs are removed."""
+
+    def __init__(self, signum: int) -> None:
+        self.signum = signum
+
+
+def _on_signal(signum: int, _frame: object) -> None:
+    raise _Terminated(signum)
+
+
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    previous = {}
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        with contextlib.suppress(ValueError):  # not the main thread: leave signals alone
+            previous[sig] = signal.signal(sig, _on_signal)
     try:
         handlers = {"compare": _compare, "reproduce": _reproduce, "run": _run}
         return handlers[args.command](args)
     except ConfigError as exc:
         print(f"mpcism-mj: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:
+        print("mpcism-mj: interrupted; nothing was written for the unfinished run", file=sys.stderr)
+        return 130
+    except _Terminated as exc:
+        name = signal.Signals(exc.signum).name
+        print(f"mpcism-mj: stopped by {name}; nothing was written for the unfinished run",
+              file=sys.stderr)  # fmt: skip
+        return 128 + exc.signum
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ difference from the paper; they are labelled as such and are not Table 1's metri
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 from typing import Any
@@ -65,18 +66,20 @@ def min_x_rms(
 def _trace_diagnostics(result: Result, after: float) -> dict[str, float]:
     tr = result.trace
     tail = tr["t"] >= after
+    sigma = tr.get("sigma", np.full((len(tr["t"]), 1), math.nan))  # no ISM: no sliding variable
+    max_sigma = float(np.abs(sigma).max()) if len(sigma) else math.nan
     if not tail.any():  # a run shorter than ``after``: nothing to measure
         return {f"x_rms_after_{after:g}s": math.nan, f"sigma_rms_after_{after:g}s": math.nan,
-                "max_abs_sigma": float(np.abs(tr["sigma"]).max())}  # fmt: skip
+                "max_abs_sigma": max_sigma}  # fmt: skip
     return {
         f"x_rms_after_{after:g}s": float(np.sqrt(np.mean(np.sum(tr["x"][tail] ** 2, axis=1)))),
-        f"sigma_rms_after_{after:g}s": float(np.sqrt(np.mean(tr["sigma"][tail] ** 2))),
-        "max_abs_sigma": float(np.abs(tr["sigma"]).max()),
+        f"sigma_rms_after_{after:g}s": float(np.sqrt(np.mean(sigma[tail] ** 2))),
+        "max_abs_sigma": max_sigma,
     }
 
 
 def _row(stack: Stack, result: Result, metrics: dict[str, Any]) -> dict[str, Any]:
-    row = {key: metrics[key] for key in ("n_up", "x_rms", "sigma_rms")}
+    row = {key: metrics[key] for key in ("status", "n_up", "x_rms", "sigma_rms")}
     row.update({key: metrics[key] for key in PACKET_KEYS})
     for key in ("n_mpc_solves", "mpc_fallbacks", "max_state_violation", "max_input_violation"):
         row[key] = metrics[key]
@@ -186,6 +189,17 @@ def table1(
         if extra:
             (folder / "sweeps.md").write_text(extra)
     return text + extra
+
+
+def failed_rows(out: Path) -> list[str]:
+    """The rows of a written Table 1 whose run was not 'ok' (diverged, violated, NaN)."""
+    data = json.loads((out / "table1.json").read_text())
+    bad = []
+    for name, row in data["this"].items():
+        values = [row.get(k) for k in ("x_rms", "sigma_rms")]
+        if row.get("status") != "ok" or any(v is None or v != v for v in values):
+            bad.append(f"trigger {name}: {row.get('status')}")
+    return bad
 
 
 def _sweep_table(title: str, header: list[str], rows: list[list[Any]]) -> list[str]:

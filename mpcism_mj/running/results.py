@@ -1,7 +1,10 @@
 """The run folder: config.toml, metrics.json, trace.npz and the figures.
 
 Written into a hidden sibling folder first and renamed at the end, so a run folder either
-exists whole or not at all.
+exists whole or not at all; an existing empty folder (``--out .`` in an empty directory)
+is filled, never replaced. ``check_target`` finds an unusable target (a path under a file,
+an unwritable place, a name too long) before anything runs, by making and removing a probe
+folder where the run folder will go.
 """
 
 from __future__ import annotations
@@ -11,6 +14,7 @@ import json
 import math
 import os
 import shutil
+import tempfile
 from collections.abc import Iterator
 from datetime import datetime
 from pathlib import Path
@@ -26,14 +30,35 @@ from mpcism_mj.running.stack import Stack
 
 
 def default_folder(name: str) -> Path:
-    """``runs/<config>-<timestamp>`` under the working directory."""
-    return Path("runs") / f"{name}-{datetime.now().strftime('%Y%m%d-%H%M%S')}"
+    """``runs/<config>-<timestamp>-<pid>`` under the working directory: unique even for
+    runs started in the same second."""
+    stamp = datetime.now().strftime("%Y%m%d-%H%M%S")
+    return Path("runs") / f"{name}-{stamp}-{os.getpid()}"
 
 
 def check_target(out: Path) -> None:
-    """Refuse a target that exists and is not an empty folder (checked before the run)."""
-    if out.exists() and (not out.is_dir() or any(out.iterdir())):
+    """Refuse, before the run, a target that cannot become the run folder: one that exists
+    and is not an empty folder, one under a file, one in a place that cannot be written,
+    a name too long. Creates nothing that stays."""
+    out = Path(os.path.abspath(out))
+    for part in out.parts:
+        if len(os.fsencode(part)) > 255:
+            raise ConfigError(f"--out: the name '{part[:40]}...' is longer than 255 bytes")
+    try:
+        taken = out.exists() and (not out.is_dir() or any(out.iterdir()))
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: {exc.strerror}") from None
+    if taken:
         raise ConfigError(f"--out {out}: exists and is not an empty folder")
+    ancestor = out.parent
+    while not ancestor.exists():
+        ancestor = ancestor.parent
+    if not ancestor.is_dir():
+        raise ConfigError(f"--out {out}: {ancestor} is a file, not a folder")
+    try:
+        tempfile.TemporaryDirectory(dir=ancestor, prefix=".mpcism-probe-").cleanup()
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot write in {ancestor}: {exc.strerror}") from None
 
 
 def _json_safe(value: Any) -> Any:
@@ -54,15 +79,22 @@ def atomic_folder(out: Path) -> Iterator[Path]:
     """
     out = out.resolve()
     check_target(out)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out.parent / f".{out.name}.partial-{os.getpid()}"
-    shutil.rmtree(tmp, ignore_errors=True)
-    tmp.mkdir()
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        tmp = Path(tempfile.mkdtemp(dir=out.parent, prefix=f".partial-{os.getpid()}-"))
+        umask = os.umask(0)
+        os.umask(umask)
+        tmp.chmod(0o777 & ~umask)  # mkdtemp's 0700 is for temporary files, not a run folder
+    except OSError as exc:
+        raise ConfigError(f"--out {out}: cannot write there: {exc.strerror}") from None
     try:
         yield tmp
-        if out.exists():
-            out.rmdir()
-        tmp.rename(out)
+        if out.exists():  # an empty folder given by the user (or '.'): fill it, keep it
+            for item in sorted(tmp.iterdir()):
+                os.replace(item, out / item.name)
+            tmp.rmdir()
+        else:
+            tmp.rename(out)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
