@@ -71,7 +71,11 @@ def _wait_for_run(proc, seconds=60.0):
     assert proc.poll() is None, proc.communicate()
 
 
-@pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGHUP, signal.SIGINT])
+@pytest.mark.parametrize(
+    "sig",
+    [signal.SIGTERM, pytest.param(signal.SIGHUP, marks=pytest.mark.slow),
+     pytest.param(signal.SIGINT, marks=pytest.mark.slow)],
+)  # fmt: skip
 def test_a_signal_leaves_nothing_half_written_and_one_line(tmp_path, sig):
     proc = subprocess.Popen(
         [sys.executable, "-m", "mpcism_mj", "run", "cart_ism_mpc", "--out", str(tmp_path / "r"),
@@ -149,6 +153,7 @@ def test_out_dot_in_an_empty_folder_fills_it_and_keeps_it(tmp_path):
     assert not [p for p in folder.iterdir() if p.name.startswith(".")]
 
 
+@pytest.mark.slow
 def test_default_run_folders_are_unique_for_concurrent_runs(tmp_path):
     command = [sys.executable, "-m", "mpcism_mj", "run", "cart_ism_mpc", "--quiet",
                "--set", "sim.duration=0.4"]  # fmt: skip

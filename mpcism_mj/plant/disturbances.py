@@ -54,6 +54,25 @@ class Bounds:
     matched_change: np.ndarray | None = None
     kind: str = "custom"  # for the multirate design's derived change bound
 
+    def __post_init__(self) -> None:
+        for name in ("matched", "unmatched", "matched_change"):
+            value = getattr(self, name)
+            if value is not None:
+                object.__setattr__(self, name, np.atleast_1d(np.asarray(value, dtype=float)))
+
+    def check(self, m: int, nq: int, owner: str) -> Bounds:
+        """Self, after checking the shapes against the plant (m inputs, nq positions)."""
+        shapes = {"matched": m, "unmatched": nq, "matched_change": m}
+        for name, size in shapes.items():
+            value = getattr(self, name)
+            if value is not None and value.shape != (size,):
+                raise ConfigError(
+                    f"{owner}.bounds(): {name} must have shape ({size},), got {value.shape}"
+                )
+            if value is not None and (np.any(value < 0) or not np.all(np.isfinite(value))):
+                raise ConfigError(f"{owner}.bounds(): {name} must be finite and >= 0, got {value}")
+        return self
+
     def __add__(self, other: Bounds) -> Bounds:
         change = None
         if self.matched_change is not None and other.matched_change is not None:
@@ -118,7 +137,12 @@ class MatchedForce(Disturbance):
     def before_step(self, i: int) -> None:
         p = self.plant
         p.read(self._x)
-        w = np.asarray(self.force(i * p.dt, self._x), dtype=float)
+        w = np.atleast_1d(np.asarray(self.force(i * p.dt, self._x), dtype=float))
+        if w.shape != (p.nu,):
+            raise ConfigError(
+                f"{type(self).__name__}.force() must return ({p.nu},) [one per input], got "
+                f"shape {w.shape}"
+            )
         self._record[i] = w
         p.data.qfrc_applied[:] += p.S @ w
 
@@ -303,7 +327,7 @@ class DisturbanceSet:
     def bounds(self, m: int, nq: int) -> Bounds:
         total = zero_bounds(m, nq)
         for d in self.items:
-            total = total + d.bounds()
+            total = total + d.bounds().check(m, nq, type(d).__name__)
         return total
 
 

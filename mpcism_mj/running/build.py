@@ -188,7 +188,7 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
                 f"'{config.scheme}' needs a linear one"
             )
         controller = SCHEMES.get(config.scheme)(config, parts)
-    elif isinstance(controller, SimpleController):
+    if isinstance(controller, SimpleController):  # a user's law needs the clock
         controller.dt = schedule.dt
     if getattr(controller, "m", m) != m:
         raise ConfigError(f"controller: it has {controller.m} inputs, {path.name} has {m}")
