@@ -3,7 +3,9 @@
 Runs ``cart_ism_mpc`` (its W_m sin(x2) and w_u stay on, same seed) without and with the pulse,
 ISM on and off (``--set ism.enabled=false``): x_RMS, ``max_dev_nominal``, the constraints and
 the pulse's own effect max |x_pulse - x_no_pulse| (without the ISM, max_dev_nominal is W_m
-sin(x2)'s drift, before the pulse). ``python examples/custom_disturbance.py``
+sin(x2)'s drift, before the pulse). W_m + 0.8 N exceeds the ISM's U_max = 1 N, for which the
+robust design finds no robust terminal set (docs/guarantees.md): the runs use the nominal
+design (``mpc.design = 'nominal'``). ``python examples/custom_disturbance.py``
 """
 
 from typing import Any
@@ -30,7 +32,8 @@ class Pulse(mpcism_mj.MatchedForce):
 def main() -> dict[str, Any]:
     out: dict[str, Any] = {}
     print(f"{'run':<16} {'x_RMS':>8} {'max_dev_nominal':>16} {'constraints':>12} pulse effect")
-    for ism, overrides in (("ism_on", []), ("ism_off", ["ism.enabled=false"])):
+    nominal = ["mpc.design='nominal'"]  # the pulse exceeds what the robust design can cover
+    for ism, overrides in (("ism_on", nominal), ("ism_off", [*nominal, "ism.enabled=false"])):
         x = {}
         for key, extra in ((f"{ism}_no_pulse", None), (f"{ism}_pulse", [Pulse()])):
             _, result, m = mpcism_mj.run("cart_ism_mpc", overrides, extra_disturbances=extra)

@@ -39,7 +39,7 @@ def _run_warnings() -> Iterator[None]:
     """A run's own warnings (MPC fallbacks) as one ``warning: ...`` line each on stderr;
     the previous warning settings come back afterwards."""
     with warnings.catch_warnings():
-        warnings.simplefilter("always", RuntimeWarning)
+        warnings.simplefilter("once", RuntimeWarning)  # each message once per command
         warnings.showwarning = lambda msg, *_args, **_kw: print(f"warning: {msg}", file=sys.stderr)
         yield
 
@@ -81,6 +81,9 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--sweeps", action="store_true", help="also seeds, ISM period and network sweeps"
     )
+    from mpcism_mj.running import campaign
+
+    campaign.add_parser(sub)
     return parser
 
 
@@ -168,7 +171,10 @@ def main(argv: list[str] | None = None) -> int:
         with contextlib.suppress(ValueError):  # not the main thread: leave signals alone
             previous[sig] = signal.signal(sig, _on_signal)
     try:
-        handlers = {"compare": _compare, "reproduce": _reproduce, "run": _run}
+        from mpcism_mj.running import campaign
+
+        handlers = {"compare": _compare, "reproduce": _reproduce, "run": _run,
+                    "campaign": campaign.main}  # fmt: skip
         return handlers[args.command](args)
     except ConfigError as exc:
         print(f"mpcism-mj: error: {exc}", file=sys.stderr)

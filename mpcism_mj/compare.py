@@ -1,9 +1,14 @@
-"""Continuous-sign ISM vs discrete ISM vs no ISM on one controller file, same seed and disturbance.
+"""Controller stacks side by side on one controller file, same seed and disturbance.
 
 ``mpcism-mj compare CONFIG [--out DIR] [--set KEY=VALUE ...]`` runs the variants below from
 the same file (overrides applied to all), prints a table and writes ``comparison.md``,
 ``comparison.json`` and ``comparison.png`` into DIR. The variants differ only in the keys
-listed; everything else (seed, x0, disturbance, MPC weights, rates) is the file's.
+listed; everything else (seed, x0, disturbance, MPC weights, rates) is the file's. Which
+variants run depends on the file: a file with an inverse-dynamics inner loop (a manipulator,
+``[inner_loop]``) gets the manipulator's stacks (``ARM_VARIANTS``, ``ARM_COLUMNS``: the
+computed-torque PD baseline, inverse dynamics + MPC without and with ISM, the multirate and
+the event-triggered schemes, docs/manipulator.md); any other file the ISM variants
+(``VARIANTS``, ``COLUMNS``: continuous-sign ISM vs discrete ISM vs no ISM).
 
 Columns. x_RMS and Sigma_RMS as in Sec. 7 (Sigma is G x - phi for the sign ISM, s of (24)
 for the discrete one, 0 without ISM: not the same quantity across schemes). Chattering is
@@ -12,6 +17,12 @@ the total variation of the applied u per second. The one-period residual is the 
 plant and the MPC's own one-step prediction, computed the same way for every variant: it
 is what the tightening (27) has to cover. Margins are min_j (x_max_j - |x_j|) and
 u_bar - max |u| over the run.
+
+Manipulator columns: per joint (shown "a / b"): tracking RMS and max |q - q_ref| [mrad], peak
+and RMS applied torque [N m]; the smallest joint-range and velocity margins [rad, rad/s], the
+steps where the commanded torque was beyond the limits, chattering (total variation of the
+applied torque per second) [N m/s], the MPC periods whose residual exceeded gamma, MPC solves,
+updates (state packets for the event-triggered scheme) and in-loop solve times [us].
 """
 
 from __future__ import annotations
@@ -23,6 +34,8 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj import config as config_mod
+from mpcism_mj.control.inner_loop import InverseDynamicsLoop
+from mpcism_mj.resources import controller_path
 from mpcism_mj.running import metrics as metrics_mod
 from mpcism_mj.running import results
 from mpcism_mj.running.build import build
@@ -38,6 +51,23 @@ VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("discrete ISM, allocation", "multirate", ()),
 )
 
+# Manipulator stacks. The multirate and event-triggered rows take the file's own
+# [discrete_ism] / [allocation] / [trigger] sections if it has them, else these settings
+# (those of controllers/arm_multirate.toml and arm_event_triggered.toml, with U_ism =
+# ism.Umax per joint: an allocation table is per joint count).
+ARM_MULTIRATE = ("discrete_ism.delta=2.0",)
+ARM_EVENT_TRIGGERED = ("trigger.eps1=0.02", "trigger.eps2=0.002", "trigger.nominal_input='mpc'")
+ARM_VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
+    ("computed-torque PD", "ism_mpc", ("inner_loop.outer='pd'",)),
+    ("ID + MPC, no ISM", "ism_mpc", ("ism.enabled=false",)),
+    ("ID + MPC/ISM", "ism_mpc", ()),
+    ("ID + MPC/sign ISM", "ism_mpc", ("ism.variant='sign'",)),
+    ("ID + multirate MPC/ISM", "multirate", ARM_MULTIRATE),
+    ("ID + event-triggered MPC/ISM", "event_triggered", ARM_EVENT_TRIGGERED),
+)
+TORQUE_WINDOW_S = 0.02  # [s] moving mean of the torques in the manipulator's figure
+_OWN_SECTIONS = {"multirate": ("discrete_ism", "allocation"), "event_triggered": ("trigger",)}
+
 COLUMNS = (
     ("x_rms", "x_RMS", "{:.4f}"),
     ("sigma_rms", "Sigma_RMS", "{:.2e}"),
@@ -46,6 +76,23 @@ COLUMNS = (
     ("min_state_margin", "state margin", "{:.3f}"),
     ("min_input_margin", "input margin [N]", "{:.3f}"),
     ("mpc_fallbacks", "fallbacks", "{}"),
+)
+
+
+ARM_COLUMNS = (
+    ("tracking_rms_joints", "tracking RMS [mrad]", "mrad"),
+    ("max_tracking_error_joints", "max error [mrad]", "mrad"),
+    ("peak_torque", "peak torque [N m]", "joints"),
+    ("rms_torque", "RMS torque [N m]", "joints"),
+    ("joint_limit_margin", "joint margin [rad]", "{:.3f}"),
+    ("velocity_limit_margin", "velocity margin [rad/s]", "{:.3f}"),
+    ("torque_saturation_steps", "torque sat. steps", "{}"),
+    ("u_tv_per_s", "chattering [N m/s]", "{:.3g}"),
+    ("mpc_residual_periods_above", "residual > gamma", "{}"),
+    ("n_mpc_solves", "MPC solves", "{}"),
+    ("n_up", "updates", "{}"),
+    ("solve_median", "solve median [us]", "{:.0f}"),
+    ("solve_p99", "solve p99 [us]", "{:.0f}"),
 )
 
 
@@ -63,19 +110,39 @@ class Row:
 def period_residual(stack: Stack, result: Result) -> float:
     """max_k |x(t_{k+1}) - (A_T x(t_k) + B_T u_MPC(t_k))| over the run's MPC instants."""
     every = stack.schedule.mpc_every
+    d = stack.design
+    # the MPC's own input: v_MPC [rad/s^2] behind an inner loop, u_MPC otherwise
+    key = "v_mpc" if "v_mpc" in result.trace else "u_mpc"
+    if d is None or key not in result.trace:
+        return float("nan")
     x = result.trace["x"][::every]
-    u = result.trace["u_mpc"][::every]
+    u = result.trace[key][::every]
     if len(x) < 2:
         return float("nan")
-    d = stack.design
     predicted = x[:-1] @ d.A_d.T + u[:-1] @ d.B_d.T
     return float(np.linalg.norm(x[1:] - predicted, axis=1).max())
+
+
+def variants_for(
+    name_or_path: str, overrides: list[str] | None = None
+) -> tuple[tuple[str, str, tuple[str, ...]], ...]:
+    """The variants for this file: the manipulator's behind an inner loop, else the ISM ones."""
+    base = config_mod.load(name_or_path, overrides)
+    if base.inner_loop.kind == "none":
+        return VARIANTS
+    raw = config_mod.read_toml(controller_path(name_or_path))
+    out = []
+    for label, scheme, extra in ARM_VARIANTS:
+        if any(section in raw for section in _OWN_SECTIONS.get(scheme, ())):
+            extra = ()  # the file's own settings for this scheme
+        out.append((label, scheme, extra))
+    return tuple(out)
 
 
 def run_variants(name_or_path: str, overrides: list[str] | None = None) -> list[Row]:
     """Build every variant first (so a bad input fails before any run), then run them."""
     stacks = []
-    for label, scheme, extra in VARIANTS:
+    for label, scheme, extra in variants_for(name_or_path, overrides):
         config = config_mod.load(name_or_path, [*(overrides or []), *extra], scheme=scheme)
         stacks.append((label, (f"scheme='{scheme}'", *extra), build(config)))
     rows = []
@@ -83,23 +150,52 @@ def run_variants(name_or_path: str, overrides: list[str] | None = None) -> list[
         result = simulate(stack)
         metrics = metrics_mod.compute(stack, result)
         metrics["period_residual"] = period_residual(stack, result)
+        solve = metrics["mpc_solve_us"]
+        metrics["solve_median"], metrics["solve_p99"] = solve["median"], solve["p99"]
         rows.append(Row(label, extra, stack, result, metrics))
     return rows
 
 
+def is_arm(rows: list[Row]) -> bool:
+    """True for the manipulator's comparison (the stacks have an inverse-dynamics loop)."""
+    return bool(rows) and isinstance(rows[0].stack.controller, InverseDynamicsLoop)
+
+
+def _cell(value: Any, fmt: str) -> str:
+    if value is None:
+        return "-"
+    if fmt in ("mrad", "joints"):
+        scale, pattern = (1e3, "{:.2f}") if fmt == "mrad" else (1.0, "{:.1f}")
+        return " / ".join(pattern.format(scale * v) for v in value)
+    if isinstance(value, float) and value != value:
+        return "-"
+    return fmt.format(value)
+
+
+def _columns(rows: list[Row]) -> tuple[tuple[str, str, str], ...]:
+    return ARM_COLUMNS if is_arm(rows) else COLUMNS
+
+
 def table(rows: list[Row]) -> str:
     """A Markdown table of the comparison columns."""
-    head = "| variant | " + " | ".join(title for _, title, _ in COLUMNS) + " |"
-    rule = "| --- |" + " ---: |" * len(COLUMNS)
+    columns = _columns(rows)
+    head = "| variant | " + " | ".join(title for _, title, _ in columns) + " |"
+    rule = "| --- |" + " ---: |" * len(columns)
     lines = [head, rule]
     for row in rows:
-        cells = [fmt.format(row.metrics[key]) for key, _, fmt in COLUMNS]
+        if columns is COLUMNS:
+            cells = [fmt.format(row.metrics[key]) for key, _, fmt in columns]
+        else:
+            cells = [_cell(row.metrics.get(key), fmt) for key, _, fmt in columns]
         lines.append(f"| {row.label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
 def figure(rows: list[Row], path: Path) -> Path:
-    """Every state of every variant on shared axes, then each variant's applied inputs."""
+    """Every state of every variant on shared axes, then each variant's applied inputs
+    (the manipulator: ``arm_figure``)."""
+    if is_arm(rows):
+        return arm_figure(rows, path)
     from mpcism_mj.running.plots import plt  # the package's headless (Agg) pyplot
 
     stack = rows[0].stack
@@ -139,11 +235,56 @@ def figure(rows: list[Row], path: Path) -> Path:
     return path
 
 
+def arm_figure(rows: list[Row], path: Path) -> Path:
+    """The manipulator's comparison: per joint the tracking error q - q_ref of every variant,
+    then per joint the applied torque of every variant (its moving mean over
+    ``TORQUE_WINDOW_S``: the sign ISM's switching would cover the rest; the peaks are in the
+    table) with the limits."""
+    from mpcism_mj.running.plots import plt  # the package's headless (Agg) pyplot
+
+    stack = rows[0].stack
+    info, nq = stack.info, stack.info.nq
+    fig, axes = plt.subplots(
+        2 * nq, 1, figsize=(8, 1.9 * 2 * nq), sharex=True, layout="constrained"
+    )
+    for row in rows:
+        tr = row.result.trace
+        t, x = tr["t"], tr["x"]
+        x_ref = tr.get("x_ref", np.zeros_like(x))
+        window = max(1, round(TORQUE_WINDOW_S / stack.schedule.dt))
+        kernel = np.ones(window) / window
+        for j in range(nq):
+            axes[j].plot(t, 1e3 * (x[:, j] - x_ref[:, j]), lw=0.9, label=row.label)
+            mean = np.convolve(tr["u"][:, j], kernel, mode="same")
+            axes[nq + j].plot(t, mean, lw=0.9, label=row.label)
+    for j in range(nq):
+        joint = info.state_names[j].split()[0]
+        axes[j].set_ylabel(f"{joint} error\n[mrad]", fontsize=8)
+        unit = info.input_units[j]
+        axes[nq + j].set_ylabel(
+            f"{joint} torque\n{TORQUE_WINDOW_S * 1e3:.0f} ms mean [{unit}]", fontsize=8
+        )
+        for bound in stack.u_bounds[j]:
+            axes[nq + j].axhline(bound, color="r", lw=0.8, ls=":")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
+    axes[-1].set_xlabel("t [s]")
+    fig.suptitle(f"{stack.config.name}: manipulator stacks, seed {stack.config.sim.seed}")
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
 def write(rows: list[Row], out: Path, command: str) -> list[Path]:
     """comparison.md (command + table), comparison.json, comparison.png in ``out``, written
     into a folder that appears only when complete."""
+    columns = _columns(rows)
     data = {
-        row.label: {"overrides": list(row.overrides), **{k: row.metrics[k] for k, _, _ in COLUMNS}}
+        row.label: {
+            "overrides": list(row.overrides),
+            **{k: row.metrics.get(k) for k, *_ in columns},
+        }
         for row in rows
     }
     with results.atomic_folder(out) as folder:

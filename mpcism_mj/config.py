@@ -32,10 +32,17 @@ SCHEME_SECTIONS = {
 }
 ISM_VARIANTS = ("sign", "boundary", "filtered")
 TERMINAL_SETS = ("polytope", "ellipsoid", "none")
+DESIGNS = ("robust", "nominal")
+ALLOCATION_RULES = ("feasibility", "threshold")
 NOMINAL_INPUTS = ("total", "mpc")
 DELAY_KINDS = ("fixed", "uniform")
 QP_SOLVERS = ("daqp", "qrqp", "osqp", "qpoases", "proxqp", "highs")
 REFERENCE_KINDS = ("none", "setpoint", "step", "sinusoid", "min_jerk")
+# --- manipulator (issue 9, docs/manipulator.md): inner loop and video -------------------------
+INNER_LOOP_KINDS = ("none", "inverse_dynamics")
+OUTER_LAWS = ("scheme", "pd")
+VIDEO_KINDS = ("auto", "mp4", "filmstrip", "none")
+# --- end manipulator --------------------------------------------------------------------------
 
 
 def _positive(key: str, value: float) -> None:
@@ -55,9 +62,17 @@ def _one_of(key: str, value: str, options: tuple[str, ...]) -> None:
 
 @dataclass(frozen=True)
 class PlantConfig:
-    """The MuJoCo plant: ``model`` is a name in ``models/`` or a path to an MJCF file."""
+    """The MuJoCo plant: ``model`` is a name in ``models/`` or a path to an MJCF file.
+
+    ``payload_mass`` [kg]: a point mass at the model's site ``tip``, added to the plant's
+    MjModel only (the nominal model does not know it); 0 = none.
+    """
 
     model: str = "cart_spring_damper"
+    payload_mass: float = 0.0  # manipulator (issue 9)
+
+    def __post_init__(self) -> None:
+        _nonnegative("plant.payload_mass", self.payload_mass)
 
 
 @dataclass(frozen=True)
@@ -114,7 +129,11 @@ class MPCConfig:
     """Discrete FHOCP (28): horizon N, weights Q (n, n) and R (m, m), QP backend, terminal set.
 
     ``gamma`` is the one-step residual-uncertainty bound used by the tightening (27); a
-    negative value means "derive it from the disturbance section" (see ``mpcism_mj.mpc``).
+    negative value means "derive it from the disturbances' bounds". ``design``: 'robust'
+    (the guarantees of ``docs/guarantees.md``: gamma with the ISM's re-injection, deficit,
+    chattering and integration terms; the terminal set with the shifted-plan margin) or
+    'nominal' (the design before: gamma from the unmatched bound on the positions only, the
+    nominal terminal set; constraints then kept by margin, not by construction).
     """
 
     horizon: int = 3
@@ -124,6 +143,7 @@ class MPCConfig:
     terminal: str = "polytope"
     tighten: bool = True
     gamma: float = -1.0
+    design: str = "robust"
 
     def select_gamma(self, derived: Callable[[], float]) -> float:
         """gamma for the tightening: 0 without tightening, else ``gamma`` if >= 0, else the
@@ -137,6 +157,7 @@ class MPCConfig:
             raise ConfigError(f"mpc.horizon must be >= 1, got {self.horizon}")
         _one_of("mpc.solver", self.solver, QP_SOLVERS)
         _one_of("mpc.terminal", self.terminal, TERMINAL_SETS)
+        _one_of("mpc.design", self.design, DESIGNS)
         for key, matrix in (("mpc.Q", self.Q), ("mpc.R", self.R)):
             if matrix and any(len(row) != len(matrix) for row in matrix):
                 raise ConfigError(f"{key} must be a square matrix (list of rows), got {matrix}")
@@ -150,7 +171,8 @@ class ISMConfig:
     rows, a list of m rows (or, for one input, one row as a flat list); empty: G = B' (the
     choice that does not amplify unmatched terms). ``variant``: 'sign' (13), 'boundary'
     (sat(Sigma/delta)), 'filtered' (first-order filter of the sign with time constant
-    ``filter_tau`` [s], the equivalent control).
+    ``filter_tau`` [s], the equivalent control). ``realign``: with ``mpc.design = 'robust'``,
+    phi <- G x at every MPC instant (Sigma restarts from 0 there; docs/guarantees.md).
     """
 
     enabled: bool = True
@@ -159,6 +181,7 @@ class ISMConfig:
     variant: str = "sign"
     delta: float = 0.01
     filter_tau: float = 0.005
+    realign: bool = True
 
     def __post_init__(self) -> None:
         for j, value in enumerate(self.Umax):
@@ -181,7 +204,11 @@ class DisturbanceConfig:
     unmatched |w_u| <= unmatched_bound [m/s, rad/s] on each position derivative, uniform
     random per physics step from ``sim.seed``. ``damping`` [N s/m, N m s/rad] is extra
     viscous damping on the joints, in the plant only. Each value: one for every channel or
-    one per channel.
+    one per channel. Adversarial kinds, at the declared bounds matched_amplitude and
+    unmatched_bound (``docs/guarantees.md``): 'constant_sign' (both constant, sign
+    ``sign``), 'aligned' (w_m with the velocity, w_u outward from the origin), 'switching'
+    (bang-bang every ``switch_period`` [s]), 'worst_margin' (both push the state with the
+    smallest constraint margin towards its bound).
     """
 
     kind: str = "paper"
@@ -189,8 +216,13 @@ class DisturbanceConfig:
     unmatched_bound: tuple[float, ...] = (0.02,)
     frictionloss: tuple[float, ...] = (0.3,)
     damping: tuple[float, ...] = (0.0,)
+    sign: float = 1.0
+    switch_period: float = 0.5
 
     def __post_init__(self) -> None:
+        if self.sign not in (1.0, -1.0):
+            raise ConfigError(f"disturbance.sign must be 1 or -1, got {self.sign}")
+        _positive("disturbance.switch_period", self.switch_period)
         for key in ("matched_amplitude", "unmatched_bound", "frictionloss", "damping"):
             values = getattr(self, key)
             if not values:
@@ -230,6 +262,75 @@ class ReferenceConfig:
             _nonnegative(f"reference.frequency[{j}]", f)
 
 
+# --- manipulator (issue 9, docs/manipulator.md) -----------------------------------------------
+@dataclass(frozen=True)
+class InnerLoopConfig:
+    """Inverse-dynamics inner loop of a manipulator (``mpcism_mj.control.inner_loop``).
+
+    ``kind = 'inverse_dynamics'``: tau = M_hat(q) v + n_hat(q, qdot) from the nominal model,
+    and the scheme (or ``outer = 'pd'``: the computed-torque PD v = qdd_ref + pd_kd (qd_ref -
+    qd) + pd_kp (q_ref - q), no MPC, no ISM) is designed on the decoupled double integrators
+    qddot = v. ``v_max`` [rad/s^2]: the box |v_j| <= v_max_j for v = v_MPC + v_ISM, one value or
+    one per joint; empty: derived from the torque limits over the joint and velocity box
+    (checked when given). ``payload_bound`` [kg]: the payload the design assumes; < 0:
+    plant.payload_mass. ``grid``: samples per joint of the joint box for the bounds on M and n.
+    """
+
+    kind: str = "none"
+    v_max: tuple[float, ...] = ()
+    payload_bound: float = -1.0
+    grid: int = 13
+    outer: str = "scheme"
+    pd_kp: tuple[float, ...] = (100.0,)
+    pd_kd: tuple[float, ...] = (20.0,)
+
+    def __post_init__(self) -> None:
+        _one_of("inner_loop.kind", self.kind, INNER_LOOP_KINDS)
+        _one_of("inner_loop.outer", self.outer, OUTER_LAWS)
+        for j, value in enumerate(self.v_max):
+            key = f"inner_loop.v_max[{j}]" if len(self.v_max) > 1 else "inner_loop.v_max"
+            _positive(key, value)
+        for key in ("pd_kp", "pd_kd"):
+            if not getattr(self, key):
+                raise ConfigError(f"inner_loop.{key} must be a number or a list, got []")
+            for value in getattr(self, key):
+                _nonnegative(f"inner_loop.{key}", value)
+        if self.grid < 2:
+            raise ConfigError(f"inner_loop.grid must be >= 2, got {self.grid}")
+        if self.kind == "none":  # field defaults (an instance here would recurse)
+            for f in dataclasses.fields(self):
+                if getattr(self, f.name) != f.default:
+                    raise ConfigError(
+                        f"inner_loop.{f.name} applies to inner_loop.kind = 'inverse_dynamics' "
+                        f"only, not 'none'"
+                    )
+
+
+@dataclass(frozen=True)
+class VideoConfig:
+    """The run's video from MuJoCo's offscreen renderer (``mpcism_mj.running.video``).
+
+    ``kind``: 'mp4' (imageio-ffmpeg), 'filmstrip' (one PNG of frames side by side), 'none',
+    or 'auto' (mp4 if imageio-ffmpeg is installed, else a filmstrip, for a run with an inner
+    loop; none otherwise). ``fps`` frames per second of the replay; ``width``, ``height`` [px].
+    """
+
+    kind: str = "auto"
+    fps: float = 30.0
+    width: int = 480
+    height: int = 360
+
+    def __post_init__(self) -> None:
+        _one_of("video.kind", self.kind, VIDEO_KINDS)
+        _positive("video.fps", self.fps)
+        for key in ("width", "height"):
+            if not 16 <= getattr(self, key) <= 4096:
+                raise ConfigError(f"video.{key} must be in [16, 4096], got {getattr(self, key)}")
+
+
+# --- end manipulator --------------------------------------------------------------------------
+
+
 @dataclass(frozen=True)
 class DiscreteISMConfig:
     """Discrete-time ISM of scheme 'multirate' (Sec. 5, (24)-(26)), run every rates.ism_period.
@@ -253,15 +354,21 @@ class DiscreteISMConfig:
 class AllocationConfig:
     """Dynamic input allocation between MPC and bounded ISM (scheme 'multirate').
 
-    ``table``: rows [r, U_ism], thresholds r [state norm] strictly increasing from 0, U_ism
-    [N] non-increasing: at each MPC instant U_ism = the U of the last row with r <= |x|, and
-    the MPC gets u_bar - U_ism. ``ism.Umax`` caps every level (U_ism = min(U, ism.Umax)).
-    Empty: U_ism = ism.Umax at every instant.
+    ``table``: rows [r, U_ism] (or [r, U_1..U_m]), thresholds r [state norm] strictly
+    increasing from 0, U_ism non-increasing; the MPC gets u_bar - U_ism. ``rule``:
+    'feasibility' (the level is chosen by feasibility, by design: the run starts at the
+    level with the most ISM authority whose FHOCP is feasible, and moves to a level with
+    more authority only when that level's FHOCP is feasible; it never moves back, so the
+    level in use stays recursively feasible; thresholds are not used) or 'threshold' (U_ism
+    = the U of the last row with r <= |x| at each MPC instant, the rule before).
+    ``ism.Umax`` caps every level. Empty: U_ism = ism.Umax at every instant.
     """
 
     table: tuple[tuple[float, ...], ...] = ()
+    rule: str = "feasibility"
 
     def __post_init__(self) -> None:
+        _one_of("allocation.rule", self.rule, ALLOCATION_RULES)
         for j, row in enumerate(self.table):
             if len(row) < 2 or (j and len(row) != len(self.table[0])):
                 raise ConfigError(
@@ -365,6 +472,8 @@ class Config:
     allocation: AllocationConfig = field(default_factory=AllocationConfig)
     trigger: TriggerConfig = field(default_factory=TriggerConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    inner_loop: InnerLoopConfig = field(default_factory=InnerLoopConfig)  # manipulator
+    video: VideoConfig = field(default_factory=VideoConfig)  # manipulator
     name: str = field(default="config", compare=False)
     source: Path | None = field(default=None, compare=False)
 

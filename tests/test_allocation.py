@@ -9,10 +9,12 @@ from mpcism_mj.cli import main
 from mpcism_mj.control.mpc import tightening_radii
 from mpcism_mj.running.build import build
 
+THRESHOLD = ["allocation.rule='threshold'"]  # the table's |x| rule (the one before issue 8)
+
 
 @pytest.fixture(scope="module")
 def paper_stack():
-    return build(config.load("cart_multirate"))
+    return build(config.load("cart_multirate", THRESHOLD))
 
 
 def test_level_is_the_last_row_whose_threshold_is_below_the_state_norm(paper_stack):
@@ -66,7 +68,7 @@ def test_residual_bound_formula_on_the_cart(paper_stack):
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
 def test_allocation_keeps_u_within_u_bar_and_the_mpc_feasible_on_the_paper_scenario(seed):
-    _, result, m = run("cart_multirate", [f"sim.seed={seed}"])
+    _, result, m = run("cart_multirate", [f"sim.seed={seed}", *THRESHOLD])
     tr = result.trace
     bound = tr["u_ism_bound"]
     assert np.all(np.abs(tr["u_ism"]) <= bound + 1e-12)
@@ -82,7 +84,8 @@ def test_allocation_keeps_u_within_u_bar_and_the_mpc_feasible_on_the_paper_scena
 
 
 def test_an_infeasible_level_is_retried_with_less_ism(paper_stack):
-    stack = build(config.load("cart_multirate", ["allocation.table=[[0.0, 1.9], [2.9, 0.0]]"]))
+    stack = build(config.load("cart_multirate", ["allocation.table=[[0.0, 1.9], [2.9, 0.0]]",
+                                                 *THRESHOLD]))  # fmt: skip
     mpc = stack.controller.mpc
     x = np.array([-2.8, 0.5])  # |x| < 2.9: level 0, u_bar_MPC = 0.1 cannot hold x1 >= -3
     assert mpc.select(x) == 0
@@ -97,7 +100,7 @@ def test_monitor_flags_a_disturbance_beyond_the_design_bound():
     # origin U_ism = 0.5 N is taken as enough, the tightening has no saturation term, and the
     # monitor reports both the first ISM step (|d_0| = |B_d| w_m(x0) ~ 3x its bound) and MPC
     # periods whose deviation exceeds the gamma they were tightened with.
-    _, _, m = run("cart_multirate", ["discrete_ism.matched_bound=0.3"])
+    _, _, m = run("cart_multirate", ["discrete_ism.matched_bound=0.3", *THRESHOLD])
     assert m["residual_steps_above"] >= 1 and m["residual_worst_ratio"] > 2.0
     assert m["mpc_residual_periods_above"] >= 1 and m["mpc_residual_worst_ratio"] > 2.0
     _, _, honest = run("cart_multirate")  # designed for the scenario's own W_m = 1 N
@@ -112,7 +115,7 @@ def test_friction_variant_holds_its_derived_bound_and_the_constraints():
 
 
 def test_monitor_flags_an_mpc_tightened_for_too_small_a_gamma():
-    _, _, m = run("cart_multirate", ["mpc.gamma=0.001"])
+    _, _, m = run("cart_multirate", ["mpc.gamma=0.001", *THRESHOLD])
     assert m["mpc_residual_periods_above"] >= 1
     assert m["mpc_residual_worst_ratio"] > 10.0
 

@@ -55,16 +55,22 @@ def test_an_infeasible_start_falls_back_and_is_counted():
 
 
 def test_residual_monitor_holds_on_the_paper_run_and_flags_a_slow_ism():
-    # The design gamma assumes the ISM rejects w_m (only |w_u| <= 0.02 m/s remains). At the
-    # physics rate that holds with margin; sampled every 10 ms the sign ISM leaves a
-    # residual several times gamma, and the monitor must say so.
-    _, _, fast = run("cart_ism_mpc")
+    # The nominal design's gamma assumes the ISM rejects w_m (only |w_u| <= 0.02 m/s
+    # remains). At the physics rate that holds with margin; sampled every 10 ms the sign ISM
+    # leaves a residual several times gamma, and the monitor must say so. The robust design
+    # counts the sampled ISM's chattering in gamma (docs/guarantees.md): it holds there too.
+    nominal = ["mpc.design='nominal'"]
+    _, _, fast = run("cart_ism_mpc", nominal)
     assert fast["mpc_residual_periods"] == 50
     assert fast["mpc_residual_periods_above"] == 0
     assert fast["mpc_residual_worst_ratio"] < 0.5
-    _, _, slow = run("cart_ism_mpc", ["rates.ism_period=0.01"])
+    _, _, slow = run("cart_ism_mpc", [*nominal, "rates.ism_period=0.01"])
     assert slow["mpc_residual_periods_above"] > 0
     assert slow["mpc_residual_worst_ratio"] > 2.0
+    _, _, robust = run("cart_ism_mpc", ["rates.ism_period=0.01"])
+    assert robust["mpc_residual_periods_above"] == 0
+    assert robust["tightening_gamma"] > slow["tightening_gamma"] * 5
+    assert robust["mpc_residual_worst_ratio"] < 1.0
 
 
 def test_without_ism_gamma_covers_the_matched_disturbance_and_is_not_loose():

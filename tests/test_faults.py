@@ -86,7 +86,8 @@ def test_a_signal_leaves_nothing_half_written_and_one_line(tmp_path, sig):
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode in (128 + sig, 130)
-    assert "Traceback" not in err and err.strip().count("\n") == 0, err
+    lines = [line for line in err.splitlines() if not line.startswith("warning: ")]
+    assert "Traceback" not in err and len(lines) == 1, err  # the run's own warnings aside
     assert list(tmp_path.iterdir()) == []  # no run folder, no .partial folder
 
 

@@ -3,7 +3,9 @@
 ``tests/data/reference/`` holds each file's trace and scalar metrics as produced at commit
 663efe7 (single-input code). Single-input fields were (rows,) there and are (rows, 1) now.
 The comparison is exact (``assert_array_equal``): the generalisation to m inputs and n
-states keeps the cart's floating-point operations in the same order.
+states keeps the cart's floating-point operations in the same order. They are the design
+before issue 8, reached with ``mpc.design = 'nominal'`` (and ``allocation.rule =
+'threshold'``): that design must stay reproducible, the "before" of docs/reproduction.md.
 """
 
 import json
@@ -16,6 +18,10 @@ from mpcism_mj import run
 
 REFERENCE = Path(__file__).parent / "data" / "reference"
 FILES = ("cart_ism_mpc", "cart_multirate", "cart_multirate_friction", "cart_event_triggered")
+# The design of the stored traces: the nominal one (the robust design of docs/guarantees.md
+# moves the cart's numbers, by design) and the threshold allocation rule.
+BEFORE = ["mpc.design='nominal'"]
+BEFORE_MULTIRATE = [*BEFORE, "allocation.rule='threshold'"]
 
 
 @pytest.fixture(scope="module", params=FILES)
@@ -23,7 +29,7 @@ def pair(request):
     name = request.param
     with np.load(REFERENCE / f"{name}.npz") as stored:
         old = {k: stored[k] for k in stored.files}
-    _, result, metrics = run(name)
+    _, result, metrics = run(name, BEFORE_MULTIRATE if "multirate" in name else BEFORE)
     return name, old, result.trace, metrics
 
 

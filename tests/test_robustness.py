@@ -85,7 +85,8 @@ def test_reproduce_with_a_sweep_that_fails_late_writes_nothing(tmp_path, capsys)
     ])  # fmt: skip
     err = capsys.readouterr().err
     assert rc == 2, err
-    assert err.count("\n") == 1
+    errors = [line for line in err.splitlines() if not line.startswith("warning: ")]
+    assert len(errors) == 1 and errors[0].startswith("mpcism-mj: error:")
     assert list(tmp_path.iterdir()) == []
 
 

@@ -28,8 +28,11 @@ def test_the_two_input_plant_holds_its_constraints_under_every_scheme(name, seed
 
 
 def test_the_two_input_ism_rejects_friction_on_both_channels():
-    _, _, with_ism = run("two_carts_ism_mpc", ["sim.duration=5.0"])
-    _, _, without = run("two_carts_ism_mpc", ["sim.duration=5.0", "ism.enabled=false"])
+    # Without the ISM the robust design has no terminal set for this friction bound (the
+    # whole 0.2 N is left to the MPC), so both runs use the nominal design here.
+    nominal = ["sim.duration=5.0", "mpc.design='nominal'"]
+    _, _, with_ism = run("two_carts_ism_mpc", nominal)
+    _, _, without = run("two_carts_ism_mpc", [*nominal, "ism.enabled=false"])
     assert without["max_dev_nominal"] > 0.05  # the friction does act
     assert with_ism["max_dev_nominal"] * 10 < without["max_dev_nominal"]
 
@@ -167,4 +170,5 @@ def test_the_loop_imports_no_scheme_module():
 def test_no_progress_bar_when_stderr_is_not_a_terminal(tmp_path, capsys):
     assert main(["run", "cart_ism_mpc", "--out", str(tmp_path / "r"), "--set",
                  "sim.duration=1.0"]) == 0  # fmt: skip
-    assert capsys.readouterr().err == ""
+    err = capsys.readouterr().err  # only the run's own one-line warnings, no bar
+    assert all(line.startswith("warning: ") for line in err.splitlines()), err

@@ -79,6 +79,9 @@ class ResidualBound:
     gamma_u_T: float  # unmatched effect over T
     e_int: float  # plant integrator vs exact nominal map over tau
     e_int_T: float  # the same over T
+    powers: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # ||(Pi A_d)^j||
+    jumps: int = 0  # at most this many ISM steps per MPC period with a reversal of w_m
+    jump: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # its size (m,)
 
     @property
     def estimate_error(self) -> float:
@@ -86,6 +89,14 @@ class ResidualBound:
         if self.estimate:
             return self.b * _norm(self.delta_m) + 2.0 * (self.gamma_u + self.e_int)
         return self.first_step
+
+    @property
+    def step_bound(self) -> float:
+        """What one ISM step's observed |d - d_hat| may reach: Delta_d, plus |B_d| times a
+        reversal of w_m at the (at most ``jumps`` per period) steps that carry one."""
+        if self.jumps and self.estimate:
+            return self.estimate_error + self.b * _norm(self.jump)
+        return self.estimate_error
 
     @property
     def first_step(self) -> float:
@@ -104,7 +115,13 @@ class ResidualBound:
         if not self.ism:
             return self.gamma_u_T + _dot(self.g_T, self.W) + self.e_int_T
         unrejected = np.maximum(0.0, self.W - np.asarray(U_ism, dtype=float))
-        return self.growth * self.rho_bar + _dot(self.g_T, unrejected)
+        gamma = self.growth * self.rho_bar + _dot(self.g_T, unrejected)
+        if self.jumps and self.estimate:
+            # A reversal makes d_hat = d_{t-1} wrong by |B_d| jump at that step only: the
+            # J worst-placed steps of the period carry it (the smooth part is in rho_bar).
+            worst = np.sort(self.powers)[::-1][: self.jumps].sum()
+            gamma += float(worst) * self.pb_norm * self.b * _norm(self.jump)
+        return gamma
 
 
 def _norm(v: np.ndarray) -> float:
@@ -133,6 +150,8 @@ def residual_design(
     x_max: np.ndarray,
     u_bar: np.ndarray,
     ism: bool = True,
+    jumps: int = 0,
+    jump: np.ndarray | None = None,
 ) -> ResidualBound:
     """Evaluate the norms of the residual-bound formula for the nominal (A_c (n, n), B_c (n, m)),
     sliding rows C (m, n), ISM period tau [s], M = T / tau, matched bounds W (m,), changes
@@ -149,9 +168,10 @@ def residual_design(
         P_B = B_d @ np.linalg.solve(C @ B_d, C)
     Pi = np.eye(n) - P_B
     step = Pi @ A_d
-    power, growth = np.eye(n), 0.0
+    power, growth, powers = np.eye(n), 0.0, []
     for _ in range(mpc_every_ism):
-        growth += float(np.linalg.norm(power, 2))
+        powers.append(float(np.linalg.norm(power, 2)))
+        growth += powers[-1]
         power = step @ power
     rate_u = np.zeros(n)
     rate_u[:nq] = unmatched
@@ -168,6 +188,8 @@ def residual_design(
         pb_norm=float(np.linalg.norm(P_B, 2)), growth=growth, g_T=g_T,
         gamma_u_T=residual_bound(A_c, rate_u, period),
         e_int=0.5 * ism_period * physics_dt * accel, e_int_T=0.5 * period * physics_dt * accel,
+        powers=np.array(powers), jumps=int(jumps),
+        jump=np.zeros(m) if jump is None else np.asarray(jump, dtype=float),
     )  # fmt: skip
 
 
@@ -216,9 +238,12 @@ class AllocatedMPC:
     ``design`` is its design (the supervisor's fallback law clips with its u_bar).
     """
 
-    def __init__(self, levels: list[AllocationLevel]) -> None:
+    def __init__(self, levels: list[AllocationLevel], rule: str = "threshold") -> None:
         self.levels = levels
         self.tracking = levels[0].mpc.tracking
+        self.rule = rule
+        self.current: int | None = None  # the feasibility rule's level in use
+        self.probes = 0  # feasibility rule: levels with more ISM tried and found infeasible
         self._thresholds = [level.threshold for level in levels]
         self.selected = 0
         self.used = 0
@@ -242,12 +267,50 @@ class AllocatedMPC:
             level.mpc.set_reference(x_ref, u_ref)
 
     def select(self, x: np.ndarray) -> int:
-        """The level for the measured x (n,): last row with threshold <= |x|."""
-        self.selected = self.used = self.level_of(x)
+        """The level for the measured x (n,): the threshold rule's last row with threshold
+        <= |x|; the feasibility rule's (see ``solve``) is decided when solving."""
+        if self.rule == "feasibility":
+            self.selected = self.used = self.current if self.current is not None else 0
+        else:
+            self.selected = self.used = self.level_of(x)
         return self.selected
+
+    def _solve_feasibility(self, x0: np.ndarray, first_period: float | None) -> MPCSolution:
+        """The feasibility rule, monotone by design: at the first instant, the level with
+        the most ISM authority whose FHOCP is feasible; after that, one level up (more ISM)
+        when its FHOCP is feasible, else the current one, which the shifted-plan argument
+        keeps feasible. It never moves to less ISM (if the current level ever turned out
+        infeasible, the lower levels would be tried and counted in ``retries``)."""
+        start = time.perf_counter()
+        last = len(self.levels) - 1
+        if self.current is None:
+            order, first = list(range(last + 1)), True
+        else:
+            order = ([self.current - 1] if self.current > 0 else []) + [self.current]
+            order += list(range(self.current + 1, last + 1))
+            first = False
+        for pos, j in enumerate(order):
+            self.used = j
+            try:
+                solution = self.levels[j].mpc.solve(x0, first_period)
+            except SolverError:
+                if j == last and pos == len(order) - 1:
+                    raise
+                if first or (self.current is not None and j < self.current):
+                    self.probes += 1  # a level with more ISM is not yet feasible
+                else:
+                    self.retries += 1  # the level in use failed: not by design
+                continue
+            self.current = self.selected = j
+            self.level_counts[j] += 1
+            spent = (time.perf_counter() - start) * 1e6
+            return dataclasses.replace(solution, solve_us=spent) if pos else solution
+        raise SolverError("allocation: no level tried")  # unreachable
 
     def solve(self, x0: np.ndarray, first_period: float | None = None) -> MPCSolution:
         """The selected level's FHOCP, else the next levels down; the time of all attempts."""
+        if self.rule == "feasibility":
+            return self._solve_feasibility(x0, first_period)
         start = time.perf_counter()
         last = len(self.levels) - 1
         for j in range(self.selected, last + 1):

@@ -81,6 +81,7 @@ class ContinuousISM:
         self._scale = np.linalg.inv(GB if variant != "boundary" else GB * delta)
         self.alpha = 1.0 - math.exp(-period / filter_tau)
         self.phi = np.zeros(m)
+        self._realign_next = False
         self.sigma = np.zeros(m)
         self.u_ism = np.zeros(m)
         self._scalar = m == 1
@@ -90,34 +91,61 @@ class ContinuousISM:
             self._s_umax = float(self.Umax[0])
             self._s_phi = 0.0
             self._s_u = 0.0
+        self.last_sigma = 0.0
 
     def reset(self, x0: np.ndarray) -> None:
         """phi(t0) = G x(t0), hence Sigma(t0) = 0 (12)."""
+        self._realign_next = False
         self.phi[:] = self.G @ x0
         self.sigma[:] = 0.0
         self.u_ism[:] = 0.0
         if self._scalar:
             self._s_phi = float(self.G[0].dot(x0))
             self._s_u = 0.0
+        self.last_sigma = 0.0
+
+    def update_float(self, x: np.ndarray, u_mpc: float) -> float:
+        """One input: ``update`` in Python floats (the hot path of every cart run); returns
+        u_ISM and leaves Sigma in ``last_sigma``. NumPy scalars are kept out on purpose: a
+        float64 in these few lines costs twice the arithmetic."""
+        Gx, phi_rate = self._rows.dot(x).tolist()
+        sigma = Gx - self._s_phi
+        z = sigma * self._s_scale
+        U = self._s_umax
+        if self.variant == "sign":
+            u = -U if z > 0.0 else (U if z < 0.0 else 0.0)
+        elif self.variant == "boundary":
+            u = -U * (1.0 if z > 1.0 else (-1.0 if z < -1.0 else z))
+        else:
+            switching = -U if z > 0.0 else (U if z < 0.0 else 0.0)
+            u = self._s_u + self.alpha * (switching - self._s_u)
+        self.last_sigma = sigma
+        self._s_u = u
+        if self._realign_next:
+            self._realign_next = False
+            self._s_phi = Gx + phi_rate + self._s_phi_input * u_mpc
+        else:
+            self._s_phi += phi_rate + self._s_phi_input * u_mpc
+        return u
+
+    def realign(self, x: np.ndarray) -> None:
+        """An MPC instant of the robust design: phi <- G x, so that Sigma restarts from 0 at
+        the measured state the MPC plans from. Without it, Sigma keeps the memory of earlier
+        periods (a deficit phase where U_max could not hold the sliding mode), and the ISM's
+        recovery of it acts on the next period's prediction as an input error of up to
+        U_max + |u_eq| (``docs/guarantees.md``). The filtered variant's state is kept.
+
+        Applied by the next ``update`` (the same physics step) after it has computed u_ISM
+        from the Sigma it had: the input stays continuous (a Sigma of exactly 0 would make
+        the sign law output 0 for one ISM step), and phi restarts as if Sigma were 0 at x."""
+        self._realign_next = True
 
     def update(self, x: np.ndarray, u_mpc: np.ndarray) -> np.ndarray:
         """One ISM period at measured x (n,) with the held u_MPC (m,); returns u_ISM (m,)."""
-        if self._scalar:  # the one-input law in floats, inlined: the hot path of every run
-            Gx, phi_rate = self._rows.dot(x).tolist()
-            sigma = Gx - self._s_phi
-            z = sigma * self._s_scale
-            U = self._s_umax
-            if self.variant == "sign":
-                u = -U if z > 0.0 else (U if z < 0.0 else 0.0)
-            elif self.variant == "boundary":
-                u = -U * (1.0 if z > 1.0 else (-1.0 if z < -1.0 else z))
-            else:
-                switching = -U if z > 0.0 else (U if z < 0.0 else 0.0)
-                u = self._s_u + self.alpha * (switching - self._s_u)
-            self.sigma[0] = sigma
-            self.u_ism[0] = u
-            self._s_u = u
-            self._s_phi += phi_rate + self._s_phi_input * u_mpc[0]
+        if self._scalar:
+            self.sigma[0] = self.last_sigma  # set by update_float
+            self.u_ism[0] = self.update_float(x, float(u_mpc[0]))
+            self.sigma[0] = self.last_sigma
             return self.u_ism
         rows = self._rows @ x
         m = self.m
@@ -132,7 +160,11 @@ class ContinuousISM:
             u = self.u_ism + self.alpha * (-U * np.sign(z) - self.u_ism)
         self.sigma[:] = sigma
         self.u_ism[:] = u
-        self.phi += rows[m:] + self._phi_input @ u_mpc
+        if self._realign_next:
+            self._realign_next = False
+            self.phi[:] = rows[:m] + rows[m:] + self._phi_input @ u_mpc
+        else:
+            self.phi += rows[m:] + self._phi_input @ u_mpc
         return self.u_ism
 
     @property

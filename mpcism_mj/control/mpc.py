@@ -26,7 +26,7 @@ import os
 import sys
 import time
 from collections.abc import Iterator
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import casadi as ca
 import numpy as np
@@ -60,6 +60,8 @@ class MPCDesign:
     terminal_h: np.ndarray  # (p,)
     rho_f: float  # ellipsoid level of (19), reported
     terminal: str = "polytope"  # 'polytope' (QP), 'ellipsoid' (19) (NLP) or 'none'
+    terminal_margin: float = 0.0  # rho = gamma L^{N-1} of the robust terminal set (0: nominal)
+    aux_radii: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (30), k > N
 
     def x_box(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Tightened box X_k (15): (lo + r_k, hi - r_k), each (n,)."""
@@ -141,9 +143,20 @@ def design_mpc(
     x_bounds: np.ndarray,
     gamma: float,
     terminal: str = "polytope",
+    robust: bool = False,
+    aux_steps: int = 0,
 ) -> MPCDesign:
     """Build the FHOCP data for the nominal linearisation (A_c (n, n), B_c (n, m)) at period
-    T [s]; ``u_bounds`` (m, 2) the MPC's input box, ``x_bounds`` (n, 2) the true state box."""
+    T [s]; ``u_bounds`` (m, 2) the MPC's input box, ``x_bounds`` (n, 2) the true state box.
+
+    ``robust``: the terminal polytope with the margin of the shifted-plan argument
+    (``control.guarantees.robust_admissible_set``, rho = gamma L^{N-1}, inside X_{N-1});
+    else the nominal maximal admissible set inside X_N (the design before issue 8).
+    ``aux_steps`` > 0 (the asynchronous MPC, (30)): the auxiliary law may act for that many
+    periods after the horizon without a new plan, so the terminal set must also keep the
+    state in X (-) B(r_k) for k = N + 1 .. N + aux_steps, r_k = L_K^{k-N} r_N +
+    gamma sum_{i<k-N} L_K^i (L_K = ||A_K||_2); their supremum is used.
+    """
     A_d, B_d = zoh(A_c, B_c, period)
     P, K = dlqr(A_d, B_d, Q, R)
     lipschitz = float(np.linalg.norm(A_d, 2))
@@ -162,15 +175,55 @@ def design_mpc(
     H = np.vstack([K, -K, eye, -eye])
     h = np.concatenate([-u_bounds[:, 0], u_bounds[:, 1], hi_N, -lo_N])
     rho_f = ellipsoid_level(P, H, h)
-    if terminal == "polytope":
-        H_f, h_f = maximal_admissible_set(A_d - B_d @ K, H, h)
+    A_K = A_d - B_d @ K
+    aux_radii = _aux_radii(radii[horizon], gamma, A_K, P, aux_steps)
+    margin = 0.0
+    if terminal == "polytope" and robust:
+        from mpcism_mj.control.guarantees import robust_admissible_set
+
+        r_set = max(radii[horizon - 1], float(aux_radii.max(initial=0.0)))
+        lo, hi = x_bounds[:, 0] + r_set, x_bounds[:, 1] - r_set
+        if np.any(hi <= 0) or np.any(lo >= 0):
+            raise ConfigError(
+                f"mpc: the auxiliary law's tightened box is empty (r = {r_set:.4g}, (30)); "
+                f"lower the disturbance bound or mpc.horizon"
+            )
+        h_set = np.concatenate([-u_bounds[:, 0], u_bounds[:, 1], hi, -lo])
+        margin = gamma * lipschitz ** (horizon - 1)
+        H_f, h_f = robust_admissible_set(A_K, H, h_set, margin)
+    elif terminal == "polytope":
+        H_f, h_f = maximal_admissible_set(A_K, H, h)
     else:
         H_f, h_f = np.zeros((0, n)), np.zeros(0)
     return MPCDesign(
         A_d=A_d, B_d=B_d, A_c=A_c, B_c=B_c, period=period, Q=Q, R=R, P=P, K=K,
         horizon=horizon, u_bounds=u_bounds, x_bounds=x_bounds, gamma=gamma, lipschitz=lipschitz,
         radii=radii, terminal_H=H_f, terminal_h=h_f, rho_f=rho_f, terminal=terminal,
+        terminal_margin=margin, aux_radii=aux_radii,
     )  # fmt: skip
+
+
+def _aux_radii(r_N: float, gamma: float, A_K: np.ndarray, P: np.ndarray, steps: int) -> np.ndarray:
+    """(30) in the discrete form, for the periods the auxiliary law acts after the horizon.
+
+    A deviation e under x+ = A_K x + w, |w| <= gamma, is bounded in the P-norm (P the DARE
+    solution, so L_P = ||A_K||_P < 1 for the LQR gain even where the Euclidean ||A_K|| is
+    not): |e_{N+i}|_P <= L_P^i |e_N|_P + sqrt(l_max) gamma sum_{j<i} L_P^j, and
+    |e|_2 <= |e|_P / sqrt(l_min), l the eigenvalues of P. Returns r_{N+1..N+steps} (steps,).
+    """
+    if steps <= 0 or gamma <= 0:
+        return np.zeros(max(steps, 0))
+    eig = np.linalg.eigvalsh(P)
+    root = np.linalg.cholesky(P).T  # |e|_P = |root e|
+    L_P = float(np.linalg.norm(root @ A_K @ np.linalg.inv(root), 2))
+    if L_P >= 1.0:
+        raise ConfigError(
+            f"mpc: the auxiliary law's closed loop has ||A_K||_P = {L_P:.4g} >= 1, so the radii "
+            f"(30) grow without bound while no plan arrives (change mpc.Q / mpc.R)"
+        )
+    i = np.arange(1, steps + 1)
+    e_P = L_P**i * np.sqrt(eig[-1]) * r_N + np.sqrt(eig[-1]) * gamma * (1 - L_P**i) / (1 - L_P)
+    return e_P / np.sqrt(eig[0])
 
 
 @dataclass(frozen=True)

@@ -53,6 +53,7 @@ class Bounds:
     unmatched: np.ndarray
     matched_change: np.ndarray | None = None
     kind: str = "custom"  # for the multirate design's derived change bound
+    reversal_interval: float | None = None  # w_m is constant between reversals this far apart [s]
 
     def __post_init__(self) -> None:
         for name in ("matched", "unmatched", "matched_change"):
@@ -78,9 +79,11 @@ class Bounds:
         if self.matched_change is not None and other.matched_change is not None:
             change = self.matched_change + other.matched_change
         kind = self.kind if not other.matched.any() else other.kind
+        interval = self.reversal_interval if not other.matched.any() else other.reversal_interval
         if self.matched.any() and other.matched.any():
-            kind = "custom"
-        return Bounds(self.matched + other.matched, self.unmatched + other.unmatched, change, kind)
+            kind, interval = "custom", None
+        return Bounds(self.matched + other.matched, self.unmatched + other.unmatched, change, kind,
+                      interval)  # fmt: skip
 
 
 def zero_bounds(m: int, nq: int) -> Bounds:
@@ -305,6 +308,122 @@ class CoulombFriction(Disturbance):
         return forces[:, self.dofs] / p.S[self.dofs, np.arange(p.nu)]
 
 
+class _Adversary(Disturbance):
+    """Shared by the adversarial kinds: w_m and w_u at their declared bounds, a direction
+    chosen per step by ``_directions`` (m,) and (nq,) in {-1, +1}, applied as a matched
+    generalized force S w_m before the step and as a position rate after it."""
+
+    def __init__(self, section: Any) -> None:
+        self.section = section
+
+    def bind(self, plant: Plant) -> None:
+        super().bind(plant)
+        self.W = _per_channel("disturbance.matched_amplitude", self.section.matched_amplitude,
+                              plant.nu, "input")  # fmt: skip
+        self.w_u = _per_channel("disturbance.unmatched_bound", self.section.unmatched_bound,
+                                plant.nq, "position")  # fmt: skip
+        self.dofs = _driven_dofs(plant.S)
+        self._record = np.zeros((plant.n_steps + 1, plant.nu))
+        self._x = np.zeros(plant.n)
+        self._unmatched = np.zeros(plant.nq)
+        self.sign = float(getattr(self.section, "sign", 1.0))
+        self.switch_steps = max(1, round(self.section.switch_period / plant.dt))
+
+    def bounds(self) -> Bounds:
+        return Bounds(self.W.copy(), self.w_u.copy(), 2.0 * self.W, kind="switching")
+
+    def _directions(self, i: int, x: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        raise NotImplementedError
+
+    def before_step(self, i: int) -> None:
+        p = self.plant
+        p.read(self._x)
+        matched, unmatched = self._directions(i, self._x)
+        w = self.W * matched
+        self._record[i] = w
+        p.data.qfrc_applied[:] = p.S @ w
+        self._unmatched = self.w_u * unmatched
+
+    def after_step(self, i: int) -> None:
+        self.plant.data.qpos[:] += self.plant.dt * self._unmatched
+
+    def matched_trace(self, x: np.ndarray) -> np.ndarray:
+        return self._record[: len(x)].copy()
+
+
+def _sign(values: np.ndarray) -> np.ndarray:
+    """sign with sign(0) = +1 (a bound is always applied in full)."""
+    return np.where(values < 0, -1.0, 1.0)
+
+
+@DISTURBANCES.add("constant_sign")
+class ConstantSign(_Adversary):
+    """w_m = sign W and w_u = sign w_bar_u, constant (``disturbance.sign`` = +1 or -1)."""
+
+    name = "constant_sign"
+
+    def bounds(self) -> Bounds:
+        return Bounds(self.W.copy(), self.w_u.copy(), np.zeros_like(self.W), kind="constant")
+
+    def _directions(self, i, x):
+        return np.full(self.plant.nu, self.sign), np.full(self.plant.nq, self.sign)
+
+
+@DISTURBANCES.add("aligned")
+class Aligned(_Adversary):
+    """w_m_j = W_j sign(v_j) (with the velocity of the joint input j drives: it feeds the
+    motion), w_u_i = w_bar_u_i sign(q_i) (outward from the origin)."""
+
+    name = "aligned"
+
+    def _directions(self, i, x):
+        nq = self.plant.nq
+        return _sign(x[nq + self.dofs]), _sign(x[:nq])
+
+
+@DISTURBANCES.add("switching")
+class Switching(_Adversary):
+    """Bang-bang: w_m = +-W and w_u = +-w_bar_u, the sign flipping every
+    ``disturbance.switch_period`` [s] (starting with ``disturbance.sign``)."""
+
+    name = "switching"
+
+    def bounds(self) -> Bounds:
+        # constant between reversals, which are switch_period apart
+        return Bounds(self.W.copy(), self.w_u.copy(), 2.0 * self.W, kind="switching",
+                      reversal_interval=self.switch_steps * self.plant.dt)  # fmt: skip
+
+    def _directions(self, i, x):
+        k = -1.0 if (i // self.switch_steps) % 2 else 1.0
+        d = self.sign * k
+        return np.full(self.plant.nu, d), np.full(self.plant.nq, d)
+
+
+@DISTURBANCES.add("worst_margin")
+class WorstMargin(_Adversary):
+    """The pattern of this package: push the state whose constraint margin is smallest
+    further out. With j* = argmin_j (x_max_j - |x_j|) / x_max_j over the state box given by
+    ``bounds_hint`` (the run's x_max, set by build), w_u_i = w_bar_u_i sign(x_j*) on the
+    positions and w_m = W sign(B' e_j* sign(x_j*)) through the actuation: both accelerate
+    the most critical state towards its bound."""
+
+    name = "worst_margin"
+    x_max: np.ndarray | None = None
+
+    def _directions(self, i, x):
+        p = self.plant
+        scale = self.x_max if self.x_max is not None else np.ones(p.n)
+        j = int(np.argmin((scale - np.abs(x)) / scale))
+        out = 1.0 if x[j] >= 0 else -1.0
+        unmatched = _sign(x[: p.nq])
+        dof = j if j < p.nq else j - p.nq  # the joint whose position or velocity it is
+        if j < p.nq:
+            unmatched[j] = out
+        push = p.S[dof, :]  # the inputs that accelerate that joint
+        matched = _sign(out * push) if np.any(push) else _sign(x[p.nq + self.dofs])
+        return matched, unmatched
+
+
 @DISTURBANCES.add("none")
 class NoDisturbance(Disturbance):
     """The plant is the nominal model (up to MuJoCo's integrator)."""
@@ -335,7 +454,7 @@ def from_section(section: Any, extra: list[Disturbance] | None = None) -> Distur
     """The disturbances a ``[disturbance]`` section describes, plus ``extra`` (a user's)."""
     cls = DISTURBANCES.get(section.kind)
     items: list[Disturbance] = [cls(section)]
-    if section.kind != "none":
+    if section.kind != "none" and not issubclass(cls, _Adversary):  # adversaries set w_u
         items.append(UnmatchedNoise(section.unmatched_bound))
     return DisturbanceSet([*items, *(extra or [])])
 

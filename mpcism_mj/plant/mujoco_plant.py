@@ -13,11 +13,13 @@ scalar.
 
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import mujoco
 import numpy as np
 
+from mpcism_mj.errors import ConfigError
 from mpcism_mj.plant.disturbances import Disturbance, DisturbanceSet, overridden
 from mpcism_mj.plant.mjcf import actuation_matrix, load_mujoco
 
@@ -57,6 +59,9 @@ class Plant:
         d = self.data
         self._qpos, self._qvel, self._ctrl = d.qpos, d.qvel, d.ctrl
         self._scalar_input = self.nu == 1
+        self._one_joint = self.nq == 1 and self.nv == 1
+        self._qfrc_applied = d.qfrc_applied
+        self._fused = _fused_cart(disturbances.items, self)
         self._step_index = 0
 
     def reset(self, x0: np.ndarray) -> None:
@@ -71,12 +76,24 @@ class Plant:
 
     def read(self, out: np.ndarray) -> None:
         """Write the measured state x = [q, v] into ``out`` (n,)."""
+        if self._one_joint:  # two scalar copies cost a third of two slice copies
+            out[0] = self._qpos[0]
+            out[1] = self._qvel[0]
+            return
         out[: self.nq] = self._qpos
         out[self.nq :] = self._qvel
 
     def step(self, u: np.ndarray) -> None:
         """Apply u (m,) [N, N m] for one physics step with the scenario's disturbances."""
         i = self._step_index
+        if self._fused is not None:  # the paper's cart: its two hooks, inlined
+            w0, noise = self._fused
+            self._qfrc_applied[0] = w0 * math.sin(self._qvel[0])
+            self._ctrl[0] = u[0]
+            mujoco.mj_step(self.model, self.data)
+            self._qpos[0] += noise[i]
+            self._step_index = i + 1
+            return
         for hook in self._before:
             hook(i)
         if self._scalar_input:
@@ -98,10 +115,71 @@ class Plant:
         return total
 
 
+# --- manipulator payload (issue 9, docs/manipulator.md) ----------------------------------------
+PAYLOAD_SITE = "tip"
+
+
+def add_payload(model: mujoco.MjModel, mass: float, path: Path) -> None:
+    """Attach a point mass ``mass`` [kg] at the site ``tip`` to the body that carries it.
+
+    Changes that body's inertial in ``model`` only (the plant's copy; the nominal model never
+    sees it): body_mass, body_ipos (the new centre of mass) and body_inertia / body_iquat (the
+    principal axes of the combined inertia about it, parallel-axis theorem), then
+    ``mj_setConst`` recomputes the derived constants (subtree masses, inverse weights).
+    """
+    if mass == 0.0:
+        return
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, PAYLOAD_SITE)
+    if site < 0:
+        raise ConfigError(
+            f"plant.payload_mass: {path.name} has no site '{PAYLOAD_SITE}' to carry the payload"
+        )
+    b = int(model.site_bodyid[site])
+    m0, c0, p = float(model.body_mass[b]), model.body_ipos[b].copy(), model.site_pos[site].copy()
+    R0 = np.zeros(9)
+    mujoco.mju_quat2Mat(R0, model.body_iquat[b])
+    R0 = R0.reshape(3, 3)
+    inertia = R0 @ np.diag(model.body_inertia[b]) @ R0.T  # about c0, in the body frame
+    total = m0 + mass
+    com = (m0 * c0 + mass * p) / total
+
+    def shift(d: np.ndarray) -> np.ndarray:
+        return d.dot(d) * np.eye(3) - np.outer(d, d)
+
+    inertia = inertia + m0 * shift(c0 - com) + mass * shift(p - com)
+    principal, axes = np.linalg.eigh(inertia)
+    if np.linalg.det(axes) < 0:
+        axes[:, 0] = -axes[:, 0]
+    quat = np.zeros(4)
+    mujoco.mju_mat2Quat(quat, axes.ravel())
+    model.body_mass[b] = total
+    model.body_ipos[b] = com
+    model.body_inertia[b] = np.maximum(principal, 0.0)
+    model.body_iquat[b] = quat
+    mujoco.mj_setConst(model, mujoco.MjData(model))
+
+
+# --- end manipulator payload --------------------------------------------------------------------
+
+
+def _fused_cart(items: list[Disturbance], plant: Plant) -> tuple[float, list[float]] | None:
+    """(W, unmatched increments) when the run's disturbances are exactly the cart's hot
+    pair, the scalar W sin(v) force then the scalar unmatched noise; None otherwise. The
+    fused step does their arithmetic in the same order as their hooks."""
+    from mpcism_mj.plant.disturbances import SineOfVelocity, UnmatchedNoise
+
+    if len(items) != 2 or type(items[0]) is not SineOfVelocity:
+        return None
+    sine, noise = items
+    if type(noise) is not UnmatchedNoise or not sine._scalar or noise._scalar is None:
+        return None
+    return sine._w0, noise._scalar
+
+
 BAD_STATE_WARNINGS = tuple(
     int(w)
     for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
               mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADCTRL)
 )  # fmt: skip
 
-__all__ = ["BAD_STATE_WARNINGS", "Disturbance", "Plant"]
+__all__ = ["BAD_STATE_WARNINGS", "Disturbance", "Plant", "add_payload"]

@@ -28,3 +28,29 @@ SCENARIOS.add("two_carts")(
         "ism.Umax": 1.0,
     }
 )
+
+# The planar arms (models/planar_arm.xml, planar_arm3.xml; docs/manipulator.md): the
+# inverse-dynamics inner loop, so the schemes see the decoupled double integrators; the joint
+# ranges of the MJCF and velocity bounds; the MPC of Ferrara, Incremona & Magni 2013 at 50 Hz
+# with horizon 10, tracking (no terminal set around the origin).
+SCENARIOS.add("planar_arm")(
+    {
+        "inner_loop.kind": "inverse_dynamics",
+        "constraints.x_max": [1.6, 2.2, 2.0, 2.5],
+        "rates.mpc_period": 0.02,
+        "mpc.horizon": 10,
+        "mpc.terminal": "none",
+        "mpc.Q": [[1e4, 0, 0, 0], [0, 1e4, 0, 0], [0, 0, 10.0, 0], [0, 0, 0, 10.0]],
+        "mpc.R": [[1.0, 0.0], [0.0, 1.0]],
+        "ism.Umax": [17.0, 30.0],
+    }
+)
+SCENARIOS.add("planar_arm3")(
+    {
+        "inner_loop.kind": "inverse_dynamics",
+        "constraints.x_max": [1.6, 2.2, 2.2, 2.0, 2.5, 3.0],
+        "rates.mpc_period": 0.02,
+        "mpc.horizon": 10,
+        "mpc.terminal": "none",
+    }
+)

@@ -19,13 +19,14 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from mpcism_mj.config import Config
+from mpcism_mj.control import inner_loop
 from mpcism_mj.control.base import Controller, SimpleController
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal import NominalModel
-from mpcism_mj.plant.disturbances import Disturbance, from_section
+from mpcism_mj.plant.disturbances import Disturbance, WorstMargin, from_section
 from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco, model_info
-from mpcism_mj.plant.mujoco_plant import Plant
+from mpcism_mj.plant.mujoco_plant import Plant, add_payload
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.resources import model_path
 from mpcism_mj.running.rates import make_schedule
@@ -152,6 +153,8 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     mj = load_mujoco(path)
     info = model_info(mj, path)
     n, m = info.n, info.nu
+    if config.inner_loop.kind == "inverse_dynamics":  # manipulator (issue 9): fail fast
+        inner_loop.check_actuators(info, path)
     schedule = make_schedule(
         info.dt, config.sim.duration, config.rates.ism_period, config.rates.mpc_period
     )
@@ -166,7 +169,10 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     x_bounds = state_bounds(config, info)
     u_bounds = input_bounds(config, info)
     _check_x0(config, x0, x_bounds, info)
-    nominal = NominalModel(path, mj)  # before the plant's own changes to the model
+    try:
+        nominal = NominalModel(path, mj)  # before the plant's own changes to the model
+    except ConfigError as exc:  # manipulator (issue 9): Pinocchio's parser errors span lines
+        raise ConfigError(inner_loop.one_line(str(exc))) from None
     if np.any(nominal.springref != 0):
         raise ConfigError(
             f"plant.model: {path.name} has a joint springref != 0; the MPC and the ISM "
@@ -176,13 +182,28 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     Q, R = _weights(config, n, m) if controller is None else (np.eye(n), np.eye(m))
     _plant_changes(config, mj, info)
     disturbances = from_section(config.disturbance, extra)
+    for item in disturbances.items:  # the adversary that aims at the tightest constraint
+        if isinstance(item, WorstMargin):
+            item.x_max = np.max(np.abs(x_bounds), axis=1)
     plant = Plant(path, disturbances, u_bounds, schedule.n_steps, config.sim.seed, model=mj)
+    design_nominal, design_u, design_w = nominal, u_bounds, disturbances.bounds(m, info.nq)
+    # --- manipulator inner loop (issue 9, docs/manipulator.md): the scheme sees the double
+    # integrators qddot = v, the v box and eta's bounds; the stack keeps the true torque limits.
+    inner = None
+    if config.inner_loop.kind == "inverse_dynamics":
+        inner = inner_loop.design(
+            config, path, info, nominal, x_bounds, u_bounds, reference, design_w, schedule
+        )
+        design_nominal, design_u, design_w = inner.model, inner.v_bounds, inner.bounds
+    # --- end manipulator inner loop
     parts = Parts(
-        path=path, info=info, schedule=schedule, nominal=nominal, Q=Q, R=R, x_bounds=x_bounds,
-        u_bounds=u_bounds, disturbance=disturbances.bounds(m, info.nq), reference=reference,
+        path=path, info=info, schedule=schedule, nominal=design_nominal, Q=Q, R=R,
+        x_bounds=x_bounds, u_bounds=design_u, disturbance=design_w, reference=reference,
     )  # fmt: skip
-    if controller is None:
-        if not nominal.is_linear:
+    if controller is None and inner is not None and inner.outer == "pd":  # manipulator
+        controller = inner.pd(reference)
+    elif controller is None:
+        if not design_nominal.is_linear:
             raise ConfigError(
                 f"plant.model: {path.name} has a nonlinear nominal model; the QP MPC of scheme "
                 f"'{config.scheme}' needs a linear one"
@@ -192,6 +213,8 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
         controller.dt = schedule.dt
     if getattr(controller, "m", m) != m:
         raise ConfigError(f"controller: it has {controller.m} inputs, {path.name} has {m}")
+    if inner is not None:  # manipulator: v from the controller, torques to the plant
+        controller = inner.wrap(controller)
     return Stack(
         config=config, plant=plant, controller=controller, schedule=schedule, x0=x0,
         x_bounds=x_bounds, u_bounds=u_bounds, info=info, reference=reference, nominal=nominal,
@@ -211,11 +234,12 @@ def _check_x0(config: Config, x0: np.ndarray, x_bounds: np.ndarray, info: ModelI
 
 
 def _plant_changes(config: Config, mj, info: ModelInfo) -> None:
-    """What the file adds to the real plant only: extra viscous damping."""
+    """What the file adds to the real plant only: extra viscous damping, a payload."""
     damping = config.disturbance.damping
     values = _per_channel("disturbance.damping", damping, info.nv, "joint")
     if np.any(values):
         mj.dof_damping[:] += values
+    add_payload(mj, config.plant.payload_mass, info.path)  # manipulator (issue 9); 0: nothing
 
 
 __all__ = ["MAX_SAMPLES", "Path", "build", "input_bounds", "state_bounds"]

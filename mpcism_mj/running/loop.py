@@ -110,7 +110,6 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
     tx, tu = trace["x"], trace["u_cmd"]
     plant.reset(stack.x0)
     ctrl.reset(stack.x0, trace)
-    x = np.zeros(plant.n)
     status, samples = "ok", rows
     show = progress == "always" or (progress and sys.stderr.isatty())
     bar = tqdm(total=n_steps, unit="step", delay=1.0, disable=not show, leave=False)
@@ -118,9 +117,9 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
     seen = 0  # MuJoCo messages already looked at
     start = time.perf_counter()
     for i in range(rows):
+        x = tx[i]  # the trace's row: the plant is read straight into it
         plant.read(x)
         u = ctrl.step(i, x)
-        tx[i] = x
         tu[i] = u
         if i < n_steps:
             plant.step(u)
@@ -131,7 +130,7 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
                     status = f"diverged before t = {(i + 1) * sched.dt:.4f} s: MuJoCo: {reason}"
                     samples = i + 1  # the state after this step is MuJoCo's reset: drop it
                     break
-        if i % chunk == 0 and show:
+        if show and i % chunk == 0:
             bar.n = i
             bar.refresh()
     wall = time.perf_counter() - start

@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 
+from mpcism_mj.control import inner_loop
 from mpcism_mj.running.loop import Result
 from mpcism_mj.running.stack import Stack
 
@@ -89,6 +90,9 @@ def compute(stack: Stack, result: Result) -> dict[str, Any]:
     if "x_nom" in tr:
         out["max_dev_nominal"] = float(np.abs(tr["x"] - tr["x_nom"]).max(initial=0.0))
     out.update(stack.controller.design_metrics())
+    # --- manipulator metrics (issue 9, docs/manipulator.md): only for a run with an inner loop
+    out.update(inner_loop.metrics(stack, result))
+    # --- end manipulator metrics
     return out
 
 
@@ -108,10 +112,19 @@ OPTIONAL_KEYS = (
 )  # fmt: skip
 
 
+# --- manipulator metrics (issue 9): printed only for a run with an inner loop
+ARM_KEYS = (
+    "tracking_rms_joints", "max_tracking_error_joints", "max_joint_limit_violation",
+    "max_velocity_violation", "torque_saturation_steps", "max_torque_demand_ratio",
+    "peak_torque", "inner_loop_v_max", "inner_loop_eta_bound", "eta_max",
+)  # fmt: skip
+# --- end manipulator metrics
+
+
 def format_table(metrics: dict[str, Any]) -> str:
     """A two-column text table of the headline metrics."""
     lines = []
-    for key in (*SUMMARY_KEYS, *OPTIONAL_KEYS):
+    for key in (*SUMMARY_KEYS, *OPTIONAL_KEYS, *ARM_KEYS):
         if key not in metrics:
             continue
         value = metrics[key]

@@ -23,8 +23,9 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from mpcism_mj.control.inner_loop import InverseDynamicsLoop
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.running import plots
+from mpcism_mj.running import plots, video
 from mpcism_mj.running.loop import Result
 from mpcism_mj.running.stack import Stack
 
@@ -114,6 +115,7 @@ def write_into(folder: Path, stack: Stack, result: Result, metrics: dict[str, An
     np.savez_compressed(folder / "trace.npz", **result.trace)
     if result.samples > 1:
         plots.all_figures(result.trace, figure_info(stack), folder)
+        video.write(folder, stack, result)  # None, with one line on stderr, without GL
 
 
 def figure_info(stack: Stack) -> plots.FigureInfo:
@@ -123,7 +125,9 @@ def figure_info(stack: Stack) -> plots.FigureInfo:
     if design is not None:
         lo, hi = design.x_box(design.horizon)
         x_tight = np.column_stack([lo, hi])
-        u_mpc = design.u_bounds
+        # the MPC's own input bound, when it is in the plant's input units (an inner loop's
+        # MPC bounds v [rad/s^2], not the torque drawn)
+        u_mpc = design.u_bounds if not isinstance(stack.controller, InverseDynamicsLoop) else None
     scheme = cfg.scheme if not _custom(stack) else type(stack.controller).__name__
     sigma = "s = C (x − x̂)" if cfg.scheme == "multirate" else "Σ = G x − φ"
     return plots.FigureInfo(

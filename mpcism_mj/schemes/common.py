@@ -6,13 +6,15 @@ a scheme's builder (registered in ``mpcism_mj.schemes``) turns it into a control
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
 from mpcism_mj.config import Config
-from mpcism_mj.control.ism import ContinuousISM
+from mpcism_mj.control.guarantees import ISMResidual, ism_residual, open_loop_residual
+from mpcism_mj.control.ism import ContinuousISM, sliding_rows
 from mpcism_mj.control.mpc import LinearMPC, design_mpc, residual_bound
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.errors import ConfigError
@@ -70,7 +72,67 @@ def mpc_input_bounds(u_bounds: np.ndarray, U: np.ndarray, key: str) -> np.ndarra
 
 
 def design_gamma(config: Config, parts: Parts, period: float) -> float:
-    """The one-step residual bound gamma the tightening (27) is designed for.
+    """gamma for the tightening: the robust design's (``control.guarantees``) or, with
+    ``mpc.design = 'nominal'``, the derivation before issue 8 (``nominal_gamma``)."""
+    if config.mpc.design == "nominal":
+        return nominal_gamma(config, parts, period)
+    return config.mpc.select_gamma(lambda: ism_guarantee(config, parts, period).gamma)
+
+
+def ism_guarantee(config: Config, parts: Parts, period: float) -> ISMResidual | float:
+    """The continuous ISM's residual bound with its parts, or (ISM off) the open-loop one."""
+    nominal, bounds = parts.nominal, parts.disturbance
+    m = nominal.nu
+    dt = parts.schedule.dt
+    if not config.ism.enabled:
+        return _OpenLoop(open_loop_residual(
+            nominal.A, nominal.B0, bounds.matched, bounds.unmatched, nominal.nq, period, dt,
+            parts.x_max, parts.u_bar,
+        ))  # fmt: skip
+    G = sliding_rows(np.array(config.ism.G, dtype=float), nominal.B0)
+    return ism_residual(
+        nominal.A, nominal.B0, G, ism_umax(config, m), bounds.matched, bounds.unmatched,
+        nominal.nq, period, parts.schedule.ism_period, dt, parts.x_max, parts.u_bar,
+        config.ism.variant, config.ism.delta,
+    )  # fmt: skip
+
+
+@dataclass(frozen=True)
+class _OpenLoop:
+    gamma: float
+
+
+def guarantee_metrics(residual) -> dict:
+    """What metrics.json reports of the design's residual bound (robust design only)."""
+    if not isinstance(residual, ISMResidual):
+        return {"gamma_open_loop": residual.gamma}
+    margin = residual.margin
+    return {
+        "ism_dominates": residual.dominates,
+        "ism_margin": float(margin[0]) if margin.size == 1 else margin.tolist(),
+        "gamma_unmatched": residual.unmatched,
+        "gamma_deficit": residual.deficit,
+        "gamma_chattering": residual.chattering,
+        "gamma_integration": residual.integration,
+    }
+
+
+def warn_if_not_dominating(residual, names: tuple[str, ...]) -> None:
+    """Say once, when the run starts, that the ISM cannot enforce the sliding mode
+    everywhere (not at build: a bad input found later must be the only message)."""
+    if isinstance(residual, ISMResidual) and not residual.dominates:
+        j = int(np.argmin(residual.margin))
+        warnings.warn(
+            f"the ISM does not dominate the matched disturbance on '{names[j]}': U_max - "
+            f"(W + |(G B)^-1 G B_perp| w_u) = {residual.margin[j]:.4g}; the deficit is "
+            f"counted in gamma (docs/guarantees.md)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+
+def nominal_gamma(config: Config, parts: Parts, period: float) -> float:
+    """The residual bound of the design before issue 8 (``mpc.design = 'nominal'``).
 
     ``MPCConfig.select_gamma``: 0 without tightening, ``mpc.gamma`` if given (>= 0).
     Otherwise derived from the disturbances' bounds: the unmatched |w_u_i| <= bound_i on
@@ -105,17 +167,24 @@ def check_terminal(config: Config, parts: Parts) -> None:
         )
 
 
-def mpc_and_ism(config: Config, parts: Parts) -> tuple[LinearMPC, ContinuousISM | None]:
-    """Robust MPC with the input bounds less U_max (18) and the continuous ISM."""
+def mpc_and_ism(
+    config: Config, parts: Parts, aux_steps: int = 0
+) -> tuple[LinearMPC, ContinuousISM | None]:
+    """Robust MPC with the input bounds less U_max (18) and the continuous ISM.
+
+    ``aux_steps``: periods the auxiliary law may act after the horizon ((30), the
+    asynchronous MPC); the robust terminal set then keeps those states in their radii.
+    """
     nominal, schedule = parts.nominal, parts.schedule
     m = nominal.nu
     Umax = ism_umax(config, m) if config.ism.enabled else np.zeros(m)
     u_bounds = mpc_input_bounds(parts.u_bounds, Umax, "ism.Umax")
     check_terminal(config, parts)
+    robust = config.mpc.design == "robust"
     design = design_mpc(
         nominal.A, nominal.B0, schedule.mpc_period, parts.Q, parts.R, config.mpc.horizon,
         u_bounds, parts.x_bounds, design_gamma(config, parts, schedule.mpc_period),
-        config.mpc.terminal,
+        config.mpc.terminal, robust=robust, aux_steps=aux_steps if robust else 0,
     )  # fmt: skip
     ism = None
     if config.ism.enabled:

@@ -53,13 +53,25 @@ import numpy as np
 from mpcism_mj.config import Config
 from mpcism_mj.control.base import Controller, MPCSupervisor, mpc_design_metrics
 from mpcism_mj.control.ism import ContinuousISM
+from mpcism_mj.control.monitor import PeriodMonitor
 from mpcism_mj.control.mpc import LinearMPC
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.running.rates import Schedule, ratio
-from mpcism_mj.schemes.common import Parts, mpc_and_ism, reference_window
+from mpcism_mj.schemes.common import (
+    Parts,
+    guarantee_metrics,
+    ism_guarantee,
+    mpc_and_ism,
+    reference_window,
+    warn_if_not_dominating,
+)
 from mpcism_mj.schemes.network import NEVER, Channel, delay_steps
+
+# Periods the auxiliary law is guaranteed for without a new plan ((30)): the radii converge
+# geometrically (||A_K||_P < 1), so this many periods give their supremum.
+AUX_PERIODS = 200
 
 AUX = -1  # ``mpc_source`` value while the auxiliary law acts (plan elements are 0..N-1)
 
@@ -422,6 +434,11 @@ class EventTriggeredController(Controller):
         self._next_event = 0
         self.u_mpc = np.zeros(self.m)
         self._u = np.zeros(self.m)
+        self.monitor = PeriodMonitor()
+        self.guarantee = None
+        self.parts = parts
+        self.realign = False
+        self._mpc_every = schedule.mpc_every
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start from x0 (n,); adds this scheme's arrays to the preallocated ``trace``."""
@@ -437,12 +454,17 @@ class EventTriggeredController(Controller):
             trace["sigma"] = np.zeros((n_rows, m))
             self.ism.reset(x0)
         self.trace = trace
+        if self.guarantee is not None and self.parts is not None:
+            warn_if_not_dominating(self.guarantee, self.parts.info.input_names)
         self._tum, self._tui, self._ts = trace["u_mpc"], trace.get("u_ism"), trace.get("sigma")
         self._tup = trace["update"]
         self.sensor.reset(x0, n_rows)
         self.actuator.start(self.sensor)
         self._u_mpc_now = self.actuator.u_mpc
         self._u_ism0 = self._sigma0 = 0.0
+        self._um_list: list[float] = []  # the fast path's per-step records (finish)
+        self._ui_list: list[float] = []
+        self._s_list: list[float] = []
         self.n_up, self.stale_plans, self.update_steps = 0, 0, []
         self._next_event = 0
 
@@ -458,16 +480,17 @@ class EventTriggeredController(Controller):
         if i >= self._next_event:
             self._events(i)
         ism = self.ism
+        if self.realign and ism is not None and i % self._mpc_every == 0:
+            ism.realign(x)  # every sampling instant: the periods the residual is bounded over
         if self.fast:  # the paper's cart: floats
             u_mpc = self._u_mpc_now
-            self._tum[i, 0] = u_mpc
-            if ism is not None and i % self._ism_every == 0:
-                self.u_mpc[0] = u_mpc
-                ism.update(x, self.u_mpc)
-                self._u_ism0, self._sigma0 = ism.u_ism[0], ism.sigma[0]
+            self._um_list.append(u_mpc)
             if ism is not None:
-                self._tui[i, 0] = self._u_ism0
-                self._ts[i, 0] = self._sigma0
+                if i % self._ism_every == 0:
+                    self._u_ism0 = ism.update_float(x, u_mpc)
+                    self._sigma0 = ism.last_sigma
+                self._ui_list.append(self._u_ism0)
+                self._s_list.append(self._sigma0)
             u = u_mpc + self._u_ism0
             if self.drive_total:
                 sensor.u = self._hi if u > self._hi else (self._lo if u < self._lo else u)
@@ -519,7 +542,14 @@ class EventTriggeredController(Controller):
         )
 
     def finish(self, samples: int) -> None:
-        """After the loop: move the per-step records into the trace's arrays."""
+        """After the loop: move the per-step records into the trace's arrays, and measure
+        the one-period residual over every sampling period whose u_MPC was held constant."""
+        if self.fast:
+            self._tum[: len(self._um_list), 0] = self._um_list
+            if self.ism is not None:
+                self._tui[: len(self._ui_list), 0] = self._ui_list
+                self._ts[: len(self._s_list), 0] = self._s_list
+        self._measure_residual(samples)
         s, tr = self.sensor, self.trace
         if isinstance(s, SmartSensor2):
             tr["x_nom"][:samples, 0] = s.nom1[:samples]
@@ -532,11 +562,23 @@ class EventTriggeredController(Controller):
         for step, value in self.actuator.events:
             source[step:] = value
 
+    def _measure_residual(self, samples: int) -> None:
+        d = self.supervisor.mpc.design
+        every, tr = self.schedule.mpc_every, self.trace
+        x, u = tr["x"], tr["u_mpc"]
+        for start in range(0, samples - every, every):
+            held = u[start : start + every]
+            if np.any(held != held[0]):  # a plan arrived inside the period: not one hold
+                continue
+            gap = x[start + every] - (d.A_d @ x[start] + d.B_d @ held[0])
+            self.monitor.observe(float(np.sqrt(gap @ gap)), d.gamma)
+
     def counters(self) -> dict:
         dt = self.schedule.dt
         return {
             "n_up": self.n_up,
             **self.supervisor.counters(),
+            **self.monitor.counters(),
             **self.state_link.counters(),
             **self.plan_link.counters(),
             "stale_plans": self.stale_plans,
@@ -547,7 +589,13 @@ class EventTriggeredController(Controller):
         }
 
     def design_metrics(self) -> dict:
-        return mpc_design_metrics(self.supervisor.mpc.design)
+        d = self.supervisor.mpc.design
+        out = mpc_design_metrics(d)
+        if d.aux_radii.size:
+            out["tightening_radii_aux_sup"] = float(d.aux_radii.max())
+        if self.guarantee is not None:
+            out.update(guarantee_metrics(self.guarantee))
+        return out
 
     @property
     def solve_us(self) -> list[float]:
@@ -578,7 +626,7 @@ def build_event_triggered(config: Config, parts: Parts) -> EventTriggeredControl
                 f"'{net.delay}'"
             )
         bounds[link] = (low, high)
-    mpc, ism = mpc_and_ism(config, parts)
+    mpc, ism = mpc_and_ism(config, parts, aux_steps=AUX_PERIODS)
     links = [
         # Each link's own stream: switching the network on leaves the plant's draws alone.
         Channel(link, *bounds[link], getattr(net, f"{link}_loss"),
@@ -592,7 +640,11 @@ def build_event_triggered(config: Config, parts: Parts) -> EventTriggeredControl
         d.A_c, d.B_c, dt, trig.eps1, trig.eps2, check_every,
         0 if trig.enabled else schedule.mpc_every, bounds["state"][1] + bounds["plan"][1],
     )  # fmt: skip
-    return EventTriggeredController(
+    controller = EventTriggeredController(
         mpc, ism, schedule, sensor, links[0], links[1], parts.u_bounds, trig.nominal_input,
         parts,
     )  # fmt: skip
+    if config.mpc.design == "robust":
+        controller.guarantee = ism_guarantee(config, parts, schedule.mpc_period)
+        controller.realign = config.ism.realign
+    return controller

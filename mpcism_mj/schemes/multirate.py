@@ -110,7 +110,7 @@ class MultirateController(Controller):
         self.m = m = d.B_d.shape[1]
         self.nominal = NominalPropagator(d.A_c, d.B_c, schedule.dt, schedule.mpc_every)
         if ism is not None:
-            self.monitor = ResidualMonitor(residual.estimate_error, residual.first_step)
+            self.monitor = ResidualMonitor(residual.step_bound, residual.first_step)
         else:
             self.monitor = ResidualMonitor(math.nan, math.nan)
         self.n_up = 0
@@ -138,6 +138,8 @@ class MultirateController(Controller):
         self.trace = trace
         self._tui, self._ts = trace.get("u_ism"), trace.get("sigma")
         self._u_ism0 = self._sigma0 = 0.0
+        self._ui_list: list[float] = []  # one input: per-step records in floats (finish)
+        self._s_list: list[float] = []
 
     def step(self, i: int, x: np.ndarray) -> np.ndarray:
         """Run what is due at physics step i for the measured x (n,); the command u (m,)."""
@@ -150,14 +152,14 @@ class MultirateController(Controller):
         if i % self.schedule.ism_every == 0:
             ism.update(x, self.u_mpc, self.U_ism)
             if self._scalar:
-                self._u_ism0, self._sigma0 = ism.u_ism[0], ism.s[0]
+                self._u_ism0, self._sigma0 = float(ism.u_ism[0]), float(ism.s[0])
             error = ism.estimate_error
             if error == error:  # not NaN: a residual has been observed
                 self.monitor.ism_step(error)
                 self.trace["residual"][i : i + self.schedule.ism_every] = error
         if self._scalar:
-            self._tui[i, 0] = self._u_ism0
-            self._ts[i, 0] = self._sigma0
+            self._ui_list.append(self._u_ism0)
+            self._s_list.append(self._sigma0)
             self._u[0] = self._u_mpc0 + self._u_ism0
         else:
             self._tui[i] = ism.u_ism
@@ -188,7 +190,7 @@ class MultirateController(Controller):
             hi = self._u_hi - float(self.U_ism[0])
             lo = -hi if bounds is None else float(bounds[0, 0]) + float(self.U_ism[0])
             self.u_mpc[0] = hi if u0 > hi else (lo if u0 < lo else u0)
-            self._u_mpc0 = self.u_mpc[0]
+            self._u_mpc0 = float(self.u_mpc[0])
         else:
             lo = bounds[:, 0] + self.U_ism
             hi = bounds[:, 1] - self.U_ism
@@ -202,11 +204,18 @@ class MultirateController(Controller):
         if self.ism is not None:
             self.ism.reset_prediction(x)
 
+    def finish(self, samples: int) -> None:
+        """One input: move the per-step float records into the trace."""
+        if self.ism is not None and self._scalar:
+            self._tui[: len(self._ui_list), 0] = self._ui_list
+            self._ts[: len(self._s_list), 0] = self._s_list
+
     def counters(self) -> dict:
         return {
             "n_up": self.n_up,
             **self.supervisor.counters(),
             "allocation_retries": self.mpc.retries,
+            "allocation_probes": self.mpc.probes,
             "allocation_levels": self.mpc.describe(),
             **self.monitor.counters(),
         }
@@ -228,6 +237,7 @@ def _level_design(config: Config, parts: Parts, U_ism: np.ndarray, gamma: float,
         return design_mpc(
             nominal.A, nominal.B0, schedule.mpc_period, parts.Q, parts.R, config.mpc.horizon,
             u_bounds, parts.x_bounds, gamma, config.mpc.terminal,
+            robust=config.mpc.design == "robust",
         )  # fmt: skip
     except ConfigError as exc:
         text = ", ".join(f"{u:g}" for u in U_ism)
@@ -275,8 +285,14 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
     ism = DiscreteISM(nominal_map, C, cfg.estimate, parts.u_bounds)  # checks C
     C = ism.C
     W = np.full(m, cfg.matched_bound) if cfg.matched_bound >= 0 else bounds.matched
+    jumps, jump = 0, None
     if cfg.delta >= 0:
         delta_m = np.full(m, cfg.delta)
+    elif bounds.reversal_interval and config.mpc.design == "robust":
+        # piecewise constant w_m: no change between reversals, at most J reversals a period
+        delta_m = np.zeros(m)
+        jumps = int(np.floor(schedule.mpc_period / bounds.reversal_interval + 1e-9)) + 1
+        jump = np.asarray(bounds.matched_change, dtype=float)
     elif bounds.matched_change is not None and bounds.kind not in ("paper",):
         delta_m = np.asarray(bounds.matched_change, dtype=float)
     else:
@@ -290,7 +306,7 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
     residual = residual_design(
         nominal.A, nominal.B0, C, nominal.nq, tau, schedule.mpc_every // schedule.ism_every,
         W, delta_m, bounds.unmatched, cfg.estimate, schedule.dt, parts.x_max, parts.u_bar,
-        ism=ism_on,
+        ism=ism_on, jumps=jumps, jump=jump,
     )  # fmt: skip
     rows, key = _levels(config, m, parts.u_bar)
     levels = []
@@ -300,7 +316,7 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
         design = _level_design(config, parts, U_ism, gamma, name)
         mpc = LinearMPC(design, config.mpc.solver, reference=not parts.reference.is_zero)
         levels.append(AllocationLevel(threshold, U_ism, gamma, design, mpc))
-    allocated = AllocatedMPC(levels)
+    allocated = AllocatedMPC(levels, config.allocation.rule)
     controller = MultirateController(allocated, ism, schedule, nominal.n, residual, parts)
     controller._u_hi = float(parts.u_bounds[0, 1])
     x0 = np.array(config.sim.x0, dtype=float) if config.sim.x0 else np.zeros(nominal.n)

@@ -24,7 +24,14 @@ from mpcism_mj.control.monitor import PeriodMonitor
 from mpcism_mj.control.mpc import LinearMPC
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.running.rates import Schedule
-from mpcism_mj.schemes.common import Parts, mpc_and_ism, reference_window
+from mpcism_mj.schemes.common import (
+    Parts,
+    guarantee_metrics,
+    ism_guarantee,
+    mpc_and_ism,
+    reference_window,
+    warn_if_not_dominating,
+)
 
 
 class HierarchicalController(Controller):
@@ -52,6 +59,8 @@ class HierarchicalController(Controller):
         self._x_nom = np.zeros(n)
         self._x_pred = np.zeros(n)  # nominal x(t_{k+1}) predicted at t_k
         self._scalar = self.m == 1
+        self.guarantee = None  # the robust design's residual bound and its parts
+        self.realign = False  # phi <- G x at every MPC instant (the robust design)
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start from x0 (n,); adds this scheme's fields to the preallocated ``trace``."""
@@ -64,10 +73,14 @@ class HierarchicalController(Controller):
             trace["sigma"] = np.zeros((rows, m))
             self.ism.reset(x0)
         self.trace = trace
+        if self.guarantee is not None and self.parts is not None:
+            warn_if_not_dominating(self.guarantee, self.parts.info.input_names)
         self._x_nom[:] = x0
         self._tui, self._ts = trace.get("u_ism"), trace.get("sigma")
         self._u[:] = 0.0
-        self._u_ism0 = 0.0
+        self._u_ism0 = self._sigma0 = 0.0
+        self._ui_list: list[float] = []  # one input: per-step records in floats (finish)
+        self._s_list: list[float] = []
 
     def step(self, i: int, x: np.ndarray) -> np.ndarray:
         """Run what is due at physics step i for the measured x (n,); the command u (m,)."""
@@ -75,24 +88,32 @@ class HierarchicalController(Controller):
         every = sched.mpc_every
         if i % every == 0:
             self._mpc_instant(i, x)
+            if self.realign and self.ism is not None:
+                self.ism.realign(x)
         ism = self.ism
         if ism is None:
             self._u[:] = self.u_mpc
             return self._u
-        if i % sched.ism_every == 0:
-            u_ism = ism.update(x, self.u_mpc)
-            if self._scalar:
-                self._u_ism0 = u_ism[0]
-                self._sigma0 = ism.sigma[0]
         if self._scalar:  # floats: the cart's hot path
-            self._tui[i, 0] = self._u_ism0
-            self._ts[i, 0] = self._sigma0
+            if i % sched.ism_every == 0:
+                self._u_ism0 = ism.update_float(x, self._u_mpc0)
+                self._sigma0 = ism.last_sigma
+            self._ui_list.append(self._u_ism0)
+            self._s_list.append(self._sigma0)
             self._u[0] = self._u_mpc0 + self._u_ism0
-        else:
-            self._tui[i] = ism.u_ism
-            self._ts[i] = ism.sigma
-            np.add(self.u_mpc, ism.u_ism, out=self._u)
+            return self._u
+        if i % sched.ism_every == 0:
+            ism.update(x, self.u_mpc)
+        self._tui[i] = ism.u_ism
+        self._ts[i] = ism.sigma
+        np.add(self.u_mpc, ism.u_ism, out=self._u)
         return self._u
+
+    def finish(self, samples: int) -> None:
+        """One input: move the per-step float records into the trace."""
+        if self.ism is not None and self._scalar:
+            self._tui[: len(self._ui_list), 0] = self._ui_list
+            self._ts[: len(self._s_list), 0] = self._s_list
 
     def _mpc_instant(self, i: int, x: np.ndarray) -> None:
         every = self.schedule.mpc_every
@@ -108,7 +129,7 @@ class HierarchicalController(Controller):
                                                     d.period))  # fmt: skip
         self.u_mpc[:] = sup.plan(x)[0]
         if self._scalar:
-            self._u_mpc0 = self.u_mpc[0]
+            self._u_mpc0 = float(self.u_mpc[0])
             self._x_pred = d.A_d @ x + d.B_d[:, 0] * self._u_mpc0
         else:
             self._x_pred = d.A_d @ x + d.B_d @ self.u_mpc
@@ -122,7 +143,10 @@ class HierarchicalController(Controller):
         return {"n_up": self.n_up, **self.supervisor.counters(), **self.monitor.counters()}
 
     def design_metrics(self) -> dict:
-        return mpc_design_metrics(self.supervisor.mpc.design)
+        out = mpc_design_metrics(self.supervisor.mpc.design)
+        if self.guarantee is not None:
+            out.update(guarantee_metrics(self.guarantee))
+        return out
 
     @property
     def solve_us(self) -> list[float]:
@@ -133,4 +157,8 @@ class HierarchicalController(Controller):
 def build_ism_mpc(config, parts: Parts) -> HierarchicalController:
     """Sec. 4: periodic robust MPC + continuous ISM."""
     mpc, ism = mpc_and_ism(config, parts)
-    return HierarchicalController(mpc, ism, parts.schedule, parts.nominal.n, parts)
+    controller = HierarchicalController(mpc, ism, parts.schedule, parts.nominal.n, parts)
+    if config.mpc.design == "robust":
+        controller.guarantee = ism_guarantee(config, parts, parts.schedule.mpc_period)
+        controller.realign = config.ism.realign
+    return controller

@@ -1,0 +1,163 @@
+"""What the robust design needs to hold by construction (``docs/guarantees.md``).
+
+* ``ism_residual``: the one-period bound gamma of the residual the continuous ISM leaves,
+  for any sliding rows G (m, n) with G B invertible. In sliding mode the equivalent
+  control is u_eq = -w_m - (G B)^-1 G B_perp w_u (Sigma' = 0), so the closed loop is
+  x' = A x + B u_MPC + (I - P) B_perp w_u + B (u_ISM - u_eq), P = B (G B)^-1 G: the ISM
+  re-injects the part P B_perp w_u of the unmatched term through B (zero only when
+  G B_perp = 0, e.g. G = B'). The sliding condition is U_max_j >= |u_eq_j|, guaranteed
+  when U_max_j >= W_j + c_j, c = |(G B)^-1 G B_perp| w_bar_u; where it fails the deficit
+  (W + c - U_max)_+ is left to the MPC. A sampled sign law keeps z = (G B)^-1 Sigma within
+  z_bar = tau (U_max + W + c) of 0 (tau the ISM period); phi is realigned at every MPC
+  instant (Sigma = 0 there), and by parts int e^{A(T-s)} B (u_ISM - u_eq) ds =
+  B q(T) + int A e^{A(T-s)} B q(s) ds with q(s) = z(s), |q_j| <= z_bar_j: the chattering's
+  effect on x(T). The plant's first-
+  order integrator (physics step dt) adds e_int = T dt / 2 || |A| v ||, v a bound of |x'|.
+  gamma = sum_j rate_j int_0^T |e^{A s} e_j| ds + chattering + e_int, rate the
+  componentwise bound of |(I - P) B_perp w_u| + |B| deficit.
+* ``robust_admissible_set``: a terminal polytope X_f with the margin the shifted-plan
+  argument needs: every z within rho = gamma L^{N-1} of X_f keeps the auxiliary law's
+  input and the state constraints and is mapped into X_f (Kolmanovsky and Gilbert 1998).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg
+import scipy.optimize
+
+from mpcism_mj.control.mpc import residual_bound
+from mpcism_mj.errors import ConfigError
+
+
+@dataclass(frozen=True)
+class ISMResidual:
+    """The continuous ISM's residual bound and its parts (reported in metrics.json)."""
+
+    gamma: float  # the one-period bound used by the tightening
+    unmatched: float  # (I - P) B_perp w_u over T
+    deficit: float  # the matched part the ISM cannot reject, over T
+    chattering: float  # the sampled sign law's effect on x(T)
+    integration: float  # MuJoCo's integrator against the exact nominal map over T
+    dominates: bool  # U_max_j >= W_j + c_j for every input
+    margin: np.ndarray  # (m,) U_max - (W + c): the sliding condition's margin
+    reinjected: np.ndarray  # (m,) c = |(G B)^-1 G B_perp| w_bar_u
+
+
+def _integral_of_columns(A: np.ndarray, M: np.ndarray, period: float, points: int = 201):
+    """int_0^T |e^{A s} M e_j| ds per column j of M: (k,)."""
+    s = np.linspace(0.0, period, points)
+    norms = np.array([np.linalg.norm(scipy.linalg.expm(A * si) @ M, axis=0) for si in s])
+    return np.trapezoid(norms, s, axis=0)
+
+
+def ism_residual(
+    A: np.ndarray,
+    B: np.ndarray,
+    G: np.ndarray,
+    Umax: np.ndarray,
+    W: np.ndarray,
+    w_u: np.ndarray,
+    nq: int,
+    period: float,
+    ism_period: float,
+    physics_dt: float,
+    x_max: np.ndarray,
+    u_bar: np.ndarray,
+    variant: str = "sign",
+    delta: float = 0.01,
+) -> ISMResidual:
+    """gamma over one MPC period ``period`` [s] for the continuous ISM (module docstring).
+
+    A (n, n), B (n, m), G (m, n); Umax, W (m,) [input units]; w_u (nq,) unmatched bounds on
+    the position derivatives; ``ism_period``, ``physics_dt`` [s]; x_max (n,), u_bar (m,) the
+    largest |x_j|, |u_j| in the boxes (for the integration term). ``variant``: 'sign', or
+    'boundary' (|z| <= delta + tau (U + W + c) instead); 'filtered' is not covered: its
+    chattering term is taken as the boundary layer's with delta = U_max * filter lag, which
+    the residual monitor checks on the run.
+    """
+    n = B.shape[0]
+    GB_inv = np.linalg.inv(G @ B)
+    E_u = np.zeros((n, nq))
+    E_u[:nq, :nq] = np.eye(nq)  # B_perp w_u: rates on the position derivatives
+    P = B @ GB_inv @ G
+    c = np.abs(GB_inv @ G @ E_u) @ w_u
+    margin = Umax - (W + c)
+    deficit = np.maximum(0.0, -margin)
+    rate = np.abs((np.eye(n) - P) @ E_u) @ w_u + np.abs(B) @ deficit
+    columns = _integral_of_columns(A, np.eye(n), period)
+    unmatched_part = float(columns @ (np.abs((np.eye(n) - P) @ E_u) @ w_u))
+    deficit_part = float(columns @ (np.abs(B) @ deficit))
+    z_bar = ism_period * (Umax + W + c)
+    if variant != "sign":
+        z_bar = z_bar + delta
+    by_parts = np.linalg.norm(B, axis=0) + _integral_of_columns(A, A @ B, period)
+    # Sigma restarts from 0 at every MPC instant (``ContinuousISM.realign``): q(0) = 0 and
+    # |q(s)| = |z(s)| <= z_bar while the sliding condition holds (the deficit is a rate).
+    chattering = float(z_bar @ by_parts)
+    v = np.abs(A) @ x_max + np.abs(B) @ (u_bar + W + c)
+    integration = 0.5 * period * physics_dt * float(np.linalg.norm(np.abs(A) @ v))
+    gamma = float(columns @ rate) + chattering + integration
+    return ISMResidual(
+        gamma=gamma, unmatched=unmatched_part, deficit=deficit_part, chattering=chattering,
+        integration=integration, dominates=bool(np.all(margin >= 0)), margin=margin,
+        reinjected=c,
+    )  # fmt: skip
+
+
+def open_loop_residual(
+    A: np.ndarray, B: np.ndarray, W: np.ndarray, w_u: np.ndarray, nq: int, period: float,
+    physics_dt: float, x_max: np.ndarray, u_bar: np.ndarray,
+) -> float:  # fmt: skip
+    """gamma without an ISM: the whole matched W through B and w_u, plus the integrator."""
+    n = A.shape[0]
+    rate = np.zeros(n)
+    rate[:nq] = w_u
+    rate += np.abs(B) @ W
+    v = np.abs(A) @ x_max + np.abs(B) @ (u_bar + W)
+    integration = 0.5 * period * physics_dt * float(np.linalg.norm(np.abs(A) @ v))
+    return residual_bound(A, rate, period) + integration
+
+
+def robust_admissible_set(
+    A_K: np.ndarray, H: np.ndarray, h: np.ndarray, rho: float, max_steps: int = 200
+) -> tuple[np.ndarray, np.ndarray]:
+    """X_f = Y (-) B(rho), Y the maximal robust positively invariant set of z+ = A_K z + d,
+    |d| <= rho, inside {H z <= h} (Kolmanovsky and Gilbert 1998).
+
+    Y = {z : H A_K^i z <= h - rho sum_{j<i} |rows of H A_K^j|, i >= 0}, determined finitely
+    by the LP redundancy test; the Pontryagin difference with the ball moves every row of
+    Y inwards by rho |row|. With rho = 0 this is the nominal maximal admissible set.
+    Returns (H_f (p, n), h_f (p,)). Raises ConfigError if the set is empty or does not
+    terminate.
+    """
+    rows, rhs = [H], [h.copy()]
+    power = np.eye(A_K.shape[0])
+    used = np.zeros_like(h)  # rho sum_{j<i} |H A_K^j| per row
+    for _ in range(max_steps):
+        used = used + rho * np.linalg.norm(H @ power, axis=1)
+        power = power @ A_K
+        cand, bound = H @ power, h - used
+        if np.any(bound <= 0):
+            raise ConfigError(
+                "mpc: no robust terminal set: the residual margin rho = "
+                f"{rho:.3g} exhausts the constraints; lower the disturbance bound or mpc.horizon"
+            )
+        G, g = np.vstack(rows), np.concatenate(rhs)
+        redundant = True
+        for a, b in zip(cand, bound, strict=True):
+            res = scipy.optimize.linprog(-a, A_ub=G, b_ub=g, bounds=(None, None), method="highs")
+            if res.status != 0 or -res.fun > b + 1e-9:
+                redundant = False
+                break
+        if redundant:
+            H_f = G
+            h_f = g - rho * np.linalg.norm(G, axis=1)
+            if np.any(h_f <= 0):
+                raise ConfigError(f"mpc: the robust terminal set is empty (rho = {rho:.3g})")
+            return H_f, h_f
+        rows.append(cand)
+        rhs.append(bound)
+    raise ConfigError(f"terminal set: no finite determination within {max_steps} steps")

@@ -1,0 +1,247 @@
+"""Inverse dynamics of a manipulator's nominal model, and bounds of its terms over a box.
+
+The inner loop of Ferrara, Incremona & Magni (2013) linearises the arm by feedback:
+
+    tau = M_hat(q) v + n_hat(q, qdot),   n_hat = C_hat(q, qdot) qdot + g_hat(q) - p_hat(q, qdot)
+
+with M_hat, C_hat, g_hat from Pinocchio (one RNEA: rnea(q, qdot, v) = M_hat v + C_hat qdot +
+g_hat) and p_hat the modelled passive forces (joint damping read by Pinocchio, springs from
+MuJoCo's compiled model). On the nominal model qddot = v exactly: the decoupled double
+integrators, A = [[0, I], [0, 0]], B = [0; I] (``DoubleIntegrator``), which is what the
+schemes design their MPC and ISM on. On the plant qddot = v + eta, eta the matched
+uncertainty (``mpcism_mj.control.inner_loop``).
+
+``RigidBodyTerms`` evaluates M(q), g(q) and the Coriolis tensor Gamma(q) (c(q, qdot) =
+C(q, qdot) qdot, c_j = qdot' Gamma_j qdot) of an MjModel; ``BoxBounds`` samples them on a grid
+over the joint box. A sampled maximum is made a bound of the continuous maximum by adding the
+largest change between neighbouring grid points along each joint (summed over the joints):
+a point of the box is within half a grid step of a sample along every joint. Shapes: nq = nv
+joints, nu = nv motors.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import mujoco
+import numpy as np
+import pinocchio as pin
+
+from mpcism_mj.nominal.pinocchio_model import NominalModel
+
+
+@dataclass(frozen=True)
+class DoubleIntegrator:
+    """qddot = v per joint: the nominal the schemes see behind the inverse-dynamics loop.
+
+    State x = [q, qdot] (n = 2 nq), input v (nq,) [rad/s^2]; the attributes the schemes read
+    from ``NominalModel``: ``A`` (n, n), ``B0`` (n, nq), ``n``, ``nq``, ``nv``, ``nu``,
+    ``springref`` (nq,) and ``is_linear``.
+    """
+
+    nq: int
+    A: np.ndarray = field(init=False)
+    B0: np.ndarray = field(init=False)
+    springref: np.ndarray = field(init=False)
+    is_linear: bool = True
+
+    def __post_init__(self) -> None:
+        nq = self.nq
+        A = np.zeros((2 * nq, 2 * nq))
+        A[:nq, nq:] = np.eye(nq)
+        B = np.vstack([np.zeros((nq, nq)), np.eye(nq)])
+        object.__setattr__(self, "A", A)
+        object.__setattr__(self, "B0", B)
+        object.__setattr__(self, "springref", np.zeros(nq))
+
+    @property
+    def nv(self) -> int:
+        return self.nq
+
+    @property
+    def nu(self) -> int:
+        return self.nq
+
+    @property
+    def n(self) -> int:
+        return 2 * self.nq
+
+
+class InverseDynamics:
+    """u = S^-1 (M_hat(q) v + n_hat(q, qdot)) on the nominal (Pinocchio) model.
+
+    ``nominal``: the Pinocchio model with the actuation S (nv, nu), one motor per joint
+    (checked by the caller). ``command(x, v)``: x (n,) [rad, rad/s], v (nv,) [rad/s^2] -> the
+    motor commands (nu,) [N m]; the returned array is reused by the next call.
+    """
+
+    def __init__(self, nominal: NominalModel) -> None:
+        self.nq, self.nv = nominal.nq, nominal.nv
+        self._model = nominal.pin_model
+        self._data = nominal.pin_model.createData()  # its own: the nominal's stays free
+        S = nominal.actuation
+        self.dofs = np.array([int(np.flatnonzero(S[:, a])[0]) for a in range(S.shape[1])])
+        self.gains = S[self.dofs, np.arange(S.shape[1])]
+        self._damping = nominal.damping.copy()
+        self._stiffness = nominal.stiffness.copy()
+        self._springref = nominal.springref.copy()
+        self._has_damping = bool(np.any(self._damping))
+        self._has_spring = bool(np.any(self._stiffness))
+        self._direct = bool(
+            np.array_equal(self.dofs, np.arange(self.nv)) and np.all(self.gains == 1)
+        )
+        self._u = np.zeros(S.shape[1])
+
+    def torque(self, q: np.ndarray, qd: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Generalized force M_hat(q) v + n_hat(q, qdot): (nv,) [N m] (a new array)."""
+        tau = pin.rnea(self._model, self._data, q, qd, v).copy()
+        if self._has_damping:
+            tau += self._damping * qd
+        if self._has_spring:
+            tau += self._stiffness * (q - self._springref)
+        return tau
+
+    def mass_matrix(self, q: np.ndarray) -> np.ndarray:
+        """M_hat(q) in motor units (nu, nv): the torque per unit v (a new array)."""
+        M = pin.crba(self._model, self._data, q)
+        M = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
+        return M[self.dofs] / self.gains[:, None]
+
+    def commands(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """Like ``command`` for a whole trace: x (rows, n), v (rows, nv) -> (rows, nu)."""
+        nq = self.nq
+        out = np.empty((len(x), self.dofs.size))
+        for i in range(len(x)):
+            out[i] = self.torque(x[i, :nq], x[i, nq:], v[i])[self.dofs] / self.gains
+        return out
+
+    def command(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """The motor commands (nu,) that realise qddot = v on the nominal model at x (n,)."""
+        nq, u = self.nq, self._u
+        qd = x[nq:]
+        tau = pin.rnea(self._model, self._data, x[:nq], qd, v)  # M_hat v + C_hat qd + g_hat
+        if not self._direct:
+            u[:] = self.torque(x[:nq], qd, v)[self.dofs] / self.gains
+            return u
+        if self._has_damping:  # the hot path: one motor per joint, unit gear
+            np.multiply(self._damping, qd, out=u)
+            u += tau
+        else:
+            u[:] = tau
+        if self._has_spring:
+            u += self._stiffness * (x[:nq] - self._springref)
+        return u
+
+
+class RigidBodyTerms:
+    """M(q) (nv, nv), g(q) (nv,) and the Coriolis tensor Gamma(q) (nv, nv, nv) of an MjModel.
+
+    c(q, qdot) = C(q, qdot) qdot is quadratic in qdot: c_j = sum_kl Gamma_jkl qdot_k qdot_l,
+    Gamma_j symmetric, found by polarisation from MuJoCo's bias force at qdot = e_k and
+    e_k + e_l. Passive forces are not included (MuJoCo's qfrc_bias has none).
+    """
+
+    def __init__(self, model: mujoco.MjModel) -> None:
+        self.model = model
+        self.data = mujoco.MjData(model)
+        self.nv = model.nv
+        self._M = np.zeros((model.nv, model.nv))
+        self._bias = np.zeros(model.nv)
+
+    def _position(self, q: np.ndarray) -> None:
+        m, d = self.model, self.data
+        d.qpos[:] = q
+        d.qvel[:] = 0.0
+        mujoco.mj_kinematics(m, d)
+        mujoco.mj_comPos(m, d)
+
+    def _bias_at(self, qd: np.ndarray) -> np.ndarray:
+        m, d = self.model, self.data
+        d.qvel[:] = qd
+        mujoco.mj_comVel(m, d)
+        mujoco.mj_rne(m, d, 0, self._bias)
+        return self._bias.copy()
+
+    def at(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(M(q), g(q), Gamma(q)) at the joint positions q (nq,)."""
+        m, d, nv = self.model, self.data, self.nv
+        self._position(q)
+        mujoco.mj_crb(m, d)
+        mujoco.mj_fullM(m, d, self._M)
+        g = self._bias_at(np.zeros(nv))
+        eye = np.eye(nv)
+        single = [self._bias_at(eye[k]) - g for k in range(nv)]
+        gamma = np.zeros((nv, nv, nv))
+        for k in range(nv):
+            gamma[:, k, k] = single[k]
+            for j in range(k + 1, nv):
+                both = self._bias_at(eye[k] + eye[j]) - g
+                gamma[:, k, j] = gamma[:, j, k] = 0.5 * (both - single[k] - single[j])
+        return self._M.copy(), g, gamma
+
+
+def joint_grid(q_bounds: np.ndarray, points: int) -> np.ndarray:
+    """The grid over the joint box q_bounds (nq, 2): (points,) * nq + (nq,) positions."""
+    axes = [np.linspace(lo, hi, points) for lo, hi in q_bounds]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+def grid_bound(values: np.ndarray, nq: int) -> np.ndarray:
+    """Bound of a quantity's continuous maximum from its samples on the joint grid.
+
+    ``values``: (points,) * nq + shape; returns (shape) = the sampled maximum plus the
+    largest change between grid neighbours along each joint, summed over the joints.
+    """
+    flat = values.reshape(-1, *values.shape[nq:])
+    bound = flat.max(axis=0)
+    for axis in range(nq):
+        if values.shape[axis] > 1:
+            step = np.abs(np.diff(values, axis=axis))
+            bound = bound + step.reshape(-1, *values.shape[nq:]).max(axis=0)
+    return bound
+
+
+@dataclass(frozen=True)
+class BoxSamples:
+    """M, g, Gamma of one model on the joint grid: (points,) * nq + (nv, nv) etc."""
+
+    M: np.ndarray
+    g: np.ndarray
+    gamma: np.ndarray
+
+
+def sample_box(model: mujoco.MjModel, grid: np.ndarray) -> BoxSamples:
+    """M(q), g(q), Gamma(q) of ``model`` at every point of ``grid`` ((points,) * nq + (nq,))."""
+    terms = RigidBodyTerms(model)
+    shape = grid.shape[:-1]
+    nv = model.nv
+    M = np.zeros((*shape, nv, nv))
+    g = np.zeros((*shape, nv))
+    gamma = np.zeros((*shape, nv, nv, nv))
+    for index in itertools.product(*(range(s) for s in shape)):
+        M[index], g[index], gamma[index] = terms.at(grid[index])
+    return BoxSamples(M, g, gamma)
+
+
+def quadratic_bound(gamma: np.ndarray, qd_max: np.ndarray) -> np.ndarray:
+    """|c_j| <= sum_kl |Gamma_jkl| qd_max_k qd_max_l for |qdot| <= qd_max (nv,): (..., nv)."""
+    return np.einsum("...jkl,k,l->...j", np.abs(gamma), qd_max, qd_max)
+
+
+def mass_matrix_gap(
+    nominal: NominalModel,
+    model: mujoco.MjModel,
+    q_bounds: np.ndarray,
+    samples: int = 8,
+    seed: int = 0,
+) -> float:
+    """Largest |M_pinocchio(q) - M_mujoco(q)| entry at random q in the box (nq, 2)."""
+    terms = RigidBodyTerms(model)
+    rng = np.random.default_rng(seed)
+    gap = 0.0
+    for _ in range(samples):
+        q = rng.uniform(q_bounds[:, 0], q_bounds[:, 1])
+        M_mj = terms.at(q)[0]
+        gap = max(gap, float(np.abs(nominal.mass_matrix(q) - M_mj).max()))
+    return gap

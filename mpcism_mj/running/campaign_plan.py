@@ -1,0 +1,423 @@
+"""A campaign's plan: every run's (index, seed, overrides), decided before anything runs.
+
+Seed rule (``docs/campaigns.md``): ``children = numpy.random.SeedSequence(S).spawn(N)``;
+run i has ``sim.seed = int(children[i].generate_state(1)[0])`` and its varied values are
+drawn from ``numpy.random.default_rng(children[i])``, one draw per ``--vary`` argument in
+the order of the command line. So run i's values depend on (S, i, the --vary list) only: a
+campaign of 2N runs starts with the N runs of the campaign of N.
+
+``--grid KEY=V1,V2,...``: the full factorial of the grid values (first grid argument
+slowest) crossed with the N runs; run index = g N + i for grid point g. **Decision:** the N
+seeds and drawn values are the same at every grid point (common random numbers), so the
+difference between two grid points is the grid value's, not the sample's.
+
+Keys: any dotted config key, with ``[i]`` element indices for list keys
+(``sim.x0[0]``, ``mpc.Q[1][1]``): the element is replaced in the resolved config's list (the
+file's value with the ``--set`` overrides applied) and the whole list is set.
+"""
+
+from __future__ import annotations
+
+import copy
+import itertools
+import math
+import re
+import shlex
+import tomllib
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from mpcism_mj import config as config_mod
+from mpcism_mj.errors import ConfigError
+from mpcism_mj.resources import controller_path, shipped_names
+
+_KEY = re.compile(r"^([A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*)((?:\[\d+\])*)$")
+_DIST = re.compile(r"^\s*(uniform|normal|choice)\s*\((.*)\)\s*$", re.DOTALL)
+DIST_FORMS = "uniform(a,b), normal(mu,sigma) or choice(v1,v2,...)"
+SEED_KEY = "sim.seed"
+
+
+def split_top(text: str) -> list[str]:
+    """Split at the commas outside brackets and quotes: ``1,[2,3],"a,b"`` -> 3 items."""
+    items, depth, quote, start = [], 0, "", 0
+    for j, ch in enumerate(text):
+        if quote:
+            quote = "" if ch == quote else quote
+        elif ch in "\"'":
+            quote = ch
+        elif ch in "[{(":
+            depth += 1
+        elif ch in "]})":
+            depth -= 1
+        elif ch == "," and depth == 0:
+            items.append(text[start:j].strip())
+            start = j + 1
+    items.append(text[start:].strip())
+    return items
+
+
+def parse_value(arg: str, text: str) -> Any:
+    """A TOML value (a bare word is a string, as for ``--set``)."""
+    try:
+        return tomllib.loads(f"v = {text}")["v"]
+    except tomllib.TOMLDecodeError:
+        if text and text.replace("_", "").replace("-", "").isalnum():
+            return text
+        raise ConfigError(f"{arg}: '{text}' is not a TOML value") from None
+
+
+def toml_value(value: Any) -> str:
+    """``value`` as a TOML literal that parses back to the same value (floats exactly)."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int | np.integer):
+        return str(int(value))
+    if isinstance(value, float | np.floating):
+        return repr(float(value))
+    if isinstance(value, str):
+        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(value, list | tuple):
+        return "[" + ",".join(toml_value(v) for v in value) + "]"
+    raise TypeError(f"no TOML literal for {value!r}")
+
+
+@dataclass(frozen=True)
+class Key:
+    """A dotted config key with optional list-element indices: ``sim.x0[0]``."""
+
+    text: str
+    dotted: str
+    indices: tuple[int, ...] = ()
+
+    @classmethod
+    def parse(cls, arg: str, text: str) -> Key:
+        match = _KEY.match(text.strip())
+        if not match:
+            raise ConfigError(f"{arg}: '{text}' is not a dotted key such as sim.x0 or sim.x0[0]")
+        indices = tuple(int(j) for j in re.findall(r"\[(\d+)\]", match.group(2)))
+        return cls(text.strip(), match.group(1), indices)
+
+    def overlaps(self, other: Key) -> bool:
+        """Same key, or one is an element of the other."""
+        if self.dotted != other.dotted:
+            return False
+        k = min(len(self.indices), len(other.indices))
+        return self.indices[:k] == other.indices[:k]
+
+
+@dataclass(frozen=True)
+class Dist:
+    """``--vary KEY=DIST``: uniform(a,b), normal(mu,sigma) or choice(v1,v2,...)."""
+
+    arg: str
+    key: Key
+    kind: str
+    params: tuple[float, ...] = ()  # (a, b) | (mu, sigma)
+    options: tuple[Any, ...] = ()  # choice
+
+    @classmethod
+    def parse(cls, text: str) -> Dist:
+        arg = f"--vary {text}"
+        key_text, sep, dist = text.partition("=")
+        if not sep:
+            raise ConfigError(f"{arg}: expected KEY=DIST with DIST one of {DIST_FORMS}")
+        key = Key.parse(arg, key_text)
+        match = _DIST.match(dist)
+        if not match:
+            raise ConfigError(f"{arg}: '{dist.strip()}' is not {DIST_FORMS}")
+        kind, inside = match.group(1), match.group(2)
+        items = split_top(inside)
+        if kind == "choice":
+            if not inside.strip() or any(not item for item in items):
+                raise ConfigError(f"{arg}: choice needs one or more values, choice(v1,v2,...)")
+            return cls(arg, key, kind, options=tuple(parse_value(arg, v) for v in items))
+        if len(items) != 2:
+            names = "a,b" if kind == "uniform" else "mu,sigma"
+            raise ConfigError(f"{arg}: {kind} takes two numbers, {kind}({names}), got {dist}")
+        try:
+            p = tuple(float(v) for v in items)
+        except ValueError:
+            raise ConfigError(f"{arg}: {kind} takes two numbers, got {dist.strip()}") from None
+        if not all(math.isfinite(v) for v in p):
+            raise ConfigError(f"{arg}: {kind} takes finite numbers, got {dist.strip()}")
+        if kind == "uniform" and not p[0] < p[1]:
+            raise ConfigError(f"{arg}: uniform(a,b) needs a < b, got a = {p[0]:g}, b = {p[1]:g}")
+        if kind == "normal" and not p[1] > 0:
+            raise ConfigError(f"{arg}: normal(mu,sigma) needs sigma > 0, got {p[1]:g}")
+        return cls(arg, key, kind, params=p)
+
+    def draw(self, rng: np.random.Generator) -> Any:
+        """One value from ``rng`` (one generator call whatever the kind)."""
+        if self.kind == "uniform":
+            return float(rng.uniform(*self.params))
+        if self.kind == "normal":
+            return float(rng.normal(*self.params))
+        return self.options[int(rng.integers(len(self.options)))]
+
+    def samples(self) -> list[Any]:
+        """Values that check the argument on its own: both ends, the mean, every option."""
+        if self.kind == "uniform":
+            return list(self.params)
+        if self.kind == "normal":
+            return [self.params[0]]
+        return list(self.options)
+
+    def from_unit(self, z: float) -> Any:
+        """The value at z in [0, 1] of the search box: [a, b] for uniform, mu +- 3 sigma for
+        normal, the options as k equal cells (categorical) for choice."""
+        z = min(max(float(z), 0.0), 1.0)
+        if self.kind == "uniform":
+            a, b = self.params
+            return float(a + z * (b - a))
+        if self.kind == "normal":
+            mu, sigma = self.params
+            return float(mu - 3 * sigma + z * 6 * sigma)
+        return self.options[min(int(z * len(self.options)), len(self.options) - 1)]
+
+
+@dataclass(frozen=True)
+class GridAxis:
+    """``--grid KEY=V1,V2,...``: one axis of the full factorial."""
+
+    arg: str
+    key: Key
+    values: tuple[Any, ...]
+
+    @classmethod
+    def parse(cls, text: str) -> GridAxis:
+        arg = f"--grid {text}"
+        key_text, sep, values = text.partition("=")
+        if not sep or not values.strip():
+            raise ConfigError(f"{arg}: expected KEY=V1,V2,...")
+        items = split_top(values)
+        if any(not item for item in items):
+            raise ConfigError(f"{arg}: an empty value in '{values}'")
+        parsed = tuple(parse_value(arg, v) for v in items)
+        return cls(arg, Key.parse(arg, key_text), parsed)
+
+
+@dataclass(frozen=True)
+class Spec:
+    """What the command asks for; two commands with equal specs make the same plan."""
+
+    config: str  # a shipped name, or an absolute path to a TOML file
+    runs: int
+    seed: int = 0
+    vary: tuple[str, ...] = ()
+    grid: tuple[str, ...] = ()
+    sets: tuple[str, ...] = ()
+    search: str | None = None
+    dists: tuple[Dist, ...] = field(default=(), compare=False, repr=False)
+    axes: tuple[GridAxis, ...] = field(default=(), compare=False, repr=False)
+
+    @classmethod
+    def make(
+        cls,
+        config: str,
+        runs: int,
+        seed: int = 0,
+        vary: list[str] | tuple[str, ...] = (),
+        grid: list[str] | tuple[str, ...] = (),
+        sets: list[str] | tuple[str, ...] = (),
+        search: str | None = None,
+    ) -> Spec:
+        """Parse and cross-check the arguments (one-line ``ConfigError`` naming the argument)."""
+        if runs < 1:
+            raise ConfigError(f"--runs must be >= 1, got {runs}")
+        if seed < 0:
+            raise ConfigError(f"--seed must be >= 0, got {seed}")
+        dists = tuple(Dist.parse(v) for v in vary)
+        axes = tuple(GridAxis.parse(g) for g in grid)
+        set_keys = []
+        for text in sets:
+            parts, _ = config_mod.parse_override(text)
+            set_keys.append((f"--set {text}", Key(".".join(parts), ".".join(parts))))
+        varied = [(d.arg, d.key) for d in dists] + [(a.arg, a.key) for a in axes]
+        for arg, key in varied + set_keys:
+            if key.dotted == SEED_KEY:
+                raise ConfigError(f"{arg}: sim.seed is set per run from --seed (the seed rule)")
+        for (arg1, k1), (arg2, k2) in itertools.combinations(varied, 2):
+            if k1.overlaps(k2):
+                raise ConfigError(f"{arg2}: {k2.text} is already varied by {arg1}")
+        for arg, key in varied:
+            for set_arg, set_key in set_keys:
+                if set_key.dotted == key.dotted and not key.indices:
+                    raise ConfigError(f"{arg}: {key.text} is also fixed by {set_arg}")
+        if search is not None:
+            if not dists:
+                raise ConfigError("--search needs --vary ranges to search in")
+            if axes:
+                raise ConfigError("--search cannot be combined with --grid")
+        return cls(
+            config=config_name(config), runs=runs, seed=seed, vary=tuple(vary), grid=tuple(grid),
+            sets=tuple(sets), search=search, dists=dists, axes=axes,
+        )  # fmt: skip
+
+    @property
+    def varied_keys(self) -> list[str]:
+        """The table's varied columns: grid keys, then --vary keys, in command order."""
+        return [a.key.text for a in self.axes] + [d.key.text for d in self.dists]
+
+    @property
+    def grid_points(self) -> list[tuple[Any, ...]]:
+        return list(itertools.product(*(a.values for a in self.axes)))
+
+    @property
+    def total(self) -> int:
+        return self.runs * len(self.grid_points)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "config": self.config, "runs": self.runs, "seed": self.seed, "vary": list(self.vary),
+            "grid": list(self.grid), "set": list(self.sets), "search": self.search,
+        }  # fmt: skip
+
+
+def config_name(text: str) -> str:
+    """A shipped controller name as is, any other file as an absolute path (workers and the
+    reproduce commands may run in another folder)."""
+    path = controller_path(text)
+    if text in shipped_names("controllers", ".toml") and path.stem == text:
+        return text
+    return str(path)
+
+
+@dataclass(frozen=True)
+class PlannedRun:
+    """One run of the plan: ``overrides`` (``--set`` texts, ``sim.seed`` not included) and the
+    value of each varied key."""
+
+    index: int
+    seed: int
+    values: dict[str, Any]
+    overrides: tuple[str, ...]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "run": self.index, "seed": self.seed, "values": self.values,
+            "overrides": list(self.overrides),
+        }  # fmt: skip
+
+    def all_overrides(self) -> list[str]:
+        return [f"{SEED_KEY}={self.seed}", *self.overrides]
+
+
+def seeds(spec: Spec) -> list[tuple[int, np.random.Generator]]:
+    """(sim.seed, generator of the varied values) of runs 0..N-1 (the seed rule)."""
+    children = np.random.SeedSequence(spec.seed).spawn(spec.runs)
+    return [(int(c.generate_state(1)[0]), np.random.default_rng(c)) for c in children]
+
+
+class Base:
+    """The resolved configuration (file + ``--set``) that element overrides start from."""
+
+    def __init__(self, spec: Spec) -> None:
+        self.path = controller_path(spec.config)
+        self.raw = config_mod.read_toml(self.path)
+        self.sets = list(spec.sets)
+        self.resolved = self.load(self.sets).to_dict()
+
+    def load(self, overrides: list[str]) -> config_mod.Config:
+        """``config.load(name, overrides)`` without re-reading the file."""
+        raw = config_mod.apply_overrides(self.raw, overrides)
+        return config_mod.from_dict(raw, name=self.path.stem, source=self.path)
+
+    def overrides(self, assignments: list[tuple[Key, Any]], arg_of: dict[str, str]) -> list[str]:
+        """``--set`` texts for (key, value) pairs; elements of one list key become one text."""
+        whole: dict[str, Any] = {}
+        for key, value in assignments:
+            if not key.indices:
+                whole[key.dotted] = value
+                continue
+            if key.dotted not in whole:
+                whole[key.dotted] = copy.deepcopy(self.lookup(key, arg_of[key.text]))
+            _set_element(whole[key.dotted], key, value, arg_of[key.text])
+        return [f"{k}={toml_value(v)}" for k, v in whole.items()]
+
+    def lookup(self, key: Key, arg: str) -> Any:
+        table: Any = self.resolved
+        for part in key.dotted.split("."):
+            if not isinstance(table, dict) or part not in table:
+                valid = sorted(table) if isinstance(table, dict) else []
+                raise ConfigError(f"{arg}: unknown key '{key.dotted}'. Valid keys here: {valid}")
+            table = table[part]
+        if not isinstance(table, list):
+            raise ConfigError(f"{arg}: {key.dotted} is not a list (its value is {table!r})")
+        return table
+
+
+def _set_element(target: list, key: Key, value: Any, arg: str) -> None:
+    for depth, j in enumerate(key.indices):
+        if not isinstance(target, list) or j >= len(target):
+            size = len(target) if isinstance(target, list) else 0
+            where = key.dotted + "".join(f"[{i}]" for i in key.indices[:depth])
+            raise ConfigError(f"{arg}: {where} has {size} entries, index {j} is out of range")
+        if depth == len(key.indices) - 1:
+            target[j] = value
+        else:
+            target = target[j]
+
+
+def make_plan(spec: Spec, base: Base) -> list[PlannedRun]:
+    """Every run of a sampling campaign, in index order (seed rule in the module docstring)."""
+    arg_of = {d.key.text: d.arg for d in spec.dists} | {a.key.text: a.arg for a in spec.axes}
+    draws = [(seed, [d.draw(rng) for d in spec.dists]) for seed, rng in seeds(spec)]
+    plan = []
+    for g, point in enumerate(spec.grid_points):
+        for i, (seed, drawn) in enumerate(draws):
+            pairs = [*zip([a.key for a in spec.axes], point, strict=True)]
+            pairs += zip([d.key for d in spec.dists], drawn, strict=True)
+            values = {key.text: value for key, value in pairs}
+            overrides = tuple([*spec.sets, *base.overrides(pairs, arg_of)])
+            plan.append(PlannedRun(g * spec.runs + i, seed, values, overrides))
+    return plan
+
+
+def planned_run(
+    spec: Spec, base: Base, index: int, seed: int, values: dict[str, Any]
+) -> PlannedRun:
+    """The run of given varied values (a search candidate)."""
+    arg_of = {d.key.text: d.arg for d in spec.dists}
+    pairs = [(d.key, values[d.key.text]) for d in spec.dists]
+    return PlannedRun(
+        index, seed, dict(values), tuple([*spec.sets, *base.overrides(pairs, arg_of)])
+    )
+
+
+def check_arguments(spec: Spec, base: Base) -> None:
+    """Each --vary / --grid argument on its own, so an error names the argument."""
+    checks = [(d.arg, d.key, v) for d in spec.dists for v in d.samples()]
+    checks += [(a.arg, a.key, v) for a in spec.axes for v in a.values]
+    for arg, key, value in checks:
+        try:
+            base.load([*base.sets, *base.overrides([(key, value)], {key.text: arg})])
+        except ConfigError as exc:
+            message = str(exc)
+            raise ConfigError(message if message.startswith(arg) else f"{arg}: {message}") from None
+
+
+def check_runs(base: Base, runs: list[PlannedRun]) -> list[config_mod.Config]:
+    """Load every run's configuration (``ConfigError`` naming the run and its values)."""
+    configs = []
+    for run in runs:
+        try:
+            configs.append(base.load(list(run.all_overrides())))
+        except ConfigError as exc:
+            values = ", ".join(f"{k}={toml_value(v)}" for k, v in run.values.items())
+            raise ConfigError(f"run {run.index} ({values}): {exc}") from None
+    return configs
+
+
+def reproduce_command(config: str, run: PlannedRun) -> str:
+    """The ``mpcism-mj run`` command line that repeats ``run`` exactly."""
+    sets = " ".join(f"--set {shlex.quote(o)}" for o in run.all_overrides())
+    return f"mpcism-mj run {shlex.quote(config)} {sets}"
+
+
+__all__ = [
+    "DIST_FORMS", "Base", "Dist", "GridAxis", "Key", "PlannedRun", "Spec",
+    "check_arguments", "check_runs", "make_plan", "planned_run", "reproduce_command", "seeds",
+    "toml_value",
+]  # fmt: skip

@@ -1,0 +1,110 @@
+"""The campaign's pure worker: one run in, one flat row out, never an exception.
+
+``run_one`` is top level (picklable by reference, for a process pool or a Dask worker): it
+loads, builds and simulates the run (``mpcism_mj.run``), and returns a row of scalars:
+``run``, ``seed``, ``status``, each varied key by its dotted name, each scalar metric by its
+``metrics.json`` name (nested dicts flattened, ``mpc_solve_us.median``; lists dropped) and
+``run_wall_s``, the worker's whole time for the run (load, build, loop, metrics) [s]; the
+metrics' own ``wall_s`` is the loop's only. Any exception inside the run becomes
+``status = "error: <type>: <first line>"`` with the metrics missing.
+
+Decision: nothing is cached across runs beyond the process itself (its imports). A cart
+build costs about 20 ms (the MPC's terminal polytope LPs and tightening about 15 ms, the
+CasADi solver about 4 ms) against a 10 s run's loop of about 100-200 ms, the tightening
+depends on the disturbance section (often varied), and a Stack runs once: a solver cache
+would save at most 4 ms a run for a reach into the controller's internals.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import time
+import warnings
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from threadpoolctl import threadpool_limits
+
+MAX_MESSAGE = 300  # characters of an error message kept in the status
+
+
+def flatten(metrics: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """Scalar metrics by name; nested dicts as ``outer.inner``; lists and arrays dropped."""
+    out: dict[str, Any] = {}
+    for key, value in metrics.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            out.update(flatten(value, f"{name}."))
+        elif isinstance(value, np.generic):
+            out[name] = value.item()
+        elif isinstance(value, bool | int | float | str) or value is None:
+            out[name] = value
+    return out
+
+
+def one_line(exc: BaseException) -> str:
+    lines = str(exc).strip().splitlines()
+    text = f"{type(exc).__name__}: {lines[0] if lines else ''}".rstrip(": ")
+    return text[:MAX_MESSAGE]
+
+
+def write_atomic(path: Path, data: bytes | str) -> None:
+    """Write ``path`` whole or not at all: a temporary file beside it, then ``os.replace``."""
+    tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
+    with tmp.open("wb") as fh:
+        fh.write(data.encode() if isinstance(data, str) else data)
+    os.replace(tmp, path)
+
+
+def _write_trace(out_dir: str, index: int, trace: dict[str, np.ndarray]) -> None:
+    folder = Path(out_dir) / "traces"
+    folder.mkdir(parents=True, exist_ok=True)
+    tmp = folder / f".{index}.npz.tmp-{os.getpid()}"
+    with tmp.open("wb") as fh:
+        np.savez_compressed(fh, **trace)
+    os.replace(tmp, folder / f"{index}.npz")
+
+
+def run_one(
+    config_name: str,
+    overrides: list[str],
+    seed: int,
+    keep_trace: bool,
+    out_dir: str,
+    *,
+    index: int = 0,
+    values: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """Run ``config_name`` with ``overrides`` and ``sim.seed = seed``; return its row.
+
+    ``keep_trace``: also write ``out_dir/traces/<index>.npz`` (atomically). ``values``: the
+    varied keys and the values this run uses, copied into the row.
+    """
+    from mpcism_mj import api  # here, so that a fresh worker pays the import once, on first use
+
+    start = time.perf_counter()
+    row: dict[str, Any] = {"run": index, "seed": seed, "status": "ok", **(values or {})}
+    try:
+        with warnings.catch_warnings():  # MPC fallbacks warn; the metrics count them
+            warnings.simplefilter("ignore")
+            _, result, metrics = api.run(config_name, [f"sim.seed={seed}", *overrides])
+        row.update(flatten(metrics))
+        if keep_trace:
+            _write_trace(out_dir, index, result.trace)
+    except Exception as exc:  # a run decides nothing for the campaign: report it in its row
+        row["status"] = f"error: {one_line(exc)}"
+    row["run_wall_s"] = time.perf_counter() - start
+    return row
+
+
+def init_worker() -> None:
+    """A pool process: Ctrl-C goes to the campaign (which stops the pool), not to the runs;
+    one BLAS thread (small matrices, SPEC 6); the package imported once, here."""
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    threadpool_limits(limits=1, user_api="blas")
+    import mpcism_mj.api  # noqa: F401
+
+
+__all__ = ["flatten", "init_worker", "run_one", "write_atomic"]

@@ -1,0 +1,130 @@
+"""The guarantee test (issue 8, docs/guarantees.md): from feasible initial states and under
+every adversarial disturbance kind at its full declared bound, the robust design keeps every
+true constraint at every physics step, never falls back, and the measured one-period
+residual stays below the gamma the tightening was built with at every MPC instant.
+
+The default suite runs a coarse grid; ``-m slow`` runs the full one (>= 200 feasible initial
+states per scheme on the cart, fewer on the two-cart plant).
+"""
+
+from __future__ import annotations
+
+import itertools
+import warnings
+from concurrent.futures import ProcessPoolExecutor
+
+import numpy as np
+import pytest
+
+from mpcism_mj import ConfigError, build, load_config, run
+from mpcism_mj.errors import SolverError
+
+KINDS = ("constant_sign", "aligned", "switching", "worst_margin")
+FILES = {
+    "cart_ism_mpc": "cart", "cart_multirate": "cart", "cart_event_triggered": "cart",
+    "two_carts_ism_mpc": "two", "two_carts_multirate": "two", "two_carts_event_triggered": "two",
+}  # fmt: skip
+# The two-cart files' friction is replaced by the adversary; its bound is the files' 0.2 N.
+AMPLITUDE = {"cart": [], "two": ["disturbance.matched_amplitude=0.2"]}
+# The multirate design's one-step estimate d_hat = d_{t-1} cannot be made robust against a
+# matched force that may reverse at every ISM step (aligned, worst_margin): the design says so
+# at build (no robust terminal set), and the test holds it to that refusal.
+REFUSED = {("multirate", "aligned"), ("multirate", "worst_margin")}
+
+
+def _scheme(name: str) -> str:
+    return name.split("_", 2)[-1] if name.startswith("two") else name.split("_", 1)[1]
+
+
+def feasible_starts(name: str, kind: str, count: int, seed: int = 0) -> list[list[float]]:
+    """``count`` initial states, drawn uniformly in the state box, whose first FHOCP is
+    feasible for the design built for that disturbance kind (its gamma, hence its radii and
+    terminal set, depend on the kind's bounds): the 'feasible starts' of the guarantee. For
+    the multirate scheme: the level with the most MPC input (the run starts at the feasible
+    level with the most ISM)."""
+    stack = build(load_config(name, ["sim.duration=0.2", f"disturbance.kind='{kind}'",
+                                     *AMPLITUDE[FILES[name]]]))  # fmt: skip
+    mpc = stack.controller.supervisor.mpc
+    lo, hi = stack.x_bounds[:, 0], stack.x_bounds[:, 1]
+    rng = np.random.default_rng(seed)
+    starts: list[list[float]] = []
+    for _ in range(200 * count):
+        x0 = rng.uniform(lo, hi)
+        try:
+            if hasattr(mpc, "levels"):
+                mpc.levels[-1].mpc.solve(x0)  # the level with the most MPC input
+            else:
+                mpc.solve(x0)
+        except SolverError:
+            continue
+        starts.append([float(v) for v in x0])
+        if len(starts) == count:
+            return starts
+    raise AssertionError(f"{name}: only {len(starts)} feasible starts found")
+
+
+def one_run(args: tuple[str, str, int, list[float], float]) -> dict:
+    name, kind, sign, x0, duration = args
+    overrides = [f"disturbance.kind='{kind}'", f"disturbance.sign={sign}",
+                 f"sim.x0={x0}", f"sim.duration={duration}", *AMPLITUDE[FILES[name]]]  # fmt: skip
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)  # the ISM's dominance note
+        _, _, m = run(name, overrides)
+    keys = ("status", "max_state_violation", "max_input_violation", "state_violation_steps",
+            "mpc_fallbacks", "mpc_residual_periods_above", "mpc_residual_worst_ratio",
+            "allocation_retries")  # fmt: skip
+    return {"run": (name, kind, sign, x0), **{k: m.get(k) for k in keys}}
+
+
+def check(rows: list[dict]) -> None:
+    bad = [
+        r for r in rows
+        if r["status"] != "ok" or r["state_violation_steps"] or r["max_input_violation"]
+        or r["mpc_fallbacks"] or r["mpc_residual_periods_above"] or r.get("allocation_retries")
+    ]  # fmt: skip
+    assert not bad, f"{len(bad)} of {len(rows)} runs broke the guarantee, e.g. {bad[:3]}"
+    worst = max(r["mpc_residual_worst_ratio"] for r in rows)
+    assert worst <= 1.0, worst
+
+
+def plan(names, starts_per_file: int, duration: float, seed: int = 0):
+    jobs = []
+    for name, kind in itertools.product(names, KINDS):
+        if (_scheme(name), kind) in REFUSED:
+            continue
+        starts = feasible_starts(name, kind, starts_per_file, seed)
+        for sign, x0 in itertools.product((1, -1), starts):
+            jobs.append((name, kind, sign, x0, duration))
+    return jobs
+
+
+@pytest.mark.parametrize("name", list(FILES))
+def test_guarantee_on_a_coarse_grid(name):
+    rows = [one_run(job) for job in plan([name], starts_per_file=2, duration=2.0)]
+    assert len(rows) >= 8
+    check(rows)
+
+
+@pytest.mark.parametrize("kind", ["aligned", "worst_margin"])
+@pytest.mark.parametrize("name", ["cart_multirate", "two_carts_multirate"])
+def test_the_multirate_design_refuses_what_it_cannot_guarantee(name, kind):
+    with pytest.raises(ConfigError, match="no robust terminal set"):
+        build(load_config(name, [f"disturbance.kind='{kind}'", *AMPLITUDE[FILES[name]]]))
+
+
+def test_the_paper_example_is_reported_as_not_dominated():
+    with pytest.warns(RuntimeWarning, match="the ISM does not dominate"):
+        _, _, m = run("cart_ism_mpc", ["sim.duration=0.4"])
+    assert m["ism_dominates"] is False
+    assert m["ism_margin"] == pytest.approx(-0.02)  # U_max - (W + |(GB)^-1 G B_perp| w_u)
+    assert m["gamma_deficit"] > 0 and m["gamma_chattering"] > 0
+
+
+@pytest.mark.slow
+def test_guarantee_on_the_full_grid():
+    cart = plan([n for n in FILES if FILES[n] == "cart"], starts_per_file=200, duration=3.0)
+    two = plan([n for n in FILES if FILES[n] == "two"], starts_per_file=40, duration=3.0, seed=1)
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        rows = list(pool.map(one_run, cart + two, chunksize=8))
+    assert len({r["run"][3].__repr__() for r in rows if r["run"][0] == "cart_ism_mpc"}) >= 200
+    check(rows)
