@@ -333,8 +333,9 @@ def test_search_reports_the_worst_case_with_its_command(tmp_path, capsys):
 
 
 @pytest.mark.slow
-def test_a_thousand_in_assumption_runs_violate_nothing(tmp_path):
-    argv = ["cart_ism_mpc", "--runs", "1000", "--seed", "0",
+@pytest.mark.parametrize("name", ["cart_ism_mpc", "cart_multirate", "cart_event_triggered"])
+def test_a_thousand_in_assumption_runs_violate_nothing(tmp_path, name):
+    argv = [name, "--runs", "1000", "--seed", "0",
             "--vary", "sim.x0[0]=uniform(-2.4,-2.0)", "--vary", "sim.x0[1]=uniform(1.5,1.9)",
             "--vary", "disturbance.matched_amplitude=uniform(0,1)",
             "--fail-on-violation", "--out", str(tmp_path / "k")]  # fmt: skip
