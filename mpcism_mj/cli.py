@@ -165,12 +165,12 @@ def _on_signal(signum: int, _frame: object) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    args = _parser().parse_args(argv)
     previous = {}
     for sig in (signal.SIGTERM, signal.SIGHUP):
         with contextlib.suppress(ValueError):  # not the main thread: leave signals alone
             previous[sig] = signal.signal(sig, _on_signal)
     try:
+        args = _parser().parse_args(argv)
         from mpcism_mj.running import campaign
 
         handlers = {"compare": _compare, "reproduce": _reproduce, "run": _run,

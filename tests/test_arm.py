@@ -279,6 +279,7 @@ def test_the_input_fields_are_torques_and_add_up():
     np.testing.assert_allclose(tr["v_mpc"] + tr["v_ism"], tr["v"], atol=1e-12)
 
 
+@pytest.mark.slow  # in CI (-m slow), out of the default suite for its time
 def test_the_run_prints_and_writes_the_arm_metrics(tmp_path, capsys):
     out = tmp_path / "run"
     assert (
@@ -460,6 +461,7 @@ def test_compare_runs_the_manipulator_stacks(tmp_path):
     assert paths[2].stat().st_size > 20_000
 
 
+@pytest.mark.slow  # in CI (-m slow), out of the default suite for its time
 def test_the_video_replays_the_run_with_the_reference(tmp_path):
     from mpcism_mj.running import video
 

@@ -136,10 +136,11 @@ def test_local_campaign_writes_the_table_summary_and_provenance(local):
 # -- (b) Dask -------------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # in CI (-m slow), out of the default suite for its time
 def test_dask_cluster_gives_the_same_table(local, tmp_path):
     distributed = pytest.importorskip("distributed")
     with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
-                                  dashboard_address=None) as cluster:  # fmt: skip
+                                  dashboard_address=":0") as cluster:  # fmt: skip
         argv = [*SMALL, "--scheduler", cluster.scheduler_address, "--out", str(tmp_path / "d")]
         assert run_campaign(argv) == 0
     meta = json.loads((tmp_path / "d" / "campaign.json").read_text())
@@ -183,6 +184,7 @@ def _signal_after_runs(folder: Path, signum: int, count: int = 2) -> threading.T
     return thread
 
 
+@pytest.mark.slow  # in CI (-m slow), out of the default suite for its time
 def test_sigint_keeps_the_finished_runs_and_resume_runs_each_missing_one_once(tmp_path, capsys):
     out = tmp_path / "killed"
     killer = _signal_after_runs(out, signal.SIGINT)
@@ -305,6 +307,7 @@ def test_monitor_alarms_reach_the_table_and_only_violations_fail(tmp_path, capsy
 # -- (f) search -----------------------------------------------------------------------------
 
 
+@pytest.mark.slow  # in CI (-m slow), out of the default suite for its time
 def test_search_reports_the_worst_case_with_its_command(tmp_path, capsys):
     out = tmp_path / "search"
     argv = ["cart_ism_mpc", "--runs", "8", *SHORT, "--vary", "sim.x0[0]=uniform(-2.5,2.5)",

@@ -128,6 +128,7 @@ def test_non_empty_out_folder_is_refused(tmp_path, capsys):
     assert [p.name for p in tmp_path.iterdir()] == ["keep.txt"]
 
 
+@pytest.mark.slow  # in CI (-m slow), out of the default suite for its time
 def test_console_script_exit_status_and_no_traceback(tmp_path):
     out = tmp_path / "run"
     proc = subprocess.run(

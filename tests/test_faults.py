@@ -3,9 +3,11 @@ contract's exit code (2 bad input, 1 internal failure), nothing half-written, no
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
+import threading
 import time
 
 import pytest
@@ -65,10 +67,26 @@ def test_a_run_that_cannot_fit_in_memory_is_refused(tmp_path, capsys, duration):
     assert list(tmp_path.iterdir()) == []
 
 
-def _wait_for_run(proc, seconds=60.0):
-    """Let the child get into its simulation loop."""
-    time.sleep(min(seconds, 2.5))
-    assert proc.poll() is None, proc.communicate()
+def _wait_for_run(proc, seconds=120.0) -> list[str]:
+    """Wait until the child is in its simulation loop: its progress bar (``--progress``)
+    shows on stderr after one second of the loop. Returns the stderr read so far."""
+    seen: list[str] = []
+
+    def read():
+        while True:
+            chunk = proc.stderr.read(1)
+            if not chunk:
+                return
+            seen.append(chunk)
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    deadline = time.monotonic() + seconds
+    while "%|" not in "".join(seen) and time.monotonic() < deadline:
+        assert proc.poll() is None, "".join(seen)
+        time.sleep(0.05)
+    assert "%|" in "".join(seen), "the run never reached its loop"
+    return seen
 
 
 @pytest.mark.parametrize(
@@ -79,15 +97,22 @@ def _wait_for_run(proc, seconds=60.0):
 def test_a_signal_leaves_nothing_half_written_and_one_line(tmp_path, sig):
     proc = subprocess.Popen(
         [sys.executable, "-m", "mpcism_mj", "run", "cart_ism_mpc", "--out", str(tmp_path / "r"),
-         "--quiet", "--set", "sim.duration=600"],
-        cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+         "--progress", "--set", "sim.duration=600"],
+        cwd=tmp_path, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
     )  # fmt: skip
-    _wait_for_run(proc)
+    seen = _wait_for_run(proc)
     proc.send_signal(sig)
-    _, err = proc.communicate(timeout=60)
+    proc.wait(timeout=60)
+    time.sleep(0.2)  # the reader thread takes the last bytes
+    err = "".join(seen)
     assert proc.returncode in (128 + sig, 130)
-    lines = [line for line in err.splitlines() if not line.startswith("warning: ")]
-    assert "Traceback" not in err and len(lines) == 1, err  # the run's own warnings aside
+    without_bar = re.sub(r"[ \t]*\d+%\|[^\]]*\]", "", err.replace("\r", "\n"))
+    lines = [
+        line for line in without_bar.splitlines()
+        if line.strip() and not line.startswith("warning: ")
+    ]  # fmt: skip  # the run's own warnings and the progress bar aside
+    assert "Traceback" not in err and len(lines) == 1, err
+    assert lines[0].startswith("mpcism-mj: ")
     assert list(tmp_path.iterdir()) == []  # no run folder, no .partial folder
 
 

@@ -98,7 +98,10 @@ def plan(names, starts_per_file: int, duration: float, seed: int = 0):
     return jobs
 
 
-@pytest.mark.parametrize("name", list(FILES))
+@pytest.mark.parametrize(
+    "name",
+    [pytest.param(n, marks=pytest.mark.slow) if n.startswith("two") else n for n in FILES],
+)  # the two-cart plant's coarse grid runs with -m slow (CI), for the default suite's time
 def test_guarantee_on_a_coarse_grid(name):
     rows = [one_run(job) for job in plan([name], starts_per_file=2, duration=2.0)]
     assert len(rows) >= 8

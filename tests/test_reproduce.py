@@ -8,6 +8,7 @@ from mpcism_mj.cli import main
 from mpcism_mj.reproduce import PAPER, min_x_rms
 
 
+@pytest.mark.slow  # in CI (-m slow), out of the default suite for its time
 def test_reproduce_table1_writes_both_runs_the_table_and_the_figures(tmp_path, capsys):
     out = tmp_path / "t1"
     assert main(["reproduce", "table1", "--out", str(out), "--quiet"]) == 0

@@ -74,6 +74,7 @@ def test_a_diverging_plant_is_reported_and_stops_before_mujocos_reset(tmp_path, 
     assert not (tmp_path / "MUJOCO_LOG.TXT").exists()  # MuJoCo's warning was captured
 
 
+@pytest.mark.slow  # in CI (-m slow), out of the default suite for its time
 def test_reproduce_with_a_sweep_that_fails_late_writes_nothing(tmp_path, capsys):
     # network.delay = 'uniform' is valid for Table 1 but not for the sweep that sets a fixed
     # 20 ms delay: the error must come before anything is on disk.

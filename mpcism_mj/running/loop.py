@@ -116,25 +116,27 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
     chunk = max(1, n_steps // 100)
     seen = 0  # MuJoCo messages already looked at
     start = time.perf_counter()
-    for i in range(rows):
-        x = tx[i]  # the trace's row: the plant is read straight into it
-        plant.read(x)
-        u = ctrl.step(i, x)
-        tu[i] = u
-        if i < n_steps:
-            plant.step(u)
-            if len(messages) > seen:  # MuJoCo said something during this step
-                seen = len(messages)
-                reason = _bad_state(stack, messages)
-                if reason is not None:
-                    status = f"diverged before t = {(i + 1) * sched.dt:.4f} s: MuJoCo: {reason}"
-                    samples = i + 1  # the state after this step is MuJoCo's reset: drop it
-                    break
-        if show and i % chunk == 0:
-            bar.n = i
-            bar.refresh()
+    try:  # a signal or an error inside the loop: the bar is cleared before anything is said
+        for i in range(rows):
+            x = tx[i]  # the trace's row: the plant is read straight into it
+            plant.read(x)
+            u = ctrl.step(i, x)
+            tu[i] = u
+            if i < n_steps:
+                plant.step(u)
+                if len(messages) > seen:  # MuJoCo said something during this step
+                    seen = len(messages)
+                    reason = _bad_state(stack, messages)
+                    if reason is not None:
+                        status = f"diverged before t = {(i + 1) * sched.dt:.4f} s: MuJoCo: {reason}"
+                        samples = i + 1  # the state after this step is MuJoCo's reset: drop it
+                        break
+            if show and i % chunk == 0:
+                bar.n = i
+                bar.refresh()
+    finally:
+        bar.close()
     wall = time.perf_counter() - start
-    bar.close()
     ctrl.finish(samples)
     if samples < rows:
         trace = {k: v[:samples] for k, v in trace.items()}
