@@ -160,6 +160,7 @@ def test_ism_umax_caps_every_allocation_level():
     assert [lv.design.u_bounds[0, 1] for lv in stack.controller.mpc.levels] == [1.0, 1.0, 1.5]
 
 
+@pytest.mark.slow  # the seeded regression campaigns (tests/test_regression.py) cover it
 @pytest.mark.parametrize("seed", range(3, 11))
 def test_multirate_holds_constraints_and_its_residual_bound_over_more_seeds(seed):
     _, _, m = run("cart_multirate", [f"sim.seed={seed}"])

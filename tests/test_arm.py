@@ -225,6 +225,7 @@ def test_a_payload_heavier_than_the_design_bound_is_reported_not_hidden():
     assert nominal["mpc_residual_periods_above"] == 0
 
 
+@pytest.mark.slow  # the seeded regression campaigns (tests/test_regression.py) cover it
 @pytest.mark.parametrize("name", FILES)
 def test_every_arm_file_holds_its_limits(name):
     _, result, m = run(name)

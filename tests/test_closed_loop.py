@@ -19,6 +19,7 @@ def test_paper_run_holds_constraints_and_counts_51_updates():
     assert m["x_rms"] > 0 and m["sigma_rms"] < 1e-2
 
 
+@pytest.mark.slow  # the seeded regression campaigns (tests/test_regression.py) cover it
 @pytest.mark.parametrize("seed", range(1, 11))
 def test_constraints_hold_over_other_seeds(seed):
     _, _, m = run("cart_ism_mpc", [f"sim.seed={seed}"])

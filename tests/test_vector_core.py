@@ -13,6 +13,7 @@ from tests.conftest import DATA
 TWO_CARTS = ("two_carts_ism_mpc", "two_carts_multirate", "two_carts_event_triggered")
 
 
+@pytest.mark.slow  # the seeded regression campaigns (tests/test_regression.py) cover it
 @pytest.mark.parametrize("seed", range(10))
 @pytest.mark.parametrize("name", TWO_CARTS)
 def test_the_two_input_plant_holds_its_constraints_under_every_scheme(name, seed):
