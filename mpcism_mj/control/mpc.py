@@ -104,26 +104,13 @@ def maximal_admissible_set(
 ) -> tuple[np.ndarray, np.ndarray]:
     """Maximal output-admissible set {x : H A_K^i x <= h, i >= 0} (Gilbert & Tan 1991).
 
-    Adds the rows H A_K^t until none can be violated on the current set (an LP per row).
-    Returns (H_f (p, n), h_f (p,)). Raises ConfigError if it does not terminate.
+    Adds the rows H A_K^t until none can be violated on the current set (an LP per row):
+    the robust set of ``control.guarantees`` without a margin (rho = 0). Returns
+    (H_f (p, n), h_f (p,)). Raises ConfigError if it does not terminate.
     """
-    rows, rhs = [H], [h]
-    power = np.eye(A_K.shape[0])
-    for _ in range(max_steps):
-        power = power @ A_K
-        cand = H @ power
-        G, g = np.vstack(rows), np.concatenate(rhs)
-        redundant = True
-        for a, b in zip(cand, h, strict=True):
-            res = scipy.optimize.linprog(-a, A_ub=G, b_ub=g, bounds=(None, None), method="highs")
-            if res.status != 0 or -res.fun > b + 1e-9:
-                redundant = False
-                break
-        if redundant:
-            return G, g
-        rows.append(cand)
-        rhs.append(h)
-    raise ConfigError(f"terminal set: no finite determination within {max_steps} steps")
+    from mpcism_mj.control.guarantees import robust_admissible_set
+
+    return robust_admissible_set(A_K, H, h, 0.0, max_steps)
 
 
 def ellipsoid_level(P: np.ndarray, H: np.ndarray, h: np.ndarray) -> float:

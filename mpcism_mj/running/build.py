@@ -24,7 +24,7 @@ from mpcism_mj.control.base import Controller, SimpleController
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal import NominalModel
-from mpcism_mj.plant.disturbances import Disturbance, WorstMargin, from_section
+from mpcism_mj.plant.disturbances import Disturbance, WorstMargin, _per_channel, from_section
 from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco, model_info
 from mpcism_mj.plant.mujoco_plant import Plant, add_payload
 from mpcism_mj.registry import SCHEMES
@@ -35,16 +35,6 @@ from mpcism_mj.schemes.common import Parts
 
 # Beyond this many trace samples (about 1 GB of trace for the cart) a run is refused.
 MAX_SAMPLES = 20_000_000
-
-
-def _per_channel(key: str, values: tuple[float, ...], size: int, what: str) -> np.ndarray:
-    if len(values) == 1:
-        return np.full(size, values[0])
-    if len(values) != size:
-        raise ConfigError(
-            f"{key} must have 1 or {size} entries (one per {what}), got {len(values)}"
-        )
-    return np.array(values, dtype=float)
 
 
 def state_bounds(config: Config, info: ModelInfo) -> np.ndarray:
