@@ -4,9 +4,11 @@ Stepped once per physics step: the MPC runs every ``mpc_every`` steps, the ISM e
 ``ism_every`` steps. Trace fields it writes: ``u_mpc`` (rows, m) held over each MPC period,
 ``u_ism`` and ``sigma`` (rows, m) when the ISM is on, ``update`` (1 at an MPC instant) and
 ``x_nom``, the nominal trajectory the ISM enforces: the nominal model (2) driven by u_MPC
-from x(t0), never reset. ``monitor`` compares, at each MPC instant, the measured state with
+from x(t0) (never reset in the nominal design; see below). ``monitor`` compares, at each MPC instant, the measured state with
 the one-period nominal prediction from the previous instant (the residual the
-tightening's gamma is meant to bound).
+tightening's gamma is meant to bound). With the robust design's realignment (phi <- G x at
+every MPC instant) ``x_nom`` restarts from the measured x there as well: the nominal the
+ISM enforces over each period.
 """
 
 from __future__ import annotations
@@ -133,6 +135,9 @@ class HierarchicalController(Controller):
             self._x_pred = d.A_d @ x + d.B_d[:, 0] * self._u_mpc0
         else:
             self._x_pred = d.A_d @ x + d.B_d @ self.u_mpc
+        if self.realign and self.ism is not None:
+            # Sigma restarts from x at this instant: so does the nominal it enforces
+            self._x_nom = x.copy()
         block = self.nominal.block(self._x_nom, self.u_mpc, every)
         rows = self.trace["x_nom"][i : i + every]
         rows[:] = block[: len(rows)]
