@@ -4,8 +4,9 @@ Stepped once per physics step: the MPC runs every ``mpc_every`` steps, the ISM e
 ``ism_every`` steps. Trace fields it writes: ``u_mpc`` (rows, m) held over each MPC period,
 ``u_ism`` and ``sigma`` (rows, m) when the ISM is on, ``update`` (1 at an MPC instant) and
 ``x_nom``, the nominal trajectory the ISM enforces: the nominal model (2) driven by u_MPC
-from x(t0) (never reset in the nominal design; see below). ``monitor`` compares, at each MPC instant, the measured state with
-the one-period nominal prediction from the previous instant (the residual the
+from x(t0) (never reset in the nominal design; see below). ``monitor`` compares, at each
+MPC instant, the measured state with the one-period nominal prediction from the previous
+instant (the residual the
 tightening's gamma is meant to bound). With the robust design's realignment (phi <- G x at
 every MPC instant) ``x_nom`` restarts from the measured x there as well: the nominal the
 ISM enforces over each period.
