@@ -419,6 +419,16 @@ class LinearMPC:
             self._maps[key] = (A0.ravel(order="F").copy(), B0.ravel(order="F").copy())
         self._A0[:], self._B0[:] = self._maps[key]
 
+    def input_inverse(self, first_period: float | None = None) -> np.ndarray:
+        """B^+ (m, n) of the map over ``first_period`` (default: T), cached: the reference
+        window needs it at every MPC instant (``schemes.common.reference_window``)."""
+        period = self.design.period if first_period is None else first_period
+        key = round(period * 1e12)
+        cache = self.__dict__.setdefault("_pinv", {})
+        if key not in cache:
+            cache[key] = np.linalg.pinv(self.first_step_map(period)[1])
+        return cache[key]
+
     def first_step_map(self, first_period: float) -> tuple[np.ndarray, np.ndarray]:
         """(A_0 (n, n), B_0 (n, m)): the nominal map over the first interval (cached)."""
         self._set_first_step(first_period)

@@ -211,10 +211,9 @@ def reference_window(
     N, T = d.horizon, d.period
     times = t0 + np.concatenate([[0.0], first_period + T * np.arange(N)])
     r = parts.reference.states(times)
-    A0, B0 = mpc.first_step_map(first_period)
+    A0 = mpc.first_step_map(first_period)[0]
     v = np.empty((N, d.B_d.shape[1]))
-    v[0] = np.linalg.lstsq(B0, r[1] - A0 @ r[0], rcond=None)[0]
+    v[0] = mpc.input_inverse(first_period) @ (r[1] - A0 @ r[0])
     if N > 1:
-        pinv = np.linalg.pinv(d.B_d)
-        v[1:] = (r[2:] - r[1:-1] @ d.A_d.T) @ pinv.T
+        v[1:] = (r[2:] - r[1:-1] @ d.A_d.T) @ mpc.input_inverse().T
     return r, v
