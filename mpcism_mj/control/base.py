@@ -149,6 +149,11 @@ def mpc_design_metrics(design) -> dict[str, Any]:
         "terminal_polytope_rows": int(design.terminal_H.shape[0]),
         "K": design.K.tolist(),
         "P": design.P.tolist(),
+        **(
+            {"tightening_radii_aux_sup": float(design.aux_radii.max())}
+            if design.aux_radii.size
+            else {}
+        ),
     }
 
 

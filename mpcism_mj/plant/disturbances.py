@@ -196,24 +196,32 @@ class UnmatchedNoise(Disturbance):
             self._qpos[:] += self.steps[i]
 
 
+class _FromSection(Disturbance):
+    """A shipped kind: built from the ``[disturbance]`` section, W read per input on bind."""
+
+    def __init__(self, section: Any) -> None:
+        self.section = section
+
+    def _amplitude(self, plant: Plant) -> np.ndarray:
+        """``disturbance.matched_amplitude`` (m,): one value for every input or one per input."""
+        return _per_channel("disturbance.matched_amplitude", self.section.matched_amplitude,
+                            plant.nu, "input")  # fmt: skip
+
+
 def _driven_dofs(S: np.ndarray) -> np.ndarray:
     """The dof each input drives (a plain motor drives one joint)."""
     return np.array([int(np.flatnonzero(S[:, j])[0]) for j in range(S.shape[1])])
 
 
 @DISTURBANCES.add("paper")
-class SineOfVelocity(Disturbance):
+class SineOfVelocity(_FromSection):
     """w_m_j = W_j sin(v_j): the paper's W_m sin(x2) of (31), per input channel."""
 
     name = "paper"
 
-    def __init__(self, section: Any) -> None:
-        self.section = section
-
     def bind(self, plant: Plant) -> None:
         super().bind(plant)
-        self.W = _per_channel("disturbance.matched_amplitude", self.section.matched_amplitude,
-                              plant.nu, "input")  # fmt: skip
+        self.W = self._amplitude(plant)
         self.dofs = _driven_dofs(plant.S)
         self.gain = plant.S[self.dofs, np.arange(plant.nu)]
         d = plant.data
@@ -237,18 +245,14 @@ class SineOfVelocity(Disturbance):
 
 
 @DISTURBANCES.add("constant")
-class ConstantForce(Disturbance):
+class ConstantForce(_FromSection):
     """w_m = W, constant over the run."""
 
     name = "constant"
 
-    def __init__(self, section: Any) -> None:
-        self.section = section
-
     def bind(self, plant: Plant) -> None:
         super().bind(plant)
-        self.W = _per_channel("disturbance.matched_amplitude", self.section.matched_amplitude,
-                              plant.nu, "input")  # fmt: skip
+        self.W = self._amplitude(plant)
 
     def bounds(self) -> Bounds:
         return Bounds(np.abs(self.W), np.zeros(self.plant.nq), np.zeros(self.plant.nu),
@@ -267,13 +271,10 @@ class ConstantForce(Disturbance):
 
 
 @DISTURBANCES.add("friction")
-class CoulombFriction(Disturbance):
+class CoulombFriction(_FromSection):
     """MuJoCo's own Coulomb friction (``frictionloss``) on the joints the inputs drive."""
 
     name = "friction"
-
-    def __init__(self, section: Any) -> None:
-        self.section = section
 
     def bind(self, plant: Plant) -> None:
         super().bind(plant)
@@ -308,18 +309,14 @@ class CoulombFriction(Disturbance):
         return forces[:, self.dofs] / p.S[self.dofs, np.arange(p.nu)]
 
 
-class _Adversary(Disturbance):
+class _Adversary(_FromSection):
     """Shared by the adversarial kinds: w_m and w_u at their declared bounds, a direction
     chosen per step by ``_directions`` (m,) and (nq,) in {-1, +1}, applied as a matched
     generalized force S w_m before the step and as a position rate after it."""
 
-    def __init__(self, section: Any) -> None:
-        self.section = section
-
     def bind(self, plant: Plant) -> None:
         super().bind(plant)
-        self.W = _per_channel("disturbance.matched_amplitude", self.section.matched_amplitude,
-                              plant.nu, "input")  # fmt: skip
+        self.W = self._amplitude(plant)
         self.w_u = _per_channel("disturbance.unmatched_bound", self.section.unmatched_bound,
                                 plant.nq, "position")  # fmt: skip
         self.dofs = _driven_dofs(plant.S)

@@ -13,6 +13,7 @@ from pathlib import Path
 import numpy as np
 
 from mpcism_mj.config import Config
+from mpcism_mj.control.base import mpc_design_metrics
 from mpcism_mj.control.guarantees import ISMResidual, ism_residual, open_loop_residual
 from mpcism_mj.control.ism import ContinuousISM, sliding_rows
 from mpcism_mj.control.mpc import LinearMPC, design_mpc, residual_bound
@@ -115,6 +116,23 @@ def guarantee_metrics(residual) -> dict:
         "gamma_chattering": residual.chattering,
         "gamma_integration": residual.integration,
     }
+
+
+def attach_guarantee(controller, config: Config, parts: Parts):
+    """The robust design's residual bound (reported) and phi's realignment, on a controller
+    of the continuous ISM (periodic and event-triggered schemes); returns the controller."""
+    if config.mpc.design == "robust":
+        controller.guarantee = ism_guarantee(config, parts, parts.schedule.mpc_period)
+        controller.realign = config.ism.realign
+    return controller
+
+
+def design_metrics_with_guarantee(controller) -> dict:
+    """The MPC design's metrics, and the robust design's residual bound when there is one."""
+    out = mpc_design_metrics(controller.supervisor.mpc.design)
+    if controller.guarantee is not None:
+        out.update(guarantee_metrics(controller.guarantee))
+    return out
 
 
 def warn_if_not_dominating(residual, names: tuple[str, ...]) -> None:

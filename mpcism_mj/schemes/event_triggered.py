@@ -51,7 +51,7 @@ from __future__ import annotations
 import numpy as np
 
 from mpcism_mj.config import Config
-from mpcism_mj.control.base import Controller, MPCSupervisor, mpc_design_metrics
+from mpcism_mj.control.base import Controller, MPCSupervisor
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.control.monitor import PeriodMonitor
 from mpcism_mj.control.mpc import LinearMPC
@@ -61,8 +61,8 @@ from mpcism_mj.registry import SCHEMES
 from mpcism_mj.running.rates import Schedule, ratio
 from mpcism_mj.schemes.common import (
     Parts,
-    guarantee_metrics,
-    ism_guarantee,
+    attach_guarantee,
+    design_metrics_with_guarantee,
     mpc_and_ism,
     reference_window,
     warn_if_not_dominating,
@@ -589,13 +589,7 @@ class EventTriggeredController(Controller):
         }
 
     def design_metrics(self) -> dict:
-        d = self.supervisor.mpc.design
-        out = mpc_design_metrics(d)
-        if d.aux_radii.size:
-            out["tightening_radii_aux_sup"] = float(d.aux_radii.max())
-        if self.guarantee is not None:
-            out.update(guarantee_metrics(self.guarantee))
-        return out
+        return design_metrics_with_guarantee(self)
 
     @property
     def solve_us(self) -> list[float]:
@@ -644,7 +638,4 @@ def build_event_triggered(config: Config, parts: Parts) -> EventTriggeredControl
         mpc, ism, schedule, sensor, links[0], links[1], parts.u_bounds, trig.nominal_input,
         parts,
     )  # fmt: skip
-    if config.mpc.design == "robust":
-        controller.guarantee = ism_guarantee(config, parts, schedule.mpc_period)
-        controller.realign = config.ism.realign
-    return controller
+    return attach_guarantee(controller, config, parts)

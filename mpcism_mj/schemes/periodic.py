@@ -20,7 +20,6 @@ from mpcism_mj.control.base import (
     Controller,
     MPCSupervisor,
     NominalPropagator,
-    mpc_design_metrics,
 )
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.control.monitor import PeriodMonitor
@@ -29,8 +28,8 @@ from mpcism_mj.registry import SCHEMES
 from mpcism_mj.running.rates import Schedule
 from mpcism_mj.schemes.common import (
     Parts,
-    guarantee_metrics,
-    ism_guarantee,
+    attach_guarantee,
+    design_metrics_with_guarantee,
     mpc_and_ism,
     reference_window,
     warn_if_not_dominating,
@@ -149,10 +148,7 @@ class HierarchicalController(Controller):
         return {"n_up": self.n_up, **self.supervisor.counters(), **self.monitor.counters()}
 
     def design_metrics(self) -> dict:
-        out = mpc_design_metrics(self.supervisor.mpc.design)
-        if self.guarantee is not None:
-            out.update(guarantee_metrics(self.guarantee))
-        return out
+        return design_metrics_with_guarantee(self)
 
     @property
     def solve_us(self) -> list[float]:
@@ -164,7 +160,4 @@ def build_ism_mpc(config, parts: Parts) -> HierarchicalController:
     """Sec. 4: periodic robust MPC + continuous ISM."""
     mpc, ism = mpc_and_ism(config, parts)
     controller = HierarchicalController(mpc, ism, parts.schedule, parts.nominal.n, parts)
-    if config.mpc.design == "robust":
-        controller.guarantee = ism_guarantee(config, parts, parts.schedule.mpc_period)
-        controller.realign = config.ism.realign
-    return controller
+    return attach_guarantee(controller, config, parts)
