@@ -8,7 +8,10 @@ decouples the channels and pushes Sigma towards 0 whatever the sign of G B; G B 
 invertible.
 
 One input (the cart) is the hot path of every run: it is computed in Python floats and
-written into the (1,) output arrays, bit for bit the arithmetic of the scalar law.
+written into the (1,) output arrays, bit for bit the arithmetic of the scalar law. Decoupled
+channels (G B and so (G B)^-1 diagonal, as the arm's joints behind the inverse dynamics with
+G = B') are computed the same way, one channel at a time: the general NumPy path's values,
+whose matrix products then only add exact zeros.
 """
 
 from __future__ import annotations
@@ -92,6 +95,24 @@ class ContinuousISM:
             self._s_phi = 0.0
             self._s_u = 0.0
         self.last_sigma = 0.0
+        self._decoupled = m > 1 and _is_diagonal(self._scale) and _is_diagonal(self._phi_input)
+        if self._decoupled:  # per channel: (G B)^-1 (with delta), U_max, period G B
+            self._channels = list(
+                zip(
+                    np.diag(self._scale).tolist(),
+                    self.Umax.tolist(),
+                    np.diag(self._phi_input).tolist(),
+                    strict=True,
+                )
+            )
+            self._d_phi = [0.0] * m
+            self._d_u = [0.0] * m
+        self.last_sigmas = [0.0] * m
+
+    @property
+    def decoupled(self) -> bool:
+        """Whether ``update_floats`` applies: more than one input and G B diagonal."""
+        return self._decoupled
 
     def reset(self, x0: np.ndarray) -> None:
         """phi(t0) = G x(t0), hence Sigma(t0) = 0 (12)."""
@@ -102,7 +123,11 @@ class ContinuousISM:
         if self._scalar:
             self._s_phi = float(self.G[0].dot(x0))
             self._s_u = 0.0
+        if self._decoupled:
+            self._d_phi = self.phi.tolist()
+            self._d_u = [0.0] * self.m
         self.last_sigma = 0.0
+        self.last_sigmas = [0.0] * self.m
 
     def update_float(self, x: np.ndarray, u_mpc: float) -> float:
         """One input: ``update`` in Python floats (the hot path of every cart run); returns
@@ -128,6 +153,37 @@ class ContinuousISM:
             self._s_phi += phi_rate + self._s_phi_input * u_mpc
         return u
 
+    def update_floats(self, x: np.ndarray, u_mpc: list[float]) -> list[float]:
+        """Decoupled channels: ``update`` in Python floats, channel by channel, with the held
+        u_MPC as m floats; returns u_ISM as a new list of m floats and leaves Sigma in
+        ``last_sigmas`` (a new list too: the caller may keep both)."""
+        rows = self._rows.dot(x).tolist()
+        m, variant, alpha = self.m, self.variant, self.alpha
+        phi, previous = self._d_phi, self._d_u
+        realign = self._realign_next
+        self._realign_next = False
+        sigmas, us = [], []
+        for j, (scale, U, phi_input) in enumerate(self._channels):
+            Gx = rows[j]
+            sigma = Gx - phi[j]
+            z = sigma * scale
+            if variant == "sign":
+                u = -U if z > 0.0 else (U if z < 0.0 else 0.0)
+            elif variant == "boundary":
+                u = -U * (1.0 if z > 1.0 else (-1.0 if z < -1.0 else z))
+            else:
+                switching = -U if z > 0.0 else (U if z < 0.0 else 0.0)
+                u = previous[j] + alpha * (switching - previous[j])
+            sigmas.append(sigma)
+            us.append(u)
+            if realign:  # (G x + period G A x) + period G B u_MPC, as the NumPy path sums it
+                phi[j] = Gx + rows[m + j] + phi_input * u_mpc[j]
+            else:
+                phi[j] += rows[m + j] + phi_input * u_mpc[j]
+        self._d_u = us
+        self.last_sigmas = sigmas
+        return us
+
     def realign(self, x: np.ndarray) -> None:
         """An MPC instant of the robust design: phi <- G x, so that Sigma restarts from 0 at
         the measured state the MPC plans from. Without it, Sigma keeps the memory of earlier
@@ -146,6 +202,10 @@ class ContinuousISM:
             self.sigma[0] = self.last_sigma  # set by update_float
             self.u_ism[0] = self.update_float(x, float(u_mpc[0]))
             self.sigma[0] = self.last_sigma
+            return self.u_ism
+        if self._decoupled:
+            self.u_ism[:] = self.update_floats(x, u_mpc.tolist())
+            self.sigma[:] = self.last_sigmas
             return self.u_ism
         rows = self._rows @ x
         m = self.m
@@ -170,4 +230,11 @@ class ContinuousISM:
     @property
     def phi_now(self) -> np.ndarray:
         """phi (m,) after the last update."""
-        return np.array([self._s_phi]) if self._scalar else self.phi.copy()
+        if self._scalar:
+            return np.array([self._s_phi])
+        return np.array(self._d_phi) if self._decoupled else self.phi.copy()
+
+
+def _is_diagonal(M: np.ndarray) -> bool:
+    """Whether the square M has exact zeros off its diagonal."""
+    return not np.any(M - np.diag(np.diag(M)))

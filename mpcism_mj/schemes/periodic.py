@@ -61,6 +61,8 @@ class HierarchicalController(Controller):
         self._x_nom = np.zeros(n)
         self._x_pred = np.zeros(n)  # nominal x(t_{k+1}) predicted at t_k
         self._scalar = self.m == 1
+        self._decoupled = ism is not None and ism.decoupled  # more inputs, in floats
+        self._u_mpc_list = [0.0] * self.m
         self.guarantee = None  # the robust design's residual bound and its parts
         self.realign = False  # phi <- G x at every MPC instant (the robust design)
 
@@ -81,8 +83,11 @@ class HierarchicalController(Controller):
         self._tui, self._ts = trace.get("u_ism"), trace.get("sigma")
         self._u[:] = 0.0
         self._u_ism0 = self._sigma0 = 0.0
-        self._ui_list: list[float] = []  # one input: per-step records in floats (finish)
+        # Per-step records in floats, moved into the trace by ``finish``: one a step (one
+        # input) or m a step, flat (decoupled; floats, not lists, keep the collector idle).
+        self._ui_list: list[float] = []
         self._s_list: list[float] = []
+        self._ui = self._si = [0.0] * self.m
 
     def step(self, i: int, x: np.ndarray) -> np.ndarray:
         """Run what is due at physics step i for the measured x (n,); the command u (m,)."""
@@ -104,6 +109,16 @@ class HierarchicalController(Controller):
             self._s_list.append(self._sigma0)
             self._u[0] = self._u_mpc0 + self._u_ism0
             return self._u
+        if self._decoupled:  # floats per channel: the arm's hot path
+            if i % sched.ism_every == 0:
+                self._ui = ism.update_floats(x, self._u_mpc_list)
+                self._si = ism.last_sigmas
+            self._ui_list += self._ui
+            self._s_list += self._si
+            u = self._u
+            for j, (u_mpc, u_ism) in enumerate(zip(self._u_mpc_list, self._ui, strict=True)):
+                u[j] = u_mpc + u_ism
+            return u
         if i % sched.ism_every == 0:
             ism.update(x, self.u_mpc)
         self._tui[i] = ism.u_ism
@@ -112,10 +127,14 @@ class HierarchicalController(Controller):
         return self._u
 
     def finish(self, samples: int) -> None:
-        """One input: move the per-step float records into the trace."""
+        """One input or decoupled channels: move the per-step float records into the trace."""
         if self.ism is not None and self._scalar:
             self._tui[: len(self._ui_list), 0] = self._ui_list
             self._ts[: len(self._s_list), 0] = self._s_list
+        elif self._decoupled:
+            rows = len(self._ui_list) // self.m
+            self._tui[:rows] = np.reshape(self._ui_list, (rows, self.m))
+            self._ts[:rows] = np.reshape(self._s_list, (rows, self.m))
 
     def _mpc_instant(self, i: int, x: np.ndarray) -> None:
         every = self.schedule.mpc_every
@@ -134,6 +153,7 @@ class HierarchicalController(Controller):
             self._u_mpc0 = float(self.u_mpc[0])
             self._x_pred = d.A_d @ x + d.B_d[:, 0] * self._u_mpc0
         else:
+            self._u_mpc_list = self.u_mpc.tolist()
             self._x_pred = d.A_d @ x + d.B_d @ self.u_mpc
         if self.realign and self.ism is not None:
             # Sigma restarts from x at this instant: so does the nominal it enforces
