@@ -134,6 +134,9 @@ class MPCConfig:
     chattering and integration terms; the terminal set with the shifted-plan margin) or
     'nominal' (the design before: gamma from the unmatched bound on the positions only, the
     nominal terminal set; constraints then kept by margin, not by construction).
+    ``intersample`` (robust design): the box is tightened by the residual's sup over a period
+    plus the hold's excursion (T^2/8) sup |x''|, so the constraints hold between the sampling
+    instants too (docs/guarantees.md); false keeps them at the instants only.
     """
 
     horizon: int = 3
@@ -144,6 +147,7 @@ class MPCConfig:
     tighten: bool = True
     gamma: float = -1.0
     design: str = "robust"
+    intersample: bool = True
 
     def select_gamma(self, derived: Callable[[], float]) -> float:
         """gamma for the tightening: 0 without tightening, else ``gamma`` if >= 0, else the

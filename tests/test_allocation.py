@@ -84,15 +84,17 @@ def test_allocation_keeps_u_within_u_bar_and_the_mpc_feasible_on_the_paper_scena
 
 
 def test_an_infeasible_level_is_retried_with_less_ism(paper_stack):
-    stack = build(config.load("cart_multirate", ["allocation.table=[[0.0, 1.9], [2.9, 0.0]]",
+    # (U_ism = 0 would leave gamma 0.21 and, with the intersample margin, no robust terminal
+    # set: a level the build refuses; 0.5 keeps one.)
+    stack = build(config.load("cart_multirate", ["allocation.table=[[0.0, 1.9], [2.9, 0.5]]",
                                                  *THRESHOLD]))  # fmt: skip
     mpc = stack.controller.mpc
     x = np.array([-2.8, 0.5])  # |x| < 2.9: level 0, u_bar_MPC = 0.1 cannot hold x1 >= -3
     assert mpc.select(x) == 0
     solution = mpc.solve(x)
     assert mpc.used == 1 and mpc.retries == 1
-    assert mpc.design.u_bounds[0, 1] == 2.0
-    assert np.abs(solution.plan).max() <= 2.0 + 1e-9
+    assert mpc.design.u_bounds[0, 1] == 1.5
+    assert np.abs(solution.plan).max() <= 1.5 + 1e-9
 
 
 def test_monitor_flags_a_disturbance_beyond_the_design_bound():

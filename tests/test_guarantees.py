@@ -131,3 +131,52 @@ def test_guarantee_on_the_full_grid():
         rows = list(pool.map(one_run, cart + two, chunksize=8))
     assert len({r["run"][3].__repr__() for r in rows if r["run"][0] == "cart_ism_mpc"}) >= 200
     check(rows)
+
+
+def _gaps(A, B, period, x0s, us, points=601):
+    """Per state, the largest distance of the nominal x(tau) under the held u from the
+    segment joining its two end values, over the given starts: (n,)."""
+    from mpcism_mj.nominal.linear import zoh
+
+    taus = np.linspace(0.0, period, points)
+    maps = [zoh(A, B, float(t)) for t in taus]
+    worst = np.zeros(A.shape[0])
+    for x0, u in zip(x0s, us, strict=True):
+        path = np.array([Phi @ x0 + Gam @ u for Phi, Gam in maps])
+        s = (taus / period)[:, None]
+        chord = (1 - s) * path[0] + s * path[-1]
+        worst = np.maximum(worst, np.abs(path - chord).max(axis=0))
+    return worst
+
+
+@pytest.mark.parametrize("name", ["cart_ism_mpc", "two_carts_ism_mpc"])
+def test_the_intersample_margin_bounds_the_excursion_under_the_hold(name):
+    from mpcism_mj.control.guarantees import intersample_margin
+
+    stack = build(load_config(name, ["sim.duration=0.2"]))
+    d = stack.controller.supervisor.mpc.design
+    n, m = d.B_c.shape
+    x_max = np.max(np.abs(d.x_bounds), axis=1)
+    u_bar = np.max(np.abs(d.u_bounds), axis=1)
+    mu = intersample_margin(d.A_c, d.B_c, d.period, x_max, u_bar)
+    # Every corner of the (x_0, u) box (the gap is linear in them, so its extremes are
+    # there) and random points inside: the bound holds and is attained to within the grid.
+    corners = np.array(list(itertools.product(*[(-1.0, 1.0)] * (n + m))))
+    points = np.vstack([corners, np.random.default_rng(3).uniform(-1, 1, (100, n + m))])
+    worst = _gaps(d.A_c, d.B_c, d.period, points[:, :n] * x_max, points[:, n:] * u_bar)
+    assert np.all(worst <= mu), (worst, mu)
+    assert np.all(worst >= 0.98 * mu), (worst, mu)  # tight: not a loose bound
+    # The design is built on X less gamma + mu; x_0 itself must lie there.
+    assert np.allclose(d.x_margin, d.gamma + mu)
+    lo, hi = d.x_box(0)
+    assert np.allclose(hi, d.x_bounds[:, 1] - d.x_margin)
+    with pytest.raises(SolverError, match="intersample"):
+        stack.controller.supervisor.mpc.solve(hi + 1e-3 * (hi - lo))
+
+
+def test_intersample_false_keeps_the_design_at_the_sampling_instants():
+    on = build(load_config("cart_ism_mpc", ["sim.duration=0.2"])).controller.supervisor.mpc
+    off = build(load_config("cart_ism_mpc", ["sim.duration=0.2", "mpc.intersample=false"]))
+    off = off.controller.supervisor.mpc
+    assert off.design.x_margin.size == 0 and on.design.x_margin.size == 2
+    assert np.allclose(off.design.x_box(1)[1] - on.design.x_box(1)[1], on.design.x_margin)

@@ -56,6 +56,7 @@ import time
 from dataclasses import dataclass
 
 import numpy as np
+import scipy.linalg
 
 from mpcism_mj.control.mpc import LinearMPC, MPCDesign, MPCSolution, residual_bound
 from mpcism_mj.errors import SolverError
@@ -82,6 +83,17 @@ class ResidualBound:
     powers: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # ||(Pi A_d)^j||
     jumps: int = 0  # at most this many ISM steps per MPC period with a reversal of w_m
     jump: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # its size (m,)
+    lip_tau: float = 1.0  # max_{s <= tau} ||e^{A s}||_2
+    g_tau: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))  # (m,) g_T over tau
+
+    def gamma_sup(self, gamma: float, U_ism: np.ndarray) -> float:
+        """A bound of the residual at every instant of the period, not only at the ISM
+        instants, for the intersample margin: within an ISM step the deviation e_j at its
+        start grows by at most max_s ||e^{A s}|| and the held u_ISM (|u_ISM| <= U_ism) with
+        the matched force (|w_m| <= W) and w_u act unopposed, ``gamma`` the bound at the
+        instants: lip_tau gamma + g_tau (U_ism + W) + gamma_u + e_int."""
+        U = np.asarray(U_ism, dtype=float)
+        return self.lip_tau * gamma + _dot(self.g_tau, U + self.W) + self.gamma_u + self.e_int
 
     @property
     def estimate_error(self) -> float:
@@ -182,6 +194,9 @@ def residual_design(
         rate = np.abs(A_c) @ np.asarray(x_max) + np.abs(B_c) @ (u_bar + W)
     accel = float(np.linalg.norm(np.abs(A_c) @ rate))
     g_T = np.array([residual_bound(A_c, np.abs(B_c[:, j]), period) for j in range(m)])
+    g_tau = np.array([residual_bound(A_c, np.abs(B_c[:, j]), ism_period) for j in range(m)])
+    lip_tau = max(float(np.linalg.norm(scipy.linalg.expm(A_c * s), 2))
+                  for s in np.linspace(0.0, ism_period, 11))  # fmt: skip
     return ResidualBound(
         ism=ism, estimate=estimate, W=W, delta_m=delta_m, b=float(np.linalg.norm(B_d)),
         gamma_u=residual_bound(A_c, rate_u, ism_period), pi_norm=float(np.linalg.norm(Pi, 2)),
@@ -190,6 +205,7 @@ def residual_design(
         e_int=0.5 * ism_period * physics_dt * accel, e_int_T=0.5 * period * physics_dt * accel,
         powers=np.array(powers), jumps=int(jumps),
         jump=np.zeros(m) if jump is None else np.asarray(jump, dtype=float),
+        lip_tau=lip_tau, g_tau=g_tau,
     )  # fmt: skip
 
 

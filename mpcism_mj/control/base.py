@@ -154,6 +154,11 @@ def mpc_design_metrics(design) -> dict[str, Any]:
             if design.aux_radii.size
             else {}
         ),
+        **(
+            {"intersample_margin": [float(v) for v in design.x_margin]}
+            if design.x_margin.size
+            else {}
+        ),
     }
 
 

@@ -18,6 +18,13 @@
 * ``robust_admissible_set``: a terminal polytope X_f with the margin the shifted-plan
   argument needs: every z within rho = gamma L^{N-1} of X_f keeps the auxiliary law's
   input and the state constraints and is mapped into X_f (Kolmanovsky and Gilbert 1998).
+* ``intersample_margin``: what the state may do between two sampling instants under the
+  hold. Within a period each component of the nominal x_nom(tau) = e^{A tau} x_k +
+  Gamma(tau) u_k stays within mu of the segment joining its two end values (mu the largest
+  gap over the boxes, exact on a fine grid of tau, linear in (x_k, u_k)); the true state is
+  within the residual's sup over the period of x_nom. Moving every bound of the box in by
+  gamma_sup + mu keeps the true constraints at every instant (``docs/guarantees.md``,
+  section 3).
 """
 
 from __future__ import annotations
@@ -119,6 +126,40 @@ def open_loop_residual(
     v = np.abs(A) @ x_max + np.abs(B) @ (u_bar + W)
     integration = 0.5 * period * physics_dt * float(np.linalg.norm(np.abs(A) @ v))
     return residual_bound(A, rate, period) + integration
+
+
+def intersample_margin(
+    A: np.ndarray, B: np.ndarray, period: float, x_max: np.ndarray, u_bar: np.ndarray,
+    points: int = 201,
+) -> np.ndarray:  # fmt: skip
+    """mu (n,): how far the nominal x' = A x + B u under a held u may leave, between the two
+    ends of one period, the segment joining its end values, from any |x(0)| <= x_max (n,)
+    with |u| <= u_bar (m,).
+
+    The gap d(tau) = x(tau) - ((1 - tau/T) x(0) + tau/T x(T)) is linear in (x(0), u):
+    d(tau) = C(tau) [x(0); u], so its largest value over the boxes is |C(tau)| [x_max; u_bar]
+    exactly, taken on a grid of ``points`` instants. Between two grid points (spacing delta)
+    d lies below its larger grid value plus (delta^2 / 8) sup |x''|, x'' = A^2 x + A B u and
+    |x(tau)| <= max_tau |e^{A tau}| x_max + |Gamma(tau)| u_bar: that term is added.
+    """
+    from mpcism_mj.nominal.linear import zoh
+
+    x_max = np.asarray(x_max, dtype=float)
+    u_bar = np.asarray(u_bar, dtype=float)
+    n = A.shape[0]
+    taus = np.linspace(0.0, period, points)
+    maps = [zoh(A, B, float(tau)) for tau in taus]
+    Phi_T, Gam_T = maps[-1]
+    box = np.concatenate([x_max, u_bar])
+    gap, x_sup = np.zeros(n), x_max.copy()
+    for tau, (Phi, Gam) in zip(taus, maps, strict=True):
+        s = tau / period
+        C = np.hstack([Phi - (1 - s) * np.eye(n) - s * Phi_T, Gam - s * Gam_T])
+        gap = np.maximum(gap, np.abs(C) @ box)
+        x_sup = np.maximum(x_sup, np.abs(Phi) @ x_max + np.abs(Gam) @ u_bar)
+    accel = np.abs(A @ A) @ x_sup + np.abs(A @ B) @ u_bar
+    delta = period / (points - 1)
+    return gap + delta**2 / 8.0 * accel
 
 
 def robust_admissible_set(

@@ -62,10 +62,16 @@ class MPCDesign:
     terminal: str = "polytope"  # 'polytope' (QP), 'ellipsoid' (19) (NLP) or 'none'
     terminal_margin: float = 0.0  # rho = gamma L^{N-1} of the robust terminal set (0: nominal)
     aux_radii: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (30), k > N
+    # (n,) gamma_sup + mu: the intersample margin (``control.guarantees.intersample_margin``);
+    # the design is built on the box X' = X less this margin, and x_0 must lie in X'.
+    x_margin: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
     def x_box(self, k: int) -> tuple[np.ndarray, np.ndarray]:
-        """Tightened box X_k (15): (lo + r_k, hi - r_k), each (n,)."""
-        return self.x_bounds[:, 0] + self.radii[k], self.x_bounds[:, 1] - self.radii[k]
+        """Tightened box X_k (15) of X': (lo + margin + r_k, hi - margin - r_k), each (n,)."""
+        lo, hi = self.x_bounds[:, 0] + self.radii[k], self.x_bounds[:, 1] - self.radii[k]
+        if self.x_margin.size:
+            return lo + self.x_margin, hi - self.x_margin
+        return lo, hi
 
     def clip_input(self, u: np.ndarray) -> np.ndarray:
         """u (m,) clipped to the MPC's input bounds."""
@@ -132,6 +138,7 @@ def design_mpc(
     terminal: str = "polytope",
     robust: bool = False,
     aux_steps: int = 0,
+    gamma_sup: float | None = None,
 ) -> MPCDesign:
     """Build the FHOCP data for the nominal linearisation (A_c (n, n), B_c (n, m)) at period
     T [s]; ``u_bounds`` (m, 2) the MPC's input box, ``x_bounds`` (n, 2) the true state box.
@@ -143,6 +150,10 @@ def design_mpc(
     periods after the horizon without a new plan, so the terminal set must also keep the
     state in X (-) B(r_k) for k = N + 1 .. N + aux_steps, r_k = L_K^{k-N} r_N +
     gamma sum_{i<k-N} L_K^i (L_K = ||A_K||_2); their supremum is used.
+    ``gamma_sup`` (robust only): a bound of the residual at every instant of a period, not
+    only at its end; given, the constraints hold between the sampling instants too: the
+    design is built on X' = X less gamma_sup + mu (``control.guarantees.intersample_margin``,
+    docs/guarantees.md), and the aux radii enter the terminal set times max(L, 1).
     """
     A_d, B_d = zoh(A_c, B_c, period)
     P, K = dlqr(A_d, B_d, Q, R)
@@ -150,13 +161,24 @@ def design_mpc(
     radii = tightening_radii(gamma, lipschitz, horizon)
     u_bounds = np.asarray(u_bounds, dtype=float)
     x_bounds = np.asarray(x_bounds, dtype=float)
-    lo_N, hi_N = x_bounds[:, 0] + radii[horizon], x_bounds[:, 1] - radii[horizon]
+    n = B_d.shape[0]
+    x_margin = np.zeros(0)
+    if robust and gamma_sup is not None:
+        from mpcism_mj.control.guarantees import intersample_margin
+
+        x_max = np.max(np.abs(x_bounds), axis=1)
+        u_bar = np.max(np.abs(u_bounds), axis=1)
+        x_margin = gamma_sup + intersample_margin(A_c, B_c, period, x_max, u_bar)
+    shrink = x_margin if x_margin.size else np.zeros(n)
+    lo_N = x_bounds[:, 0] + shrink + radii[horizon]
+    hi_N = x_bounds[:, 1] - shrink - radii[horizon]
     if np.any(hi_N <= lo_N) or np.any(hi_N <= 0) or np.any(lo_N >= 0):
+        extra = f" and the intersample margin {shrink.max():.4g}" if x_margin.size else ""
         raise ConfigError(
             f"mpc: the tightened state box X_N does not contain the origin (r_N = "
-            f"{radii[horizon]:.4g} against constraints.x_max); lower mpc.gamma or mpc.horizon"
+            f"{radii[horizon]:.4g}{extra} against constraints.x_max); lower mpc.gamma or "
+            f"mpc.horizon"
         )
-    n = B_d.shape[0]
     eye = np.eye(n)
     # |u| <= u_bar for u = -K x, and the box: rows in the order K, -K, I, -I.
     H = np.vstack([K, -K, eye, -eye])
@@ -168,8 +190,11 @@ def design_mpc(
     if terminal == "polytope" and robust:
         from mpcism_mj.control.guarantees import robust_admissible_set
 
-        r_set = max(radii[horizon - 1], float(aux_radii.max(initial=0.0)))
-        lo, hi = x_bounds[:, 0] + r_set, x_bounds[:, 1] - r_set
+        # Between the instants of the auxiliary law's periods the nominal restarted from the
+        # true state ends within L r of the copy's next state: the radii times max(L, 1).
+        aux = float(aux_radii.max(initial=0.0)) * (max(lipschitz, 1.0) if x_margin.size else 1.0)
+        r_set = max(radii[horizon - 1], aux)
+        lo, hi = x_bounds[:, 0] + shrink + r_set, x_bounds[:, 1] - shrink - r_set
         if np.any(hi <= 0) or np.any(lo >= 0):
             raise ConfigError(
                 f"mpc: the auxiliary law's tightened box is empty (r = {r_set:.4g}, (30)); "
@@ -186,7 +211,7 @@ def design_mpc(
         A_d=A_d, B_d=B_d, A_c=A_c, B_c=B_c, period=period, Q=Q, R=R, P=P, K=K,
         horizon=horizon, u_bounds=u_bounds, x_bounds=x_bounds, gamma=gamma, lipschitz=lipschitz,
         radii=radii, terminal_H=H_f, terminal_h=h_f, rho_f=rho_f, terminal=terminal,
-        terminal_margin=margin, aux_radii=aux_radii,
+        terminal_margin=margin, aux_radii=aux_radii, x_margin=x_margin,
     )  # fmt: skip
 
 
@@ -301,6 +326,9 @@ class LinearMPC:
         for j, out in enumerate((self._U, self._excess, self._states, self._cost)):
             self._buffer.set_res(j, memoryview(out))
         self._maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        # The intersample margin asks x_0 itself to lie in X' (recursive after the first
+        # solve: docs/guarantees.md); a start outside it is infeasible for this design.
+        self._x0_box = d.x_box(0) if d.x_margin.size else None
         # The first call allocates the solver's work memory (milliseconds): do it here, at
         # build time, so that no solve in the loop pays for it.
         self._set_first_step(d.period)
@@ -445,6 +473,13 @@ class LinearMPC:
         T). Raises SolverError when the solver fails or the problem is infeasible.
         """
         d = self.design
+        if self._x0_box is not None:
+            lo, hi = self._x0_box
+            if np.any(x0 < lo - 1e-9) or np.any(x0 > hi + 1e-9):
+                raise SolverError(
+                    f"{self.solver_name}: infeasible (x0 outside X less the intersample margin "
+                    f"{d.x_margin.max():.3g})"
+                )
         self._set_first_step(d.period if first_period is None else first_period)
         self._x0[:] = x0
         start = time.perf_counter()

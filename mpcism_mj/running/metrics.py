@@ -100,7 +100,7 @@ SUMMARY_KEYS = (
     "status", "x_rms", "sigma_rms", "tracking_rms", "n_up", "n_mpc_solves", "mpc_fallbacks",
     "max_state_violation", "max_input_violation", "state_violation_steps",
     "input_violation_steps", "min_state_margin", "max_dev_nominal", "mpc_solve_us",
-    "tightening_radii", "terminal_rho_f", "wall_s", "rtf", "u_tv_per_s",
+    "tightening_radii", "intersample_margin", "terminal_rho_f", "wall_s", "rtf", "u_tv_per_s",
 )  # fmt: skip
 # Printed only when a scheme reports them: the multirate scheme's allocation and residual
 # monitor, the event-triggered scheme's network counters.

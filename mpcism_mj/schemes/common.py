@@ -177,6 +177,12 @@ def nominal_gamma(config: Config, parts: Parts, period: float) -> float:
     return config.mpc.select_gamma(derived)
 
 
+def intersample(config: Config) -> bool:
+    """Whether the design bounds the intersample excursion (robust design with tightening,
+    on by default)."""
+    return config.mpc.design == "robust" and config.mpc.tighten and config.mpc.intersample
+
+
 def check_terminal(config: Config, parts: Parts) -> None:
     if not parts.reference.is_zero and config.mpc.terminal != "none":
         raise ConfigError(
@@ -199,10 +205,12 @@ def mpc_and_ism(
     u_bounds = mpc_input_bounds(parts.u_bounds, Umax, "ism.Umax")
     check_terminal(config, parts)
     robust = config.mpc.design == "robust"
+    gamma = design_gamma(config, parts, schedule.mpc_period)
+    # The continuous ISM's bound grows with the time since the MPC instant: gamma is its sup.
     design = design_mpc(
         nominal.A, nominal.B0, schedule.mpc_period, parts.Q, parts.R, config.mpc.horizon,
-        u_bounds, parts.x_bounds, design_gamma(config, parts, schedule.mpc_period),
-        config.mpc.terminal, robust=robust, aux_steps=aux_steps if robust else 0,
+        u_bounds, parts.x_bounds, gamma, config.mpc.terminal, robust=robust,
+        aux_steps=aux_steps if robust else 0, gamma_sup=gamma if intersample(config) else None,
     )  # fmt: skip
     ism = None
     if config.ism.enabled:

@@ -37,6 +37,7 @@ from mpcism_mj.running.rates import Schedule
 from mpcism_mj.schemes.common import (
     Parts,
     check_terminal,
+    intersample,
     ism_umax,
     mpc_input_bounds,
     reference_window,
@@ -229,15 +230,15 @@ class MultirateController(Controller):
         return self.supervisor.solve_us
 
 
-def _level_design(config: Config, parts: Parts, U_ism: np.ndarray, gamma: float, key: str
-                  ) -> MPCDesign:  # fmt: skip
+def _level_design(config: Config, parts: Parts, U_ism: np.ndarray, gamma: float, key: str,
+                  gamma_sup: float | None = None) -> MPCDesign:  # fmt: skip
     nominal, schedule = parts.nominal, parts.schedule
     u_bounds = mpc_input_bounds(parts.u_bounds, U_ism, key)
     try:
         return design_mpc(
             nominal.A, nominal.B0, schedule.mpc_period, parts.Q, parts.R, config.mpc.horizon,
             u_bounds, parts.x_bounds, gamma, config.mpc.terminal,
-            robust=config.mpc.design == "robust",
+            robust=config.mpc.design == "robust", gamma_sup=gamma_sup,
         )  # fmt: skip
     except ConfigError as exc:
         text = ", ".join(f"{u:g}" for u in U_ism)
@@ -313,7 +314,8 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
     for j, (threshold, U_ism) in enumerate(rows):
         gamma = config.mpc.select_gamma(lambda U=U_ism: residual.gamma(U))
         name = f"{key}[{j}]" if key == "allocation.table" else key
-        design = _level_design(config, parts, U_ism, gamma, name)
+        sup = residual.gamma_sup(gamma, U_ism) if intersample(config) else None
+        design = _level_design(config, parts, U_ism, gamma, name, sup)
         mpc = LinearMPC(design, config.mpc.solver, reference=not parts.reference.is_zero)
         levels.append(AllocationLevel(threshold, U_ism, gamma, design, mpc))
     allocated = AllocatedMPC(levels, config.allocation.rule)
