@@ -180,3 +180,30 @@ def test_intersample_false_keeps_the_design_at_the_sampling_instants():
     off = off.controller.supervisor.mpc
     assert off.design.x_margin.size == 0 and on.design.x_margin.size == 2
     assert np.allclose(off.design.x_box(1)[1] - on.design.x_box(1)[1], on.design.x_margin)
+
+
+def test_without_the_intersample_margin_a_feasible_start_violates_between_the_samples():
+    # Found by sampling the two-cart state box: the first FHOCP of the robust design without
+    # the margin is feasible (every sampled prediction inside its box), yet the nominal motion
+    # under the held first input leaves the true box between the first two sampling instants,
+    # and the plant does too. The design with the margin does not count it as a feasible start.
+    from mpcism_mj.nominal.linear import zoh
+
+    x0 = [-2.370992525094216, 2.482652026450623, -0.7551498063209316, 1.5851402818708777]
+    old = build(load_config("two_carts_ism_mpc", ["mpc.intersample=false"]))
+    mpc = old.controller.supervisor.mpc
+    plan = mpc.solve(np.array(x0)).plan
+    d = mpc.design
+    path = np.array([Phi @ x0 + Gam @ plan[0] for Phi, Gam in
+                     (zoh(d.A_c, d.B_c, t) for t in np.linspace(0.0, d.period, 101))])  # fmt: skip
+    excess = np.max(np.maximum(path - d.x_bounds[:, 1], d.x_bounds[:, 0] - path))
+    assert excess > 0.05
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        _, _, m = run("two_carts_ism_mpc", [f"sim.x0={x0}", "sim.duration=1.0",
+                                            "mpc.intersample=false"])  # fmt: skip
+    assert m["mpc_fallbacks"] == 0 and m["state_violation_steps"] > 0
+    assert m["max_state_violation"] > 0.05
+    new = build(load_config("two_carts_ism_mpc", [])).controller.supervisor.mpc
+    with pytest.raises(SolverError, match="intersample"):
+        new.solve(np.array(x0))
