@@ -80,7 +80,38 @@ def parts(cfg: config_mod.Config, steps: int = 5000) -> dict[str, float]:
     out["reference window (per MPC instant / 20)"] = (
         (time.perf_counter() - start) / instants / every * 1e6
     )
+    out.update(_scheme_step(cfg, steps))
     return out
+
+
+def _scheme_step(cfg: config_mod.Config, steps: int) -> dict[str, float]:
+    """The scheme's ``step`` (v, before the inverse dynamics) at a fixed x [us per step]: its
+    MPC instants (the solve, the reference window, the nominal block; timed inside) and the
+    rest (the ISM and the bookkeeping of every step)."""
+    stack = build(cfg)
+    ctrl = stack.controller
+    rows, n, m = steps + 1, stack.plant.n, stack.plant.nu
+    trace = {"t": np.arange(rows) * stack.schedule.dt, "x": np.zeros((rows, n)),
+             "u_cmd": np.zeros((rows, m))}  # fmt: skip
+    ctrl.reset(stack.x0, trace)
+    scheme, x = ctrl.inner, np.array(stack.x0, dtype=float)
+    instant, spent = scheme._mpc_instant, [0.0]
+
+    def timed_instant(i: int, x: np.ndarray) -> None:
+        start = time.perf_counter()
+        instant(i, x)
+        spent[0] += time.perf_counter() - start
+
+    scheme._mpc_instant = timed_instant
+    step = scheme.step
+    start = time.perf_counter()
+    for i in range(steps):
+        step(i, x)
+    total = time.perf_counter() - start
+    return {
+        "scheme step between MPC instants": (total - spent[0]) / steps * 1e6,
+        "MPC instants (per instant / 20)": spent[0] / steps * 1e6,
+    }
 
 
 def main() -> int:
