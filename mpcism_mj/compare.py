@@ -55,11 +55,14 @@ VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
 # [discrete_ism] / [allocation] / [trigger] sections if it has them, else these settings
 # (those of controllers/arm_multirate.toml and arm_event_triggered.toml, with U_ism =
 # ism.Umax per joint: an allocation table is per joint count).
-ARM_MULTIRATE = ("discrete_ism.delta=2.0",)
+# The multirate design's gamma on the arm is stated, as in arm_multirate.toml: its derived
+# bound leaves no box (docs/manipulator.md).
+ARM_MULTIRATE = ("discrete_ism.delta=2.0", "mpc.gamma=0.03", "mpc.tightening='ball'")
 ARM_EVENT_TRIGGERED = ("trigger.eps1=0.02", "trigger.eps2=0.002", "trigger.nominal_input='mpc'")
 ARM_VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("computed-torque PD", "ism_mpc", ("inner_loop.outer='pd'",)),
-    ("ID + MPC, no ISM", "ism_mpc", ("ism.enabled=false",)),
+    # untightened: the open-loop residual bound leaves no box (docs/manipulator.md)
+    ("ID + MPC, no ISM", "ism_mpc", ("ism.enabled=false", "mpc.tighten=false")),
     ("ID + MPC/ISM", "ism_mpc", ()),
     ("ID + MPC/sign ISM", "ism_mpc", ("ism.variant='sign'",)),
     ("ID + multirate MPC/ISM", "multirate", ARM_MULTIRATE),
@@ -186,7 +189,14 @@ def table(rows: list[Row]) -> str:
         if columns is COLUMNS:
             cells = [fmt.format(row.metrics[key]) for key, _, fmt in columns]
         else:
-            cells = [_cell(row.metrics.get(key), fmt) for key, _, fmt in columns]
+            # no design bound (untightened): nothing to exceed, so no count
+            worst = row.metrics.get("mpc_residual_worst_ratio")
+            unbounded = worst is None or worst != worst  # missing or NaN
+            cells = [
+                "-" if unbounded and key == "mpc_residual_periods_above"
+                else _cell(row.metrics.get(key), fmt)
+                for key, _, fmt in columns
+            ]  # fmt: skip
         lines.append(f"| {row.label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 

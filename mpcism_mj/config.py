@@ -33,6 +33,7 @@ SCHEME_SECTIONS = {
 ISM_VARIANTS = ("sign", "boundary", "filtered")
 TERMINAL_SETS = ("polytope", "ellipsoid", "none")
 DESIGNS = ("robust", "nominal")
+TIGHTENINGS = ("ball", "box")
 ALLOCATION_RULES = ("feasibility", "threshold")
 NOMINAL_INPUTS = ("total", "mpc")
 DELAY_KINDS = ("fixed", "uniform")
@@ -137,6 +138,10 @@ class MPCConfig:
     ``intersample`` (robust design): the box is tightened by the residual's sup over a period
     plus the hold's excursion (T^2/8) sup |x''|, so the constraints hold between the sampling
     instants too (docs/guarantees.md); false keeps them at the instants only.
+    ``tightening``: 'ball' (15), every bound moved in by the Euclidean radius r_k, or 'box':
+    the residual bounded per state component and the radii propagated componentwise
+    (r_{k+1} = r_k + |A_d^k| gamma), for states of different units and scales (the arm's
+    joint angles and velocities).
     """
 
     horizon: int = 3
@@ -148,6 +153,7 @@ class MPCConfig:
     gamma: float = -1.0
     design: str = "robust"
     intersample: bool = True
+    tightening: str = "ball"
 
     def select_gamma(self, derived: Callable[[], float]) -> float:
         """gamma for the tightening: 0 without tightening, else ``gamma`` if >= 0, else the
@@ -162,6 +168,7 @@ class MPCConfig:
         _one_of("mpc.solver", self.solver, QP_SOLVERS)
         _one_of("mpc.terminal", self.terminal, TERMINAL_SETS)
         _one_of("mpc.design", self.design, DESIGNS)
+        _one_of("mpc.tightening", self.tightening, TIGHTENINGS)
         for key, matrix in (("mpc.Q", self.Q), ("mpc.R", self.R)):
             if matrix and any(len(row) != len(matrix) for row in matrix):
                 raise ConfigError(f"{key} must be a square matrix (list of rows), got {matrix}")

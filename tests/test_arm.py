@@ -167,11 +167,19 @@ def three_stacks():
     out = {}
     for label, extra in (
         ("ism", []),
-        ("no_ism", ["ism.enabled=false"]),
+        ("no_ism", ["ism.enabled=false", "mpc.tighten=false"]),  # as `compare`: see below
         ("pd", ["inner_loop.outer='pd'"]),
     ):
         out[label] = run("arm_tracking", SHORT + extra)[2]
     return out
+
+
+def test_without_the_ism_the_derived_tightening_leaves_no_box():
+    # The 2013 claim in one number: eta's open-loop bound per period (velocity 0.33, 0.59
+    # rad/s) tightens the velocity box past zero within the horizon; the comparison's
+    # MPC-without-ISM stack is therefore untightened.
+    with pytest.raises(ConfigError, match="tightened state box X_N"):
+        build(load_config("arm_tracking", ["ism.enabled=false"]))
 
 
 def test_the_ism_tracks_5x_better_than_the_mpc_without_it(three_stacks):
@@ -204,7 +212,7 @@ def test_with_zero_mismatch_the_ism_leaves_the_nominal_behaviour_unchanged():
         *SHORT,
     ]
     _, on, m_on = run("arm_tracking", exact)
-    _, off, m_off = run("arm_tracking", [*exact, "ism.enabled=false"])
+    _, off, m_off = run("arm_tracking", [*exact, "ism.enabled=false", "mpc.tighten=false"])
     gap = np.abs(on.trace["x"] - off.trace["x"]).max(axis=0)
     # Tolerance: the filtered sign still switches on round-off (|v_ISM| up to 0.4 U_max
     # after its 5 ms filter), so q moves by at most ~1 mrad and qdot by ~0.03 rad/s

@@ -353,7 +353,7 @@ class AllocatedMPC:
                 "U_ism": _scalar_or_list(lv.U_ism),
                 "u_bar_mpc": _scalar_or_list(lv.design.u_bounds[:, 1]),
                 "gamma": lv.gamma,
-                "radii": [float(r) for r in lv.design.radii],
+                "radii": lv.design.radii.tolist(),
                 "mpc_instants": count,
             }
             for lv, count in zip(self.levels, self.level_counts, strict=True)

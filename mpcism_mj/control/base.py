@@ -142,9 +142,11 @@ def mpc_design_metrics(design) -> dict[str, Any]:
     symmetric = np.allclose(-u_lo, u_hi)
     return {
         "mpc_u_bar": float(u_hi[0]) if symmetric and u_hi.size == 1 else design.u_bounds.tolist(),
-        "tightening_gamma": design.gamma,
+        "tightening_gamma": design.gamma.tolist() if design.box else design.gamma,
         "tightening_lipschitz": design.lipschitz,
-        "tightening_radii": [float(r) for r in design.radii],
+        "tightening_radii": (
+            design.radii.tolist() if design.box else [float(r) for r in design.radii]
+        ),
         "terminal_rho_f": design.rho_f,
         "terminal_polytope_rows": int(design.terminal_H.shape[0]),
         "K": design.K.tolist(),

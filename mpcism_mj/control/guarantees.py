@@ -51,6 +51,7 @@ class ISMResidual:
     dominates: bool  # U_max_j >= W_j + c_j for every input
     margin: np.ndarray  # (m,) U_max - (W + c): the sliding condition's margin
     reinjected: np.ndarray  # (m,) c = |(G B)^-1 G B_perp| w_bar_u
+    bound: np.ndarray  # (n,) the same bound per state component (``mpc.tightening = 'box'``)
 
 
 def _integral_of_columns(A: np.ndarray, M: np.ndarray, period: float, points: int = 201):
@@ -58,6 +59,13 @@ def _integral_of_columns(A: np.ndarray, M: np.ndarray, period: float, points: in
     s = np.linspace(0.0, period, points)
     norms = np.array([np.linalg.norm(scipy.linalg.expm(A * si) @ M, axis=0) for si in s])
     return np.trapezoid(norms, s, axis=0)
+
+
+def _integral_of_entries(A: np.ndarray, M: np.ndarray, period: float, points: int = 201):
+    """int_0^T |e^{A s} M| ds entrywise: (n, k), the componentwise gain of a bounded rate."""
+    s = np.linspace(0.0, period, points)
+    values = np.array([np.abs(scipy.linalg.expm(A * si) @ M) for si in s])
+    return np.trapezoid(values, s, axis=0)
 
 
 def ism_residual(
@@ -107,10 +115,15 @@ def ism_residual(
     v = np.abs(A) @ x_max + np.abs(B) @ (u_bar + W + c)
     integration = 0.5 * period * physics_dt * float(np.linalg.norm(np.abs(A) @ v))
     gamma = float(columns @ rate) + chattering + integration
+    # Per component: the same terms with |.| entrywise instead of the Euclidean norm.
+    entries = _integral_of_entries(A, np.eye(n), period)
+    by_parts_entries = np.abs(B) + _integral_of_entries(A, A @ B, period)
+    bound = (entries @ rate + by_parts_entries @ z_bar
+             + 0.5 * period * physics_dt * (np.abs(A) @ v))  # fmt: skip
     return ISMResidual(
         gamma=gamma, unmatched=unmatched_part, deficit=deficit_part, chattering=chattering,
         integration=integration, dominates=bool(np.all(margin >= 0)), margin=margin,
-        reinjected=c,
+        reinjected=c, bound=bound,
     )  # fmt: skip
 
 
@@ -119,13 +132,27 @@ def open_loop_residual(
     physics_dt: float, x_max: np.ndarray, u_bar: np.ndarray,
 ) -> float:  # fmt: skip
     """gamma without an ISM: the whole matched W through B and w_u, plus the integrator."""
-    n = A.shape[0]
-    rate = np.zeros(n)
-    rate[:nq] = w_u
-    rate += np.abs(B) @ W
-    v = np.abs(A) @ x_max + np.abs(B) @ (u_bar + W)
+    rate, v = _open_loop_rates(A, B, W, w_u, nq, x_max, u_bar)
     integration = 0.5 * period * physics_dt * float(np.linalg.norm(np.abs(A) @ v))
     return residual_bound(A, rate, period) + integration
+
+
+def open_loop_bound(
+    A: np.ndarray, B: np.ndarray, W: np.ndarray, w_u: np.ndarray, nq: int, period: float,
+    physics_dt: float, x_max: np.ndarray, u_bar: np.ndarray,
+) -> np.ndarray:  # fmt: skip
+    """``open_loop_residual`` per state component (n,)."""
+    rate, v = _open_loop_rates(A, B, W, w_u, nq, x_max, u_bar)
+    entries = _integral_of_entries(A, np.eye(A.shape[0]), period)
+    return entries @ rate + 0.5 * period * physics_dt * (np.abs(A) @ v)
+
+
+def _open_loop_rates(A, B, W, w_u, nq, x_max, u_bar) -> tuple[np.ndarray, np.ndarray]:
+    """The residual's rate bound (n,) without an ISM, and the bound v (n,) of |x'|."""
+    rate = np.zeros(A.shape[0])
+    rate[:nq] = w_u
+    rate += np.abs(B) @ W
+    return rate, np.abs(A) @ x_max + np.abs(B) @ (u_bar + W)
 
 
 def intersample_margin(
@@ -162,29 +189,40 @@ def intersample_margin(
     return gap + delta**2 / 8.0 * accel
 
 
-def robust_admissible_set(
-    A_K: np.ndarray, H: np.ndarray, h: np.ndarray, rho: float, max_steps: int = 200
-) -> tuple[np.ndarray, np.ndarray]:
-    """X_f = Y (-) B(rho), Y the maximal robust positively invariant set of z+ = A_K z + d,
-    |d| <= rho, inside {H z <= h} (Kolmanovsky and Gilbert 1998).
+def _support(rows: np.ndarray, rho: float | np.ndarray) -> np.ndarray:
+    """max of a z over the ball |z| <= rho (a scalar) or the box |z_i| <= rho_i (an (n,))
+    for every row a: (p,)."""
+    if np.ndim(rho) == 0:
+        return float(rho) * np.linalg.norm(rows, axis=1)
+    return np.abs(rows) @ np.asarray(rho, dtype=float)
 
-    Y = {z : H A_K^i z <= h - rho sum_{j<i} |rows of H A_K^j|, i >= 0}, determined finitely
-    by the LP redundancy test; the Pontryagin difference with the ball moves every row of
-    Y inwards by rho |row|. With rho = 0 this is the nominal maximal admissible set.
-    Returns (H_f (p, n), h_f (p,)). Raises ConfigError if the set is empty or does not
-    terminate.
+
+def robust_admissible_set(
+    A_K: np.ndarray, H: np.ndarray, h: np.ndarray, rho: float | np.ndarray,
+    max_steps: int = 200,
+) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+    """X_f = Y (-) D, Y the maximal robust positively invariant set of z+ = A_K z + d,
+    d in D, inside {H z <= h} (Kolmanovsky and Gilbert 1998); D the ball |d| <= rho (rho a
+    scalar) or the box |d_i| <= rho_i (rho an (n,), ``mpc.tightening = 'box'``).
+
+    Y = {z : H A_K^i z <= h - sum_{j<i} support_D(rows of H A_K^j), i >= 0}, determined
+    finitely by the LP redundancy test; the Pontryagin difference with D moves every row of
+    Y inwards by its support (rho |row| for the ball). With rho = 0 this is the nominal
+    maximal admissible set. Returns (H_f (p, n), h_f (p,)). Raises ConfigError if the set is
+    empty or does not terminate.
     """
     rows, rhs = [H], [h.copy()]
     power = np.eye(A_K.shape[0])
-    used = np.zeros_like(h)  # rho sum_{j<i} |H A_K^j| per row
+    used = np.zeros_like(h)  # sum_{j<i} support_D(H A_K^j) per row
+    rho_text = f"{np.max(rho):.3g}"
     for _ in range(max_steps):
-        used = used + rho * np.linalg.norm(H @ power, axis=1)
+        used = used + _support(H @ power, rho)
         power = power @ A_K
         cand, bound = H @ power, h - used
         if np.any(bound <= 0):
             raise ConfigError(
                 "mpc: no robust terminal set: the residual margin rho = "
-                f"{rho:.3g} exhausts the constraints; lower the disturbance bound or mpc.horizon"
+                f"{rho_text} exhausts the constraints; lower the disturbance bound or mpc.horizon"
             )
         G, g = np.vstack(rows), np.concatenate(rhs)
         redundant = True
@@ -195,9 +233,9 @@ def robust_admissible_set(
                 break
         if redundant:
             H_f = G
-            h_f = g - rho * np.linalg.norm(G, axis=1)
+            h_f = g - _support(G, rho)
             if np.any(h_f <= 0):
-                raise ConfigError(f"mpc: the robust terminal set is empty (rho = {rho:.3g})")
+                raise ConfigError(f"mpc: the robust terminal set is empty (rho = {rho_text})")
             return H_f, h_f
         rows.append(cand)
         rhs.append(bound)

@@ -7,12 +7,15 @@ nominal one-period prediction from the measured x(t_k) under the applied u_MPC, 
 the gamma of the FHOCP solved at t_k. A ratio above 1 means the design assumption did not
 hold on this plant (the constraints may still have been kept, by margin or by luck). A
 gamma of 0 means no design bound (no tightening): there is nothing to hold the residual
-to, so no alarm is raised and the ratio is reported as NaN (null in metrics.json).
+to, so no alarm is raised and the ratio is reported as NaN (null in metrics.json). With a
+per-component bound (``mpc.tightening = 'box'``) the ratio is the worst component's.
 """
 
 from __future__ import annotations
 
 import math
+
+import numpy as np
 
 TOLERANCE = 1e-9  # absorbs round-off when a bound is 0
 
@@ -42,6 +45,20 @@ class PeriodMonitor:
             return
         self.worst_ratio = max(self.worst_ratio, ratio(value, gamma))
         if value > gamma + TOLERANCE:
+            self.periods_above += 1
+
+    def observe_box(self, gap: np.ndarray, gamma: np.ndarray) -> None:
+        """One MPC period against a per-component bound (``mpc.tightening = 'box'``): the
+        ratio is max_j |gap_j| / gamma_j, above when any component exceeds its bound;
+        ``mpc_residual_max`` stays the Euclidean norm of the gap."""
+        self.periods += 1
+        self.max = max(self.max, float(np.sqrt(gap @ gap)))
+        if not np.any(gamma > 0):
+            self.unbounded = True
+            return
+        worst = max(ratio(float(abs(g)), float(b)) for g, b in zip(gap, gamma, strict=True))
+        self.worst_ratio = max(self.worst_ratio, worst)
+        if np.any(np.abs(gap) > gamma + TOLERANCE):
             self.periods_above += 1
 
     def counters(self) -> dict:

@@ -53,18 +53,24 @@ class MPCDesign:
     horizon: int  # N
     u_bounds: np.ndarray  # (m, 2) MPC input bounds [lo, hi], the true ones less U_max (18)
     x_bounds: np.ndarray  # (n, 2) true state box [lo, hi]
-    gamma: float  # one-step residual bound used by the tightening
+    gamma: float | np.ndarray  # one-step residual bound: a ball radius, or (n,) a box
     lipschitz: float  # L = ||A_d||_2
-    radii: np.ndarray  # (N + 1,) r_k, r_0 = 0
+    radii: np.ndarray  # (N + 1,) r_k, r_0 = 0; (N + 1, n) per component for a box gamma
     terminal_H: np.ndarray  # (p, n) terminal polytope H x <= h
     terminal_h: np.ndarray  # (p,)
     rho_f: float  # ellipsoid level of (19), reported
     terminal: str = "polytope"  # 'polytope' (QP), 'ellipsoid' (19) (NLP) or 'none'
-    terminal_margin: float = 0.0  # rho = gamma L^{N-1} of the robust terminal set (0: nominal)
+    # rho = gamma L^{N-1} of the robust terminal set (0: nominal); |A_d^{N-1}| gamma (n,), box
+    terminal_margin: float | np.ndarray = 0.0
     aux_radii: np.ndarray = field(default_factory=lambda: np.zeros(0))  # (30), k > N
     # (n,) gamma_sup + mu: the intersample margin (``control.guarantees.intersample_margin``);
     # the design is built on the box X' = X less this margin, and x_0 must lie in X'.
     x_margin: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    @property
+    def box(self) -> bool:
+        """True when gamma bounds each component (``mpc.tightening = 'box'``)."""
+        return np.ndim(self.gamma) > 0
 
     def x_box(self, k: int) -> tuple[np.ndarray, np.ndarray]:
         """Tightened box X_k (15) of X': (lo + margin + r_k, hi - margin - r_k), each (n,)."""
@@ -89,6 +95,18 @@ def tightening_radii(gamma: float, lipschitz: float, horizon: int) -> np.ndarray
     """r_k = gamma * sum_{i<k} L^i for k = 0..N, eqs. (23)/(27): (N + 1,)."""
     powers = lipschitz ** np.arange(horizon)
     return gamma * np.concatenate([[0.0], np.cumsum(powers)])
+
+
+def box_radii(gamma: np.ndarray, A_d: np.ndarray, horizon: int) -> np.ndarray:
+    """(27) per component (``mpc.tightening = 'box'``): r_k = sum_{i<k} |A_d^i| gamma for
+    k = 0..N, gamma (n,) the residual's bound per component: (N + 1, n). A deviation e with
+    |e_j| <= gamma_j becomes A_d^i e, whose components are at most |A_d^i| gamma."""
+    radii = np.zeros((horizon + 1, gamma.size))
+    power = np.eye(A_d.shape[0])
+    for k in range(horizon):
+        radii[k + 1] = radii[k] + np.abs(power) @ gamma
+        power = A_d @ power
+    return radii
 
 
 def residual_bound(A_c: np.ndarray, rate_bound: np.ndarray, period: float) -> float:
@@ -154,11 +172,19 @@ def design_mpc(
     only at its end; given, the constraints hold between the sampling instants too: the
     design is built on X' = X less gamma_sup + mu (``control.guarantees.intersample_margin``,
     docs/guarantees.md), and the aux radii enter the terminal set times max(L, 1).
+    ``gamma`` an (n,) array (``mpc.tightening = 'box'``): the residual bounded per component;
+    the radii, the terminal set's margin and the Pontryagin differences are taken
+    componentwise (``box_radii``; (30) with the Euclidean norms of gamma and r_N).
     """
     A_d, B_d = zoh(A_c, B_c, period)
     P, K = dlqr(A_d, B_d, Q, R)
     lipschitz = float(np.linalg.norm(A_d, 2))
-    radii = tightening_radii(gamma, lipschitz, horizon)
+    box = np.ndim(gamma) > 0
+    if box:
+        gamma = np.asarray(gamma, dtype=float)
+        radii = box_radii(gamma, A_d, horizon)
+    else:
+        radii = tightening_radii(gamma, lipschitz, horizon)
     u_bounds = np.asarray(u_bounds, dtype=float)
     x_bounds = np.asarray(x_bounds, dtype=float)
     n = B_d.shape[0]
@@ -176,7 +202,7 @@ def design_mpc(
         extra = f" and the intersample margin {shrink.max():.4g}" if x_margin.size else ""
         raise ConfigError(
             f"mpc: the tightened state box X_N does not contain the origin (r_N = "
-            f"{radii[horizon]:.4g}{extra} against constraints.x_max); lower mpc.gamma or "
+            f"{np.max(radii[horizon]):.4g}{extra} against constraints.x_max); lower mpc.gamma or "
             f"mpc.horizon"
         )
     eye = np.eye(n)
@@ -185,7 +211,11 @@ def design_mpc(
     h = np.concatenate([-u_bounds[:, 0], u_bounds[:, 1], hi_N, -lo_N])
     rho_f = ellipsoid_level(P, H, h)
     A_K = A_d - B_d @ K
-    aux_radii = _aux_radii(radii[horizon], gamma, A_K, P, aux_steps)
+    if box:
+        aux_radii = _aux_radii(float(np.linalg.norm(radii[horizon])),
+                               float(np.linalg.norm(gamma)), A_K, P, aux_steps)  # fmt: skip
+    else:
+        aux_radii = _aux_radii(radii[horizon], gamma, A_K, P, aux_steps)
     margin = 0.0
     if terminal == "polytope" and robust:
         from mpcism_mj.control.guarantees import robust_admissible_set
@@ -193,15 +223,18 @@ def design_mpc(
         # Between the instants of the auxiliary law's periods the nominal restarted from the
         # true state ends within L r of the copy's next state: the radii times max(L, 1).
         aux = float(aux_radii.max(initial=0.0)) * (max(lipschitz, 1.0) if x_margin.size else 1.0)
-        r_set = max(radii[horizon - 1], aux)
+        r_set = np.maximum(radii[horizon - 1], aux) if box else max(radii[horizon - 1], aux)
         lo, hi = x_bounds[:, 0] + shrink + r_set, x_bounds[:, 1] - shrink - r_set
         if np.any(hi <= 0) or np.any(lo >= 0):
             raise ConfigError(
-                f"mpc: the auxiliary law's tightened box is empty (r = {r_set:.4g}, (30)); "
-                f"lower the disturbance bound or mpc.horizon"
+                f"mpc: the auxiliary law's tightened box is empty (r = {np.max(r_set):.4g}, "
+                f"(30)); lower the disturbance bound or mpc.horizon"
             )
         h_set = np.concatenate([-u_bounds[:, 0], u_bounds[:, 1], hi, -lo])
-        margin = gamma * lipschitz ** (horizon - 1)
+        # |A_d^{N-1}| gamma (box), gamma L^{N-1} (ball)
+        margin = (
+            (radii[horizon] - radii[horizon - 1]) if box else gamma * lipschitz ** (horizon - 1)
+        )
         H_f, h_f = robust_admissible_set(A_K, H, h_set, margin)
     elif terminal == "polytope":
         H_f, h_f = maximal_admissible_set(A_K, H, h)

@@ -131,6 +131,8 @@ def format_table(metrics: dict[str, Any]) -> str:
         if isinstance(value, dict):
             text = ", ".join(f"{k} {v:.1f}" for k, v in value.items())
             key = f"{key} [us]" if key.endswith("_us") else key
+        elif isinstance(value, list) and value and isinstance(value[-1], list):
+            key, text = f"{key} (r_N)", "[" + ", ".join(f"{v:.4g}" for v in value[-1]) + "]"
         elif isinstance(value, list):
             text = "[" + ", ".join(f"{v:.4g}" for v in value) + "]"
         elif isinstance(value, float):

@@ -14,7 +14,12 @@ import numpy as np
 
 from mpcism_mj.config import Config
 from mpcism_mj.control.base import mpc_design_metrics
-from mpcism_mj.control.guarantees import ISMResidual, ism_residual, open_loop_residual
+from mpcism_mj.control.guarantees import (
+    ISMResidual,
+    ism_residual,
+    open_loop_bound,
+    open_loop_residual,
+)
 from mpcism_mj.control.ism import ContinuousISM, sliding_rows
 from mpcism_mj.control.mpc import LinearMPC, design_mpc, residual_bound
 from mpcism_mj.control.reference import Reference
@@ -72,12 +77,28 @@ def mpc_input_bounds(u_bounds: np.ndarray, U: np.ndarray, key: str) -> np.ndarra
     return np.column_stack([lo, hi])
 
 
-def design_gamma(config: Config, parts: Parts, period: float) -> float:
+def design_gamma(config: Config, parts: Parts, period: float) -> float | np.ndarray:
     """gamma for the tightening: the robust design's (``control.guarantees``) or, with
-    ``mpc.design = 'nominal'``, the derivation before issue 8 (``nominal_gamma``)."""
+    ``mpc.design = 'nominal'``, the derivation before issue 8 (``nominal_gamma``). With
+    ``mpc.tightening = 'box'`` an (n,) array: the robust bound per component, or a scalar
+    (stated, nominal) for every component."""
     if config.mpc.design == "nominal":
-        return nominal_gamma(config, parts, period)
+        return per_component(config, parts, nominal_gamma(config, parts, period))
+    if config.mpc.tightening == "box":
+        return per_component(
+            config, parts, config.mpc.select_gamma(lambda: ism_guarantee(config, parts, period))
+        )
     return config.mpc.select_gamma(lambda: ism_guarantee(config, parts, period).gamma)
+
+
+def per_component(config: Config, parts: Parts, gamma) -> float | np.ndarray:
+    """gamma as the tightening takes it: unchanged for a ball; (n,) for a box, from a
+    derived bound's components or a scalar for every component."""
+    if config.mpc.tightening != "box":
+        return gamma
+    if isinstance(gamma, (ISMResidual, _OpenLoop)):
+        return np.asarray(gamma.bound, dtype=float)
+    return np.full(parts.nominal.n, float(gamma))
 
 
 def ism_guarantee(config: Config, parts: Parts, period: float) -> ISMResidual | float:
@@ -86,10 +107,9 @@ def ism_guarantee(config: Config, parts: Parts, period: float) -> ISMResidual | 
     m = nominal.nu
     dt = parts.schedule.dt
     if not config.ism.enabled:
-        return _OpenLoop(open_loop_residual(
-            nominal.A, nominal.B0, bounds.matched, bounds.unmatched, nominal.nq, period, dt,
-            parts.x_max, parts.u_bar,
-        ))  # fmt: skip
+        args = (nominal.A, nominal.B0, bounds.matched, bounds.unmatched, nominal.nq, period, dt,
+                parts.x_max, parts.u_bar)  # fmt: skip
+        return _OpenLoop(open_loop_residual(*args), open_loop_bound(*args))
     G = sliding_rows(np.array(config.ism.G, dtype=float), nominal.B0)
     return ism_residual(
         nominal.A, nominal.B0, G, ism_umax(config, m), bounds.matched, bounds.unmatched,
@@ -101,6 +121,7 @@ def ism_guarantee(config: Config, parts: Parts, period: float) -> ISMResidual | 
 @dataclass(frozen=True)
 class _OpenLoop:
     gamma: float
+    bound: np.ndarray  # (n,) per component
 
 
 def guarantee_metrics(residual) -> dict:

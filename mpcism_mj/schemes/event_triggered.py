@@ -571,7 +571,10 @@ class EventTriggeredController(Controller):
             if np.any(held != held[0]):  # a plan arrived inside the period: not one hold
                 continue
             gap = x[start + every] - (d.A_d @ x[start] + d.B_d @ held[0])
-            self.monitor.observe(float(np.sqrt(gap @ gap)), d.gamma)
+            if d.box:
+                self.monitor.observe_box(gap, d.gamma)
+            else:
+                self.monitor.observe(float(np.sqrt(gap @ gap)), d.gamma)
 
     def counters(self) -> dict:
         dt = self.schedule.dt

@@ -40,6 +40,7 @@ from mpcism_mj.schemes.common import (
     intersample,
     ism_umax,
     mpc_input_bounds,
+    per_component,
     reference_window,
 )
 
@@ -242,7 +243,7 @@ def _level_design(config: Config, parts: Parts, U_ism: np.ndarray, gamma: float,
         )  # fmt: skip
     except ConfigError as exc:
         text = ", ".join(f"{u:g}" for u in U_ism)
-        raise ConfigError(f"{key} (U_ism = {text}, gamma = {gamma:.4g}): {exc}") from None
+        raise ConfigError(f"{key} (U_ism = {text}, gamma = {np.max(gamma):.4g}): {exc}") from None
 
 
 def _levels(
@@ -312,10 +313,12 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
     rows, key = _levels(config, m, parts.u_bar)
     levels = []
     for j, (threshold, U_ism) in enumerate(rows):
+        # the discrete ISM's bound is a Euclidean one: a box takes it for every component
         gamma = config.mpc.select_gamma(lambda U=U_ism: residual.gamma(U))
         name = f"{key}[{j}]" if key == "allocation.table" else key
         sup = residual.gamma_sup(gamma, U_ism) if intersample(config) else None
-        design = _level_design(config, parts, U_ism, gamma, name, sup)
+        design = _level_design(config, parts, U_ism, per_component(config, parts, gamma),
+                               name, sup)  # fmt: skip
         mpc = LinearMPC(design, config.mpc.solver, reference=not parts.reference.is_zero)
         levels.append(AllocationLevel(threshold, U_ism, gamma, design, mpc))
     allocated = AllocatedMPC(levels, config.allocation.rule)

@@ -142,7 +142,10 @@ class HierarchicalController(Controller):
         d = sup.mpc.design
         if i:
             gap = x - self._x_pred
-            self.monitor.observe(float(np.sqrt(gap.dot(gap))), d.gamma)
+            if d.box:
+                self.monitor.observe_box(gap, d.gamma)
+            else:
+                self.monitor.observe(float(np.sqrt(gap.dot(gap))), d.gamma)
         self.trace["update"][i] = 1
         self.n_up += 1
         if sup.mpc.tracking:
