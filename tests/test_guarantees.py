@@ -23,9 +23,22 @@ KINDS = ("constant_sign", "aligned", "switching", "worst_margin")
 FILES = {
     "cart_ism_mpc": "cart", "cart_multirate": "cart", "cart_event_triggered": "cart",
     "two_carts_ism_mpc": "two", "two_carts_multirate": "two", "two_carts_event_triggered": "two",
+    "arm_regulation": "arm", "arm_tracking": "arm", "arm_event_triggered": "arm",
 }  # fmt: skip
 # The two-cart files' friction is replaced by the adversary; its bound is the files' 0.2 N.
-AMPLITUDE = {"cart": [], "two": ["disturbance.matched_amplitude=0.2"]}
+# On the arm the adversary's torque replaces the files' friction at its bound (1.0, 0.5 N m);
+# the payload (0.5 kg) and the extra damping the model does not know stay in the plant.
+AMPLITUDE = {"cart": [], "two": ["disturbance.matched_amplitude=0.2"],
+             "arm": ["disturbance.matched_amplitude=[1.0, 0.5]"]}  # fmt: skip
+# Cases that are a shipped file with overrides: the arm regulated to q = 0 with the robust
+# terminal set (the by-construction design; the shipped arm files track, terminal 'none').
+CASES = {"arm_regulation": ("arm_tracking", ["reference.kind='none'", "mpc.terminal='polytope'"])}
+
+
+def _file(name: str) -> tuple[str, list[str]]:
+    return CASES.get(name, (name, []))
+
+
 # The multirate design's one-step estimate d_hat = d_{t-1} cannot be made robust against a
 # matched force that may reverse at every ISM step (aligned, worst_margin): the design says so
 # at build (no robust terminal set), and the test holds it to that refusal.
@@ -36,14 +49,19 @@ def _scheme(name: str) -> str:
     return name.split("_", 2)[-1] if name.startswith("two") else name.split("_", 1)[1]
 
 
-def feasible_starts(name: str, kind: str, count: int, seed: int = 0) -> list[list[float]]:
+def feasible_starts(
+    name: str, kind: str, count: int, seed: int = 0, duration: float = 3.0
+) -> list[list[float]]:
     """``count`` initial states, drawn uniformly in the state box, whose first FHOCP is
     feasible for the design built for that disturbance kind (its gamma, hence its radii and
     terminal set, depend on the kind's bounds): the 'feasible starts' of the guarantee. For
     the multirate scheme: the level with the most MPC input (the run starts at the feasible
-    level with the most ISM)."""
-    stack = build(load_config(name, ["sim.duration=0.2", f"disturbance.kind='{kind}'",
-                                     *AMPLITUDE[FILES[name]]]))  # fmt: skip
+    level with the most ISM). A tracking case's reference starts at x0: it must also pass
+    the build's admissibility check over the run (else the build refuses the start)."""
+    path, extra = _file(name)
+    overrides = ["sim.duration=0.2", f"disturbance.kind='{kind}'", *AMPLITUDE[FILES[name]],
+                 *extra]  # fmt: skip
+    stack = build(load_config(path, overrides))
     mpc = stack.controller.supervisor.mpc
     lo, hi = stack.x_bounds[:, 0], stack.x_bounds[:, 1]
     rng = np.random.default_rng(seed)
@@ -55,7 +73,10 @@ def feasible_starts(name: str, kind: str, count: int, seed: int = 0) -> list[lis
                 mpc.levels[-1].mpc.solve(x0)  # the level with the most MPC input
             else:
                 mpc.solve(x0)
-        except SolverError:
+            if not stack.reference.is_zero:  # a tracking reference from x0 must be admissible
+                build(load_config(path, [*overrides, f"sim.x0={x0.tolist()}",
+                                         f"sim.duration={duration}"]))  # fmt: skip
+        except (SolverError, ConfigError):
             continue
         starts.append([float(v) for v in x0])
         if len(starts) == count:
@@ -65,14 +86,16 @@ def feasible_starts(name: str, kind: str, count: int, seed: int = 0) -> list[lis
 
 def one_run(args: tuple[str, str, int, list[float], float]) -> dict:
     name, kind, sign, x0, duration = args
+    path, extra = _file(name)
     overrides = [f"disturbance.kind='{kind}'", f"disturbance.sign={sign}",
-                 f"sim.x0={x0}", f"sim.duration={duration}", *AMPLITUDE[FILES[name]]]  # fmt: skip
+                 f"sim.x0={x0}", f"sim.duration={duration}", *AMPLITUDE[FILES[name]],
+                 *extra]  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the ISM's dominance note
-        _, _, m = run(name, overrides)
+        _, _, m = run(path, overrides)
     keys = ("status", "max_state_violation", "max_input_violation", "state_violation_steps",
             "mpc_fallbacks", "mpc_residual_periods_above", "mpc_residual_worst_ratio",
-            "allocation_retries")  # fmt: skip
+            "allocation_retries", "torque_saturation_steps")  # fmt: skip
     return {"run": (name, kind, sign, x0), **{k: m.get(k) for k in keys}}
 
 
@@ -81,6 +104,7 @@ def check(rows: list[dict]) -> None:
         r for r in rows
         if r["status"] != "ok" or r["state_violation_steps"] or r["max_input_violation"]
         or r["mpc_fallbacks"] or r["mpc_residual_periods_above"] or r.get("allocation_retries")
+        or r.get("torque_saturation_steps")
     ]  # fmt: skip
     assert not bad, f"{len(bad)} of {len(rows)} runs broke the guarantee, e.g. {bad[:3]}"
     worst = max(r["mpc_residual_worst_ratio"] for r in rows)
@@ -92,7 +116,7 @@ def plan(names, starts_per_file: int, duration: float, seed: int = 0):
     for name, kind in itertools.product(names, KINDS):
         if (_scheme(name), kind) in REFUSED:
             continue
-        starts = feasible_starts(name, kind, starts_per_file, seed)
+        starts = feasible_starts(name, kind, starts_per_file, seed, duration)
         for sign, x0 in itertools.product((1, -1), starts):
             jobs.append((name, kind, sign, x0, duration))
     return jobs
@@ -100,8 +124,8 @@ def plan(names, starts_per_file: int, duration: float, seed: int = 0):
 
 @pytest.mark.parametrize(
     "name",
-    [pytest.param(n, marks=pytest.mark.slow) if n.startswith("two") else n for n in FILES],
-)  # the two-cart plant's coarse grid runs with -m slow (CI), for the default suite's time
+    [pytest.param(n, marks=pytest.mark.slow) if FILES[n] != "cart" else n for n in FILES],
+)  # the other plants' coarse grids run with -m slow (CI), for the default suite's time
 def test_guarantee_on_a_coarse_grid(name):
     rows = [one_run(job) for job in plan([name], starts_per_file=2, duration=2.0)]
     assert len(rows) >= 8
@@ -130,6 +154,19 @@ def test_guarantee_on_the_full_grid():
     with ProcessPoolExecutor(max_workers=2) as pool:
         rows = list(pool.map(one_run, cart + two, chunksize=8))
     assert len({r["run"][3].__repr__() for r in rows if r["run"][0] == "cart_ism_mpc"}) >= 200
+    check(rows)
+
+
+@pytest.mark.slow
+def test_guarantee_on_the_arm_full_grid():
+    # 200 feasible starts for the by-construction case (regulation, robust terminal set), 40
+    # for each tracking file, every adversarial kind and both signs, 2 s each.
+    rows_plan = plan(["arm_regulation"], starts_per_file=200, duration=2.0)
+    rows_plan += plan(["arm_tracking", "arm_event_triggered"], starts_per_file=40, duration=2.0,
+                      seed=1)  # fmt: skip
+    with ProcessPoolExecutor(max_workers=2) as pool:
+        rows = list(pool.map(one_run, rows_plan, chunksize=8))
+    assert len({r["run"][3].__repr__() for r in rows if r["run"][0] == "arm_regulation"}) >= 200
     check(rows)
 
 
