@@ -1,5 +1,7 @@
 """The MPC design against the paper's numbers (33)-(34) and the QP's own guarantees."""
 
+import itertools
+
 import numpy as np
 import pytest
 
@@ -116,3 +118,59 @@ def test_without_a_terminal_set_the_qp_has_only_the_stage_constraints(cart_nomin
     for k in range(1, 4):
         assert (np.abs(solution.predicted[k]) <= design.x_box(k)[1] + 1e-9).all()
     np.testing.assert_allclose(solution.plan.ravel(), [-1.0, -1.0, -1.0], atol=1e-9)
+
+
+def _double_integrator():
+    A = np.array([[0.0, 1.0], [0.0, 0.0]])
+    B = np.array([[0.0], [1.0]])
+    return A, B
+
+
+def test_box_radii_propagate_each_component_through_the_map():
+    from mpcism_mj.control.mpc import box_radii
+
+    T, a, b = 0.02, 1e-3, 0.05
+    A_d = np.array([[1.0, T], [0.0, 1.0]])  # the double integrator over T
+    r = box_radii(np.array([a, b]), A_d, 4)
+    k = np.arange(5)
+    np.testing.assert_allclose(r[:, 0], k * a + T * b * k * (k - 1) / 2)
+    np.testing.assert_allclose(r[:, 1], k * b)
+
+
+def test_the_box_design_keeps_its_margins_per_component():
+    A, B = _double_integrator()
+    gamma = np.array([2e-3, 0.05])  # a few mrad on the angle, a velocity band
+    design = design_mpc(A, B, 0.02, np.diag([1e4, 10.0]), np.eye(1), 10, [[-20.0, 20.0]],
+                        [[-1.6, 1.6], [-2.0, 2.0]], gamma, robust=True)  # fmt: skip
+    assert design.box and design.radii.shape == (11, 2)
+    # the angle's bound moves by its own share, not by the velocity's: a ball would take
+    # r_10 >= 10 |gamma| = 0.5 from both
+    assert design.radii[-1, 0] < 0.1 and design.radii[-1, 1] == pytest.approx(0.5)
+    # Y = X_f (+) box(rho) is robustly invariant: every vertex of the box around points of
+    # X_f keeps the aux law admissible, stays in X_{N-1}, and is mapped into X_f.
+    A_K = design.A_d - design.B_d @ design.K
+    H, h, rho = design.terminal_H, design.terminal_h, design.terminal_margin
+    np.testing.assert_allclose(rho, design.radii[-1] - design.radii[-2])
+    rng = np.random.default_rng(0)
+    pts = rng.uniform([-1.6, -2.0], [1.6, 2.0], size=(20000, 2))
+    inside = pts[(pts @ H.T <= h).all(axis=1)]
+    assert len(inside) > 300
+    lo, hi = design.x_box(9)
+    for corner in itertools.product((-1.0, 1.0), repeat=2):
+        z = inside + np.array(corner) * rho
+        assert (np.abs(z @ design.K.T) <= 20.0 + 1e-9).all()
+        assert ((z >= lo - 1e-9) & (z <= hi + 1e-9)).all()
+        assert ((z @ A_K.T) @ H.T <= h + 1e-9).all()
+
+
+def test_the_monitor_checks_a_box_bound_per_component():
+    from mpcism_mj.control.monitor import PeriodMonitor
+
+    monitor = PeriodMonitor()
+    gamma = np.array([1e-3, 0.05])
+    monitor.observe_box(np.array([5e-4, 0.04]), gamma)  # inside both
+    monitor.observe_box(np.array([2e-3, 0.0]), gamma)  # the angle twice its bound
+    out = monitor.counters()
+    assert out["mpc_residual_periods_above"] == 1 and out["mpc_residual_periods"] == 2
+    assert out["mpc_residual_worst_ratio"] == pytest.approx(2.0)
+    assert out["mpc_residual_max"] == pytest.approx(np.hypot(5e-4, 0.04))
