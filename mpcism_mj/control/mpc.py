@@ -471,6 +471,8 @@ class LinearMPC:
 
     def _set_first_step(self, first_period: float) -> None:
         key = round(first_period * 1e12)
+        if key == self.__dict__.get("_loaded_key"):  # the buffers hold this map already
+            return
         if key not in self._maps:
             d = self.design
             if abs(first_period - d.period) < 1e-12:
@@ -479,6 +481,7 @@ class LinearMPC:
                 A0, B0 = zoh(d.A_c, d.B_c, first_period)
             self._maps[key] = (A0.ravel(order="F").copy(), B0.ravel(order="F").copy())
         self._A0[:], self._B0[:] = self._maps[key]
+        self._loaded_key = key
 
     def input_inverse(self, first_period: float | None = None) -> np.ndarray:
         """B^+ (m, n) of the map over ``first_period`` (default: T), cached: the reference
@@ -491,10 +494,18 @@ class LinearMPC:
         return cache[key]
 
     def first_step_map(self, first_period: float) -> tuple[np.ndarray, np.ndarray]:
-        """(A_0 (n, n), B_0 (n, m)): the nominal map over the first interval (cached)."""
-        self._set_first_step(first_period)
-        n, m = self.n, self.m
-        return self._A0.reshape(n, n, order="F").copy(), self._B0.reshape(n, m, order="F").copy()
+        """(A_0 (n, n), B_0 (n, m)): the nominal map over the first interval, cached and
+        returned read-only (the same arrays on every call)."""
+        key = round(first_period * 1e12)
+        cache = self.__dict__.setdefault("_first_maps", {})
+        if key not in cache:
+            self._set_first_step(first_period)
+            n, m = self.n, self.m
+            A0 = self._A0.reshape(n, n, order="F").copy()
+            B0 = self._B0.reshape(n, m, order="F").copy()
+            A0.flags.writeable = B0.flags.writeable = False
+            cache[key] = (A0, B0)
+        return cache[key]
 
     def set_reference(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
         """The window for the next solve: x_ref (N + 1, n) at k = 0..N, u_ref (N, m)."""
@@ -507,12 +518,17 @@ class LinearMPC:
         """
         d = self.design
         if self._x0_box is not None:
-            lo, hi = self._x0_box
-            if np.any(x0 < lo - 1e-9) or np.any(x0 > hi + 1e-9):
-                raise SolverError(
-                    f"{self.solver_name}: infeasible (x0 outside X less the intersample margin "
-                    f"{d.x_margin.max():.3g})"
-                )
+            # x0 in X' (up to 1e-9), in floats: n comparisons cost less than four array calls
+            limits = self.__dict__.get("_x0_limits")
+            if limits is None:
+                lo, hi = self._x0_box
+                limits = self._x0_limits = ((lo - 1e-9).tolist(), (hi + 1e-9).tolist())
+            for x, low, high in zip(np.asarray(x0).tolist(), *limits, strict=True):
+                if x < low or x > high:
+                    raise SolverError(
+                        f"{self.solver_name}: infeasible (x0 outside X less the intersample "
+                        f"margin {d.x_margin.max():.3g})"
+                    )
         self._set_first_step(d.period if first_period is None else first_period)
         self._x0[:] = x0
         start = time.perf_counter()
@@ -523,19 +539,22 @@ class LinearMPC:
         solve_us = (time.perf_counter() - start) * 1e6
         stats = self._buffer.stats()
         U = self._U.copy()
-        if not stats.get("success", False) or not np.all(np.isfinite(U)):
+        # U'U < inf means every entry is finite; only when it is not (a NaN or an inf, or an
+        # overflow of the sum) is the entrywise check needed to tell.
+        finite = U.dot(U) < np.inf or bool(np.all(np.isfinite(U)))
+        if not stats.get("success", False) or not finite:
             raise SolverError(f"{self.solver_name}: {stats.get('return_status', 'failed')}")
         if self._excess[0] > 1e-6:
             raise SolverError(
                 f"{self.solver_name}: infeasible (constraint excess {self._excess[0]:.2e})"
             )
-        m = self.m
+        m, N = self.m, d.horizon
         self._warm[:-m], self._warm[-m:] = U[m:], U[-m:]
         return MPCSolution(
-            plan=U.reshape(d.horizon, m),
+            plan=U.reshape(N, m),
             cost=float(self._cost[0]),
             solve_us=solve_us,
-            predicted=np.vstack([x0, self._states.reshape(d.horizon, self.n)]),
+            predicted=np.concatenate((x0, self._states)).reshape(N + 1, self.n),
         )
 
 

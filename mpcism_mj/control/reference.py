@@ -39,6 +39,8 @@ class Reference:
         self.kind = section.kind
         self.nq, self.n = nq, n
         self.start, self.duration = section.start, section.duration
+        # Per (MPC, first interval): what ``schemes.common.reference_window`` reuses.
+        self.window_cache: dict = {}
         k = self.kind
         if k == "none":
             self.is_zero = True
@@ -60,6 +62,8 @@ class Reference:
                 self.q0 = _values("reference.initial", section.initial, nq, n, False)[:nq]
             else:
                 self.q0 = np.asarray(x0[:nq], dtype=float)
+            self._powers = np.array([3.0, 4.0, 5.0, 2.0, 3.0, 4.0])
+            self._coefficients = np.array([10.0, 15.0, 6.0, 30.0, 60.0, 30.0])
 
     def states(self, t: np.ndarray) -> np.ndarray:
         """x_ref at the times t (k,) [s]: (k, n)."""
@@ -70,8 +74,29 @@ class Reference:
             return np.tile(self.value, (t.size, 1))
         if self.kind == "step":
             return np.where((t >= self.start)[:, None], self.value, self.initial)
+        if self.kind == "min_jerk":
+            return self._min_jerk_states(t)
         q, v = self._positions(t)
         return np.hstack([q, v])
+
+    def held(self, t_first: float, t_last: float) -> int | None:
+        """The constant piece ``states`` returns, bit for bit, at every time in [t_first,
+        t_last] [s] (0: the value before the motion, or the only one; 1: the one after it), or
+        None when the reference may change there. A window of MPC instants that lies in one
+        piece can reuse what was computed from it (``schemes.common.reference_window``)."""
+        k = self.kind
+        if self.is_zero or k == "setpoint":
+            return 0
+        if k == "step":
+            return 0 if t_last < self.start else 1 if t_first >= self.start else None
+        if k == "min_jerk":
+            if t_last < self.start:  # s = 0, outside
+                return 0
+            end = self.start + self.duration
+            # s = clip((t - start) / T) is exactly 1 once t - start >= T in floats, as in states
+            if t_first > end and t_first - self.start >= self.duration:
+                return 1
+        return None
 
     def rates(self, t: np.ndarray) -> np.ndarray:
         """d/dt x_ref at the times t (k,): (k, n); 0 for setpoints and steps."""
@@ -80,6 +105,30 @@ class Reference:
             return np.zeros((t.size, self.n))
         _, v = self._positions(t)
         return np.hstack([v, self._accelerations(t)])
+
+    def _min_jerk_states(self, t: np.ndarray) -> np.ndarray:
+        """``np.hstack(self._positions(t))`` for 'min_jerk' with fewer array operations (the
+        MPC asks for a window at every instant), the same floating-point operations on every
+        element: the powers of s in one call (s**2 as the square NumPy uses for it), the
+        polynomials as in ``_positions``; (k, n)."""
+        nq = self.nq
+        s = t - self.start
+        s /= self.duration
+        np.clip(s, 0.0, 1.0, out=s)
+        inside = (t >= self.start) & (t <= self.start + self.duration)
+        terms = s[:, None] ** self._powers  # s^3, s^4, s^5, s^2, s^3, s^4
+        terms[:, 3] = s**2
+        terms *= self._coefficients
+        terms = terms.reshape(t.size, 2, 3)
+        shapes = terms[:, :, 0] - terms[:, :, 1]  # (k, 2): shape, dshape * T
+        shapes += terms[:, :, 2]
+        dshape = shapes[:, 1]
+        dshape /= self.duration
+        dshape *= inside
+        out = np.empty((t.size, 2, nq))
+        np.multiply(shapes[:, :, None], self.q1 - self.q0, out=out)
+        out[:, 0] += self.q0
+        return out.reshape(t.size, 2 * nq)
 
     def _phase(self, t: np.ndarray) -> np.ndarray:
         return np.clip((t - self.start) / self.duration, 0.0, 1.0)[:, None]

@@ -253,14 +253,33 @@ def reference_window(
     the nominal model can follow, and the steady input for a setpoint (against the cart's
     spring, for instance); the continuous u_ref = B^+ (r' - A r) would leave a sampling
     error that the cost then trades against the input.
+
+    Called at every MPC instant: the time offsets and the maps are cached per (MPC, first
+    interval) on the reference, and so is the whole window when it lies in one constant
+    piece of the reference (``Reference.held``: the same r, hence the same v). A cached
+    window is returned read-only.
     """
-    d = mpc.design
-    N, T = d.horizon, d.period
-    times = t0 + np.concatenate([[0.0], first_period + T * np.arange(N)])
-    r = parts.reference.states(times)
-    A0 = mpc.first_step_map(first_period)[0]
-    v = np.empty((N, d.B_d.shape[1]))
-    v[0] = mpc.input_inverse(first_period) @ (r[1] - A0 @ r[0])
+    ref = parts.reference
+    key = (mpc, first_period)
+    entry = ref.window_cache.get(key)
+    if entry is None:
+        d = mpc.design
+        N, T = d.horizon, d.period
+        offsets = np.concatenate([[0.0], first_period + T * np.arange(N)])
+        A0 = mpc.first_step_map(first_period)[0]
+        maps = (A0, mpc.input_inverse(first_period), d.A_d.T, mpc.input_inverse().T)
+        entry = ref.window_cache[key] = (offsets, float(offsets[-1]), maps, N, d.B_d.shape[1], {})
+    offsets, last, (A0, B0_inv, A_T, B_inv_T), N, m, pieces = entry
+    # The first and last of times = t0 + offsets, in floats (the same sums)
+    piece = ref.held(t0 + 0.0, t0 + last)
+    if piece is not None and piece in pieces:
+        return pieces[piece]
+    r = ref.states(t0 + offsets)
+    v = np.empty((N, m))
+    v[0] = B0_inv @ (r[1] - A0 @ r[0])
     if N > 1:
-        v[1:] = (r[2:] - r[1:-1] @ d.A_d.T) @ mpc.input_inverse().T
+        v[1:] = (r[2:] - r[1:-1] @ A_T) @ B_inv_T
+    if piece is not None:
+        r.flags.writeable = v.flags.writeable = False
+        pieces[piece] = (r, v)
     return r, v
