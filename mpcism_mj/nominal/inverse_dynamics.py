@@ -92,6 +92,11 @@ class InverseDynamics:
             np.array_equal(self.dofs, np.arange(self.nv)) and np.all(self.gains == 1)
         )
         self._u = np.zeros(S.shape[1])
+        # The arm's hot path (one motor per joint, unit gear, damping, no spring), in floats:
+        # (joint, damping, index of its velocity in x) per joint, u_j = d_j qd_j + tau_j.
+        self._float_terms = None
+        if self._direct and self._has_damping and not self._has_spring:
+            self._float_terms = [(j, float(self._damping[j]), self.nq + j) for j in range(self.nv)]
 
     def torque(self, q: np.ndarray, qd: np.ndarray, v: np.ndarray) -> np.ndarray:
         """Generalized force M_hat(q) v + n_hat(q, qdot): (nv,) [N m] (a new array)."""
@@ -121,6 +126,11 @@ class InverseDynamics:
         nq, u = self.nq, self._u
         qd = x[nq:]
         tau = pin.rnea(self._model, self._data, x[:nq], qd, v)  # M_hat v + C_hat qd + g_hat
+        if self._float_terms is not None:  # what the NumPy path below does, entry by entry
+            ts, xs = tau.tolist(), x.tolist()
+            for j, damping, k in self._float_terms:
+                u[j] = damping * xs[k] + ts[j]
+            return u
         if not self._direct:
             u[:] = self.torque(x[:nq], qd, v)[self.dofs] / self.gains
             return u

@@ -183,6 +183,9 @@ class UnmatchedNoise(Disturbance):
         # Position increments dt * w_u, one row per physics step.
         self.steps = plant.dt * plant.rng.uniform(-high, high, size=(plant.n_steps + 1, plant.nq))
         self._scalar = self.steps[:, 0].tolist() if plant.nq == 1 else None
+        # More positions: the rows in floats, added entry by entry (a third less than the row
+        # view and the in-place array add it replaces; the same additions).
+        self._rows = self.steps.tolist() if plant.nq > 1 else None
         self._qpos = plant.data.qpos
 
     def bounds(self) -> Bounds:
@@ -192,8 +195,10 @@ class UnmatchedNoise(Disturbance):
     def after_step(self, i: int) -> None:
         if self._scalar is not None:
             self._qpos[0] += self._scalar[i]
-        else:
-            self._qpos[:] += self.steps[i]
+            return
+        qpos = self._qpos
+        for j, step in enumerate(self._rows[i]):
+            qpos[j] += step
 
 
 class _FromSection(Disturbance):

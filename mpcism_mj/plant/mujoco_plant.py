@@ -62,6 +62,8 @@ class Plant:
         self._one_joint = self.nq == 1 and self.nv == 1
         self._qfrc_applied = d.qfrc_applied
         self._fused = _fused_cart(disturbances.items, self)
+        self._fused_arm = _fused_friction_noise(disturbances.items)
+        self._qfrc_constraint = d.qfrc_constraint
         self._step_index = 0
 
     def reset(self, x0: np.ndarray) -> None:
@@ -92,6 +94,16 @@ class Plant:
             self._ctrl[0] = u[0]
             mujoco.mj_step(self.model, self.data)
             self._qpos[0] += noise[i]
+            self._step_index = i + 1
+            return
+        if self._fused_arm is not None:  # the manipulator's two after-step hooks, inlined
+            record, rows = self._fused_arm
+            self._ctrl[:] = u
+            mujoco.mj_step(self.model, self.data)
+            record[i] = self._qfrc_constraint
+            qpos = self._qpos
+            for j, step in enumerate(rows[i]):
+                qpos[j] += step
             self._step_index = i + 1
             return
         for hook in self._before:
@@ -174,6 +186,21 @@ def _fused_cart(items: list[Disturbance], plant: Plant) -> tuple[float, list[flo
     if type(noise) is not UnmatchedNoise or not sine._scalar or noise._scalar is None:
         return None
     return sine._w0, noise._scalar
+
+
+def _fused_friction_noise(items: list[Disturbance]) -> tuple[np.ndarray, list] | None:
+    """(friction record, unmatched increments per row) when the run's disturbances are exactly
+    the manipulator's pair, Coulomb friction on more than one joint then the unmatched noise
+    on more than one position (neither has a before-step hook); None otherwise. The fused
+    step does what their ``after_step`` hooks do, in the same order."""
+    from mpcism_mj.plant.disturbances import CoulombFriction, UnmatchedNoise
+
+    if len(items) != 2 or type(items[0]) is not CoulombFriction:
+        return None
+    friction, noise = items
+    if type(noise) is not UnmatchedNoise or friction._scalar or noise._rows is None:
+        return None
+    return friction._record, noise._rows
 
 
 BAD_STATE_WARNINGS = tuple(

@@ -115,15 +115,16 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
     bar = tqdm(total=n_steps, unit="step", delay=1.0, disable=not show, leave=False)
     chunk = max(1, n_steps // 100)
     seen = 0  # MuJoCo messages already looked at
+    read, control, actuate = plant.read, ctrl.step, plant.step  # bound once: the hot path
     start = time.perf_counter()
     try:  # a signal or an error inside the loop: the bar is cleared before anything is said
         for i in range(rows):
             x = tx[i]  # the trace's row: the plant is read straight into it
-            plant.read(x)
-            u = ctrl.step(i, x)
+            read(x)
+            u = control(i, x)
             tu[i] = u
             if i < n_steps:
-                plant.step(u)
+                actuate(u)
                 if len(messages) > seen:  # MuJoCo said something during this step
                     seen = len(messages)
                     reason = _bad_state(stack, messages)

@@ -63,6 +63,7 @@ class HierarchicalController(Controller):
         self._scalar = self.m == 1
         self._decoupled = ism is not None and ism.decoupled  # more inputs, in floats
         self._u_mpc_list = [0.0] * self.m
+        self._channels = range(self.m)
         self.guarantee = None  # the robust design's residual bound and its parts
         self.realign = False  # phi <- G x at every MPC instant (the robust design)
 
@@ -113,11 +114,11 @@ class HierarchicalController(Controller):
             if i % sched.ism_every == 0:
                 self._ui = ism.update_floats(x, self._u_mpc_list)
                 self._si = ism.last_sigmas
-            self._ui_list += self._ui
+            u_ism, u_mpc, u = self._ui, self._u_mpc_list, self._u
+            self._ui_list += u_ism
             self._s_list += self._si
-            u = self._u
-            for j, (u_mpc, u_ism) in enumerate(zip(self._u_mpc_list, self._ui, strict=True)):
-                u[j] = u_mpc + u_ism
+            for j in self._channels:  # a range: a third of what a strict zip costs here
+                u[j] = u_mpc[j] + u_ism[j]
             return u
         if i % sched.ism_every == 0:
             ism.update(x, self.u_mpc)
