@@ -523,8 +523,10 @@ class LinearMPC:
             if limits is None:
                 lo, hi = self._x0_box
                 limits = self._x0_limits = ((lo - 1e-9).tolist(), (hi + 1e-9).tolist())
-            for x, low, high in zip(np.asarray(x0).tolist(), *limits, strict=True):
-                if x < low or x > high:
+            low, high = limits
+            x = np.asarray(x0).tolist()
+            for j in range(self.n):
+                if x[j] < low[j] or x[j] > high[j]:
                     raise SolverError(
                         f"{self.solver_name}: infeasible (x0 outside X less the intersample "
                         f"margin {d.x_margin.max():.3g})"
