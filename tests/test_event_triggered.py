@@ -195,3 +195,22 @@ def test_supervisor_fallback_shifts_only_when_calls_are_periodic(design):
     np.testing.assert_allclose(plans[True][:2], first[1:])  # the old plan, one period on
     aux = np.clip(-design.K @ infeasible, -design.u_bounds[0, 1], design.u_bounds[0, 1])
     np.testing.assert_allclose(plans[False], np.repeat(aux[None, :], 3, axis=0))
+
+
+def test_without_a_terminal_set_the_sensor_transmits_before_the_plan_runs_out():
+    # Found by the arm's guarantee grid: tracking (mpc.terminal = 'none') leaves the auxiliary
+    # law after the horizon without a guarantee; with the trigger alone no state was sent for
+    # 0.55 s (27 periods > N = 10), the law ran and the shoulder's velocity left its bound.
+    # The sensor now transmits before the plan runs out: the law only acts before the first
+    # plan, and the run keeps its limits.
+    x0 = [-1.353331812798276, -0.050823400823694964, -1.1486760186386626, -1.8365185122660637]
+    _, _, m = run("arm_event_triggered", [
+        "disturbance.kind='constant_sign'", "disturbance.matched_amplitude=[1.0, 0.5]",
+        f"sim.x0={x0}", "sim.duration=2.0",
+    ])  # fmt: skip
+    assert m["status"] == "ok" and m["state_violation_steps"] == 0
+    assert m["sensor_refreshes"] > 0 and m["aux_law_evaluations"] == 1
+    updates = np.diff(m["update_times"])
+    assert updates.max() <= (10 - 2) * 0.02 + 1e-9  # never longer than the plan lasts
+    _, _, cart = run("cart_event_triggered", ["sim.duration=2.0"])  # a terminal set: no refresh
+    assert cart["sensor_refreshes"] == 0

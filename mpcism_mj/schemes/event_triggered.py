@@ -110,6 +110,10 @@ class SmartSensor2:
         self.u = 0.0  # input [N] driving the copies over the current physics step
         self.timeouts = 0
         self.suppressed = 0  # transmissions due while a state was in flight
+        # > 0: also transmit this many steps after the last transmission (before the plan runs
+        # out, for a design without a terminal set); ``refreshes`` counts those
+        self.refresh_every = 0
+        self.last_sent = self.refreshes = 0
         self.error_sq: list[float] = []  # |e|^2 per sample
         self.threshold_sq: list[float] = []  # max(eps1 |x|, eps2)^2 per sample
         self.nom1: list[float] = []
@@ -121,6 +125,7 @@ class SmartSensor2:
         self.p1, self.p2 = self.c1, self.c2
         self.pending, self.deadline = -1, NEVER
         self.timeouts = self.suppressed = 0
+        self.last_sent = self.refreshes = 0
         self.u = 0.0
         self.error_sq = [0.0] * n_rows
         self.threshold_sq = [0.0] * n_rows
@@ -169,13 +174,18 @@ class SmartSensor2:
             due = i % self.periodic_every == 0
         else:
             due = i == 0 or (i % self.check_every == 0 and err > thr)
+        refresh = not due and self.refresh_every and i - self.last_sent >= self.refresh_every
+        if refresh:
+            due = True
         if due and self.pending >= 0:
             self.suppressed += 1
             due = False
         if due:
             self.p1, self.p2 = h1, h2 = x1, x2
-            self.pending = i
+            self.pending = self.last_sent = i
             self.deadline = i + self.round_trip
+            if refresh:
+                self.refreshes += 1
         self.nom1[i] = h1
         self.nom2[i] = h2
         return due
@@ -227,12 +237,15 @@ class SmartSensor:
         self.deadline = NEVER
         self.u = np.zeros(m)
         self.timeouts = self.suppressed = 0
+        self.refresh_every = 0  # as SmartSensor2
+        self.last_sent = self.refreshes = 0
 
     def reset(self, x0: np.ndarray, n_rows: int) -> None:
         self.c = np.array(x0, dtype=float)
         self.p = self.c.copy()
         self.pending, self.deadline = -1, NEVER
         self.timeouts = self.suppressed = 0
+        self.last_sent = self.refreshes = 0
         self.u[:] = 0.0
         self.error_sq = np.zeros(n_rows)
         self.threshold_sq = np.zeros(n_rows)
@@ -258,13 +271,18 @@ class SmartSensor:
             due = i % self.periodic_every == 0
         else:
             due = i == 0 or (i % self.check_every == 0 and err > thr)
+        refresh = not due and self.refresh_every and i - self.last_sent >= self.refresh_every
+        if refresh:
+            due = True
         if due and self.pending >= 0:
             self.suppressed += 1
             due = False
         if due:
             self.p = h = x.copy()
-            self.pending = i
+            self.pending = self.last_sent = i
             self.deadline = i + self.round_trip
+            if refresh:
+                self.refreshes += 1
         self.nominal[i] = h
         return due
 
@@ -587,6 +605,7 @@ class EventTriggeredController(Controller):
             "stale_plans": self.stale_plans,
             "sensor_timeouts": self.sensor.timeouts,
             "sensor_suppressed": self.sensor.suppressed,
+            "sensor_refreshes": self.sensor.refreshes,
             "aux_law_evaluations": self.actuator.aux_evaluations,
             "update_times": [round(i * dt, 9) for i in self.update_steps],
         }
@@ -637,6 +656,12 @@ def build_event_triggered(config: Config, parts: Parts) -> EventTriggeredControl
         d.A_c, d.B_c, dt, trig.eps1, trig.eps2, check_every,
         0 if trig.enabled else schedule.mpc_every, bounds["state"][1] + bounds["plan"][1],
     )  # fmt: skip
+    if trig.enabled and d.terminal == "none":
+        # No terminal set: the auxiliary law after the horizon has no guarantee (a tracking
+        # MPC), so the sensor transmits before the plan runs out: a new plan then reaches the
+        # actuator before its first sampling instant passes the old plan's last element.
+        round_trip = bounds["state"][1] + bounds["plan"][1]
+        sensor.refresh_every = max(1, (d.horizon - 2) * schedule.mpc_every - round_trip)
     controller = EventTriggeredController(
         mpc, ism, schedule, sensor, links[0], links[1], parts.u_bounds, trig.nominal_input,
         parts,
