@@ -87,6 +87,15 @@ def test_reference_window_with_its_caches_is_the_original(arm):
             r0, v0 = _original_window(parts, mpc, t0, first)
             np.testing.assert_array_equal(r, r0)
             np.testing.assert_array_equal(v, v0)
+    dt, rng = parts.schedule.dt, np.random.default_rng(4)
+    steady = np.arange(0, 3300, 20)  # the periodic schemes' instants: served from blocks
+    irregular = np.cumsum(rng.integers(1, 40, 150))  # event-triggered-like stamps
+    for first, stamps in ((T, steady), (0.007, steady), (T, irregular), (T, steady[::-1])):
+        for i in stamps.tolist():
+            r, v = reference_window(parts, mpc, i * dt, first)
+            r0, v0 = _original_window(parts, mpc, i * dt, first)
+            np.testing.assert_array_equal(r, r0)
+            np.testing.assert_array_equal(v, v0)
     assert len(parts.reference.window_cache) == 2
     r, _ = reference_window(parts, mpc, 3.0, T)  # a held piece: cached, read-only
     with pytest.raises(ValueError):

@@ -256,8 +256,11 @@ def reference_window(
 
     Called at every MPC instant: the time offsets and the maps are cached per (MPC, first
     interval) on the reference, and so is the whole window when it lies in one constant
-    piece of the reference (``Reference.held``: the same r, hence the same v). A cached
-    window is returned read-only.
+    piece of the reference (``Reference.held``: the same r, hence the same v). Where it
+    moves, instants on the physics grid (t0 = i dt) that come at a steady stride (the
+    periodic schemes) take r from a block of the next 32 such windows evaluated in one call:
+    the reference is evaluated entry by entry, so each window holds the values a call of its
+    own gives. Cached windows and blocks are returned read-only.
     """
     ref = parts.reference
     key = (mpc, first_period)
@@ -268,13 +271,32 @@ def reference_window(
         offsets = np.concatenate([[0.0], first_period + T * np.arange(N)])
         A0 = mpc.first_step_map(first_period)[0]
         maps = (A0, mpc.input_inverse(first_period), d.A_d.T, mpc.input_inverse().T)
-        entry = ref.window_cache[key] = (offsets, float(offsets[-1]), maps, N, d.B_d.shape[1], {})
-    offsets, last, (A0, B0_inv, A_T, B_inv_T), N, m, pieces = entry
+        grid = [None, 0, 0, 0, None]  # last i and stride; the block's first i, stride, values
+        entry = (offsets, float(offsets[-1]), maps, N, d.B_d.shape[1], {}, grid)
+        ref.window_cache[key] = entry
+    offsets, last, (A0, B0_inv, A_T, B_inv_T), N, m, pieces, grid = entry
     # The first and last of times = t0 + offsets, in floats (the same sums)
     piece = ref.held(t0 + 0.0, t0 + last)
     if piece is not None and piece in pieces:
         return pieces[piece]
-    r = ref.states(t0 + offsets)
+    dt = parts.schedule.dt
+    i = round(t0 / dt)
+    r = None
+    if i * dt == t0:
+        previous, last_stride, start, stride, block = grid
+        step = i - previous if previous is not None else 0
+        grid[:2] = i, step
+        if block is not None and i >= start and (i - start) % stride == 0:
+            j = (i - start) // stride
+            r = block[j] if j < len(block) else None
+        if r is None and step > 0 and step == last_stride:  # a steady stride: the next 32
+            starts = (i + step * np.arange(32)) * dt  # i dt, as the schemes form t0
+            block = ref.states((starts[:, None] + offsets).ravel()).reshape(32, N + 1, -1)
+            block.flags.writeable = False
+            grid[2:] = i, step, block
+            r = block[0]
+    if r is None:
+        r = ref.states(t0 + offsets)
     v = np.empty((N, m))
     v[0] = B0_inv @ (r[1] - A0 @ r[0])
     if N > 1:
