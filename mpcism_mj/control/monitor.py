@@ -35,6 +35,7 @@ class PeriodMonitor:
         self.max = 0.0
         self.worst_ratio = 0.0
         self.unbounded = False
+        self._box, self._bounds = None, []  # observe_box: the last bound array and its floats
 
     def observe(self, value: float, gamma: float) -> None:
         """One MPC period: the residual ``value`` [state norm] against its ``gamma``."""
@@ -52,13 +53,25 @@ class PeriodMonitor:
         ratio is max_j |gap_j| / gamma_j, above when any component exceeds its bound;
         ``mpc_residual_max`` stays the Euclidean norm of the gap."""
         self.periods += 1
-        self.max = max(self.max, float(np.sqrt(gap @ gap)))
-        if not np.any(gamma > 0):
+        if gamma is not self._box:  # the design's array: its floats once per design
+            self._box, self._bounds = gamma, gamma.tolist()
+        bounds = self._bounds
+        if not any(b > 0 for b in bounds):
+            self.max = max(self.max, math.sqrt(float(gap @ gap)))
             self.unbounded = True
             return
-        worst = max(ratio(float(abs(g)), float(b)) for g, b in zip(gap, gamma, strict=True))
+        total, worst, above = 0.0, 0.0, False
+        for j, g in enumerate(gap.tolist()):  # floats: a few components, once a period
+            total += g * g
+            size, b = abs(g), bounds[j]
+            r = ratio(size, b)
+            if r > worst:
+                worst = r
+            if size > b + TOLERANCE:
+                above = True
+        self.max = max(self.max, math.sqrt(total))
         self.worst_ratio = max(self.worst_ratio, worst)
-        if np.any(np.abs(gap) > gamma + TOLERANCE):
+        if above:
             self.periods_above += 1
 
     def counters(self) -> dict:
