@@ -54,17 +54,25 @@ class ISMResidual:
     bound: np.ndarray  # (n,) the same bound per state component (``mpc.tightening = 'box'``)
 
 
-def _integral_of_columns(A: np.ndarray, M: np.ndarray, period: float, points: int = 201):
-    """int_0^T |e^{A s} M e_j| ds per column j of M: (k,)."""
+def _exp_grid(A: np.ndarray, period: float, points: int = 201):
+    """(s (points,), [e^{A s_k}]): the instants of [0, T] and the state maps the integrals
+    below are taken on, computed once per bound."""
     s = np.linspace(0.0, period, points)
-    norms = np.array([np.linalg.norm(scipy.linalg.expm(A * si) @ M, axis=0) for si in s])
+    return s, [scipy.linalg.expm(A * si) for si in s]
+
+
+def _integral_of_columns(grid, M: np.ndarray) -> np.ndarray:
+    """int_0^T |e^{A s} M e_j| ds per column j of M on ``grid`` (``_exp_grid``): (k,)."""
+    s, maps = grid
+    norms = np.array([np.linalg.norm(E @ M, axis=0) for E in maps])
     return np.trapezoid(norms, s, axis=0)
 
 
-def _integral_of_entries(A: np.ndarray, M: np.ndarray, period: float, points: int = 201):
-    """int_0^T |e^{A s} M| ds entrywise: (n, k), the componentwise gain of a bounded rate."""
-    s = np.linspace(0.0, period, points)
-    values = np.array([np.abs(scipy.linalg.expm(A * si) @ M) for si in s])
+def _integral_of_entries(grid, M: np.ndarray) -> np.ndarray:
+    """int_0^T |e^{A s} M| ds entrywise on ``grid``: (n, k), the componentwise gain of a
+    bounded rate."""
+    s, maps = grid
+    values = np.array([np.abs(E @ M) for E in maps])
     return np.trapezoid(values, s, axis=0)
 
 
@@ -102,13 +110,14 @@ def ism_residual(
     margin = Umax - (W + c)
     deficit = np.maximum(0.0, -margin)
     rate = np.abs((np.eye(n) - P) @ E_u) @ w_u + np.abs(B) @ deficit
-    columns = _integral_of_columns(A, np.eye(n), period)
+    grid = _exp_grid(A, period)
+    columns = _integral_of_columns(grid, np.eye(n))
     unmatched_part = float(columns @ (np.abs((np.eye(n) - P) @ E_u) @ w_u))
     deficit_part = float(columns @ (np.abs(B) @ deficit))
     z_bar = ism_period * (Umax + W + c)
     if variant != "sign":
         z_bar = z_bar + delta
-    by_parts = np.linalg.norm(B, axis=0) + _integral_of_columns(A, A @ B, period)
+    by_parts = np.linalg.norm(B, axis=0) + _integral_of_columns(grid, A @ B)
     # Sigma restarts from 0 at every MPC instant (``ContinuousISM.realign``): q(0) = 0 and
     # |q(s)| = |z(s)| <= z_bar while the sliding condition holds (the deficit is a rate).
     chattering = float(z_bar @ by_parts)
@@ -116,8 +125,8 @@ def ism_residual(
     integration = 0.5 * period * physics_dt * float(np.linalg.norm(np.abs(A) @ v))
     gamma = float(columns @ rate) + chattering + integration
     # Per component: the same terms with |.| entrywise instead of the Euclidean norm.
-    entries = _integral_of_entries(A, np.eye(n), period)
-    by_parts_entries = np.abs(B) + _integral_of_entries(A, A @ B, period)
+    entries = _integral_of_entries(grid, np.eye(n))
+    by_parts_entries = np.abs(B) + _integral_of_entries(grid, A @ B)
     bound = (entries @ rate + by_parts_entries @ z_bar
              + 0.5 * period * physics_dt * (np.abs(A) @ v))  # fmt: skip
     return ISMResidual(
@@ -143,7 +152,7 @@ def open_loop_bound(
 ) -> np.ndarray:  # fmt: skip
     """``open_loop_residual`` per state component (n,)."""
     rate, v = _open_loop_rates(A, B, W, w_u, nq, x_max, u_bar)
-    entries = _integral_of_entries(A, np.eye(A.shape[0]), period)
+    entries = _integral_of_entries(_exp_grid(A, period), np.eye(A.shape[0]))
     return entries @ rate + 0.5 * period * physics_dt * (np.abs(A) @ v)
 
 

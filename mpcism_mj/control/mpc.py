@@ -362,6 +362,9 @@ class LinearMPC:
         # The intersample margin asks x_0 itself to lie in X' (recursive after the first
         # solve: docs/guarantees.md); a start outside it is infeasible for this design.
         self._x0_box = d.x_box(0) if d.x_margin.size else None
+        if self._x0_box is not None:  # the same box in floats (up to 1e-9), for ``solve``
+            lo, hi = self._x0_box
+            self._x0_limits = ((lo - 1e-9).tolist(), (hi + 1e-9).tolist())
         # The first call allocates the solver's work memory (milliseconds): do it here, at
         # build time, so that no solve in the loop pays for it.
         self._set_first_step(d.period)
@@ -519,11 +522,7 @@ class LinearMPC:
         d = self.design
         if self._x0_box is not None:
             # x0 in X' (up to 1e-9), in floats: n comparisons cost less than four array calls
-            limits = self.__dict__.get("_x0_limits")
-            if limits is None:
-                lo, hi = self._x0_box
-                limits = self._x0_limits = ((lo - 1e-9).tolist(), (hi + 1e-9).tolist())
-            low, high = limits
+            low, high = self._x0_limits
             x = np.asarray(x0).tolist()
             for j in range(self.n):
                 if x[j] < low[j] or x[j] > high[j]:
