@@ -58,8 +58,22 @@ def _add_common(
         )  # fmt: skip
 
 
+class _Version(argparse.Action):
+    """``--version``: the provenance record every result file carries, then exit 0."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs: object) -> None:
+        super().__init__(option_strings, dest, nargs=0, help="print the versions and exit")
+
+    def __call__(self, parser: argparse.ArgumentParser, *_args: object) -> None:
+        from mpcism_mj.running import provenance
+
+        print(provenance.version_text())
+        parser.exit(0)
+
+
 def _parser() -> argparse.ArgumentParser:
     parser = _Parser(prog="mpcism-mj", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True)
     names = shipped_names("controllers", ".toml")
     run = sub.add_parser("run", help="run one controller file")

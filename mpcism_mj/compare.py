@@ -37,7 +37,7 @@ from mpcism_mj import config as config_mod
 from mpcism_mj.control.inner_loop import InverseDynamicsLoop
 from mpcism_mj.resources import controller_path
 from mpcism_mj.running import metrics as metrics_mod
-from mpcism_mj.running import results
+from mpcism_mj.running import provenance, results
 from mpcism_mj.running.build import build
 from mpcism_mj.running.loop import Result, simulate
 from mpcism_mj.running.stack import Stack
@@ -290,13 +290,15 @@ def write(rows: list[Row], out: Path, command: str) -> list[Path]:
     """comparison.md (command + table), comparison.json, comparison.png in ``out``, written
     into a folder that appears only when complete."""
     columns = _columns(rows)
-    data = {
+    variants = {
         row.label: {
             "overrides": list(row.overrides),
+            "config_hash": row.metrics["provenance"]["config_hash"],
             **{k: row.metrics.get(k) for k, *_ in columns},
         }
         for row in rows
     }
+    data = {"command": command, "provenance": provenance.record(), "variants": variants}
     with results.atomic_folder(out) as folder:
         (folder / "comparison.md").write_text(f"```\n{command}\n```\n\n{table(rows)}\n")
         results.write_json(folder / "comparison.json", data)

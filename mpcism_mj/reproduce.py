@@ -21,7 +21,7 @@ import numpy as np
 from mpcism_mj import config as config_mod
 from mpcism_mj.nominal import zoh
 from mpcism_mj.running import metrics as metrics_mod
-from mpcism_mj.running import results
+from mpcism_mj.running import provenance, results
 from mpcism_mj.running.build import build
 from mpcism_mj.running.loop import Result, simulate
 from mpcism_mj.running.stack import Stack
@@ -178,6 +178,12 @@ def table1(
         "paper": PAPER,
         "this": rows,
         "diagnostics": {"min_x_rms_for_force_bound": {f"{f:g}": v for f, v in bounds.items()}},
+        "provenance": {
+            **provenance.record(),
+            "config_hash": {
+                name: run[2]["provenance"]["config_hash"] for name, run in runs.items()
+            },
+        },
     }
     extra = sweeps(overrides) if with_sweeps else ""
     with results.atomic_folder(out) as folder:

@@ -118,8 +118,11 @@ def test_local_campaign_writes_the_table_summary_and_provenance(local):
     pd.testing.assert_frame_equal(csv[["run", "seed", "x_rms"]], frame[["run", "seed", "x_rms"]])
     meta = json.loads((local / "campaign.json").read_text())
     assert meta["state"] == "done" and meta["spec"]["runs"] == 8 and len(meta["plan"]) == 8
-    assert meta["versions"]["mpcism_mj"] == mpcism_mj.__version__
-    assert {"numpy", "mujoco", "casadi", "python"} <= set(meta["versions"])
+    versions = meta["provenance"]["versions"]
+    assert versions["mpcism_mj"] == mpcism_mj.__version__
+    assert {"numpy", "scipy", "mujoco", "pinocchio", "casadi", "python", "platform"} <= set(
+        versions
+    )
     assert "git" in meta and "seed_rule" in meta
     text = (local / "summary.md").read_text()
     assert "8 runs." in text and "| constraint_violated | 0 |" in text

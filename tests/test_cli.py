@@ -1,6 +1,7 @@
 """The CLI contract: run folder contents, and every documented bad input -> one line, exit 2,
 nothing written."""
 
+import importlib.metadata
 import json
 import subprocess
 import sys
@@ -168,9 +169,14 @@ def test_compare_writes_table_json_and_figure(tmp_path, capsys):
     for label in ("no ISM", "sign ISM, T_ism", "discrete ISM, allocation"):
         assert f"| {label} |" in printed
     data = json.loads((out / "comparison.json").read_text())
+    variants = data["variants"]
     assert (
-        data["sign ISM, T_ism"]["u_tv_per_s"] > 10 * data["discrete ISM, allocation"]["u_tv_per_s"]
+        variants["sign ISM, T_ism"]["u_tv_per_s"]
+        > 10 * variants["discrete ISM, allocation"]["u_tv_per_s"]
     )
+    assert data["provenance"]["versions"]["mujoco"] == importlib.metadata.version("mujoco")
+    hashes = {v["config_hash"] for v in variants.values()}
+    assert len(hashes) == len(variants)  # each variant ran its own configuration
     assert (
         "mpcism-mj compare cart_multirate --set sim.duration=1.0"
         in (out / "comparison.md").read_text()

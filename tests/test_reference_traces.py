@@ -1,11 +1,14 @@
-"""The cart's four controller files give the traces main gave before the vector core.
+"""Every shipped controller file, and the cart's design before issue 8, give the stored runs.
 
-``tests/data/reference/`` holds each file's trace and scalar metrics as produced at commit
-663efe7 (single-input code). Single-input fields were (rows,) there and are (rows, 1) now.
-The comparison is exact (``assert_array_equal``): the generalisation to m inputs and n
-states keeps the cart's floating-point operations in the same order. They are the design
-before issue 8, reached with ``mpc.design = 'nominal'`` (and ``allocation.rule =
-'threshold'``): that design must stay reproducible, the "before" of docs/reproduction.md.
+``tests/data/reference/`` holds each reference's trace and scalar metrics and
+``versions.json`` the environment each was recorded in (``tests/record_references.py``).
+The comparison is the one rule of ``tests/trace_rule.py``: exact under the lock, within a
+stated relative tolerance under any other allowed versions. A change of the code that moves
+a shipped run's numbers fails here; an intended one re-records the reference in its commit.
+
+The four cart references (``mpc.design = 'nominal'``, 10 s) go back to commit 663efe7, the
+single-input code before the vector core: ``versions.json`` says how they were carried over
+to the lock.
 """
 
 import json
@@ -15,37 +18,51 @@ import numpy as np
 import pytest
 
 from mpcism_mj import run
+from mpcism_mj.resources import shipped_names
+from tests.trace_rule import assert_metrics_match, assert_trace_matches
 
 REFERENCE = Path(__file__).parent / "data" / "reference"
-FILES = ("cart_ism_mpc", "cart_multirate", "cart_multirate_friction", "cart_event_triggered")
-# The design of the stored traces: the nominal one (the robust design of docs/guarantees.md
-# moves the cart's numbers, by design) and the threshold allocation rule.
-BEFORE = ["mpc.design='nominal'"]
-BEFORE_MULTIRATE = [*BEFORE, "allocation.rule='threshold'"]
+INDEX = json.loads((REFERENCE / "versions.json").read_text())["references"]
 
 
-@pytest.fixture(scope="module", params=FILES)
+@pytest.fixture(scope="module", params=sorted(INDEX))
 def pair(request):
-    name = request.param
-    with np.load(REFERENCE / f"{name}.npz") as stored:
+    key = request.param
+    entry = INDEX[key]
+    with np.load(REFERENCE / f"{key}.npz") as stored:
         old = {k: stored[k] for k in stored.files}
-    _, result, metrics = run(name, BEFORE_MULTIRATE if "multirate" in name else BEFORE)
-    return name, old, result.trace, metrics
+    _, result, metrics = run(entry["config"], entry["overrides"])
+    return key, entry["environment"], old, result.trace, metrics
 
 
-def test_trace_is_identical_to_the_single_input_code(pair):
-    name, old, new, _ = pair
-    for key, before in old.items():
-        after = new[key]
-        if before.ndim == 1 and after.ndim == 2:
-            assert after.shape == (len(before), 1), (name, key)
-            after = after[:, 0]
-        np.testing.assert_array_equal(after, before, err_msg=f"{name}: {key}")
+def test_every_shipped_file_has_a_reference():
+    assert {k.removeprefix("shipped/") for k in INDEX if k.startswith("shipped/")} == set(
+        shipped_names("controllers", ".toml")
+    )
 
 
-def test_metrics_are_the_single_input_codes(pair):
-    name, _, _, metrics = pair
-    old = json.loads((REFERENCE / f"{name}.json").read_text())
-    for key, before in old.items():
-        after = metrics[key]
-        assert after == pytest.approx(before, rel=1e-12, abs=1e-15), (name, key)
+def test_trace_is_the_stored_one(pair):
+    key, recorded, old, new, _ = pair
+    assert_trace_matches(new, old, recorded, key)
+
+
+def test_metrics_are_the_stored_ones(pair):
+    key, recorded, _, _, metrics = pair
+    stored = json.loads((REFERENCE / f"{key}.json").read_text())
+    assert_metrics_match(metrics, stored, recorded, key)
+
+
+def test_the_rule_sees_a_change_of_one_ulp_in_the_same_environment_only():
+    from tests.trace_rule import environment
+
+    with np.load(REFERENCE / "cart_ism_mpc.npz") as stored:
+        x = stored["x"]
+    nudged = x.copy()
+    nudged[1000, 0] = np.nextafter(x[1000, 0], np.inf)
+    with pytest.raises(AssertionError):
+        assert_trace_matches({"x": nudged}, {"x": x}, environment(), "same environment")
+    other = {**environment(), "mujoco": "0.0.0"}
+    assert_trace_matches({"x": nudged}, {"x": x}, other, "another environment")
+    nudged[1000, 0] += 2e-9 * np.max(np.abs(x))
+    with pytest.raises(AssertionError, match="across versions"):
+        assert_trace_matches({"x": nudged}, {"x": x}, other, "another environment")

@@ -41,6 +41,7 @@ import numpy as np
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.running import campaign_backends as backends
 from mpcism_mj.running import campaign_report as report
+from mpcism_mj.running import provenance
 from mpcism_mj.running.campaign_plan import (
     Base,
     PlannedRun,
@@ -493,7 +494,7 @@ def _run(
         "plan": [r.to_dict() for r in plan] if plan is not None else None,
         "search": None, "state": "running", "backend": backend.name, "build_warnings": notes,
         "started": datetime.now().isoformat(timespec="seconds"),
-        "versions": report.versions(), "git": report.git_commit(),
+        "provenance": provenance.record(),
     }  # fmt: skip
     if objective is not None:
         meta["search"] = {"objective": spec.search, "box": _box(spec)}

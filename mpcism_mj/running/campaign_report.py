@@ -9,12 +9,8 @@ everything else is a function of the plan.
 
 from __future__ import annotations
 
-import importlib.metadata
 import json
 import math
-import platform
-import subprocess
-import sys
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -27,8 +23,6 @@ TIMING = ("wall_s", "run_wall_s", "rtf")  # and every mpc_solve_us.* column
 PERCENTILES = (0, 50, 90, 99, 100)
 HISTOGRAMS = ("x_rms", "min_state_margin", "max_dev_nominal", "mpc_solve_us.median")
 ALARMS = ("residual_steps_above", "mpc_residual_periods_above")
-VERSIONS = ("numpy", "scipy", "mujoco", "pin", "casadi", "pandas", "pyarrow", "matplotlib",
-            "dask", "distributed", "cma")  # fmt: skip
 MAX_LISTED = 20
 
 
@@ -364,36 +358,7 @@ def tradeoff(
 # -- provenance -----------------------------------------------------------------------------
 
 
-def versions() -> dict[str, str]:
-    import mpcism_mj
-
-    out = {"mpcism_mj": mpcism_mj.__version__, "python": sys.version.split()[0]}
-    for name in VERSIONS:
-        try:
-            out[name] = importlib.metadata.version(name)
-        except importlib.metadata.PackageNotFoundError:
-            continue
-    out["platform"] = platform.platform()
-    return out
-
-
-def git_commit() -> dict[str, Any] | None:
-    """HEAD of the git checkout holding the package (None outside one, or without git)."""
-    import mpcism_mj
-
-    where = Path(mpcism_mj.__file__).resolve().parent.parent
-    try:
-        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=where, capture_output=True,
-                              text=True, timeout=10, check=True).stdout.strip()  # fmt: skip
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=where, capture_output=True, text=True, timeout=10,
-                               check=True).stdout.strip()  # fmt: skip
-    except (OSError, subprocess.SubprocessError):
-        return None
-    return {"commit": head, "modified_files": bool(dirty)}
-
-
 __all__ = [
     "counts", "histograms", "is_timing", "reason", "summary", "table", "tradeoff",
-    "tradeoff_metrics", "versions", "violations", "write_json", "write_table",
+    "tradeoff_metrics", "violations", "write_json", "write_table",
 ]  # fmt: skip

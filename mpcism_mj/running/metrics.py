@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj.control import inner_loop
+from mpcism_mj.running import provenance
 from mpcism_mj.running.loop import Result
 from mpcism_mj.running.stack import Stack
 
@@ -93,6 +94,7 @@ def compute(stack: Stack, result: Result) -> dict[str, Any]:
     # --- manipulator metrics (issue 9, docs/manipulator.md): only for a run with an inner loop
     out.update(inner_loop.metrics(stack, result))
     # --- end manipulator metrics
+    out["provenance"] = provenance.record(stack.config, stack.model_path)
     return out
 
 
