@@ -3,9 +3,10 @@
 Runs ``cart_ism_mpc`` (its W_m sin(x2) and w_u stay on, same seed) without and with the pulse,
 ISM on and off (``--set ism.enabled=false``): x_RMS, ``max_dev_nominal``, the constraints and
 the pulse's own effect max |x_pulse - x_no_pulse| (without the ISM, max_dev_nominal is W_m
-sin(x2)'s drift, before the pulse). W_m + 0.8 N exceeds the ISM's U_max = 1 N, for which the
-robust design finds no robust terminal set (docs/guarantees.md): the runs use the nominal
-design (``mpc.design = 'nominal'``). ``python examples/custom_disturbance.py``
+sin(x2)'s drift, before the pulse). The design is told of the pulse in ``[assume]``
+(``assume.matched_amplitude = 1.8``: W_m and the pulse); W_m + 0.8 N exceeds the ISM's U_max =
+1 N, for which the robust design finds no robust terminal set (docs/guarantees.md): the runs
+use the nominal design (``mpc.design = 'nominal'``). ``python examples/custom_disturbance.py``
 """
 
 from typing import Any
@@ -24,7 +25,7 @@ class Pulse(mpcism_mj.MatchedForce):
     def force(self, t: float, x: np.ndarray) -> np.ndarray:
         return np.full(self.plant.nu, self.amplitude if self.start <= t < self.stop else 0.0)
 
-    def bounds(self) -> mpcism_mj.Bounds:  # the design's gamma (tightening) counts it
+    def bounds(self) -> mpcism_mj.Bounds:  # what it keeps: held against [assume] every run
         nu, nq = self.plant.nu, self.plant.nq
         return mpcism_mj.Bounds(matched=np.full(nu, self.amplitude), unmatched=np.zeros(nq))
 
@@ -32,7 +33,8 @@ class Pulse(mpcism_mj.MatchedForce):
 def main() -> dict[str, Any]:
     out: dict[str, Any] = {}
     print(f"{'run':<16} {'x_RMS':>8} {'max_dev_nominal':>16} {'constraints':>12} pulse effect")
-    nominal = ["mpc.design='nominal'"]  # the pulse exceeds what the robust design can cover
+    # the pulse exceeds what the robust design can cover; the design is told of it
+    nominal = ["mpc.design='nominal'", "assume.matched_amplitude=1.8"]
     for ism, overrides in (("ism_on", nominal), ("ism_off", [*nominal, "ism.enabled=false"])):
         x = {}
         for key, extra in ((f"{ism}_no_pulse", None), (f"{ism}_pulse", [Pulse()])):

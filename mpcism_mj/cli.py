@@ -23,8 +23,8 @@ from mpcism_mj import config as config_mod
 from mpcism_mj import reproduce
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.resources import shipped_names
+from mpcism_mj.running import assumption, results
 from mpcism_mj.running import metrics as metrics_mod
-from mpcism_mj.running import results
 from mpcism_mj.running.build import build
 from mpcism_mj.running.loop import simulate
 
@@ -84,6 +84,11 @@ def _parser() -> argparse.ArgumentParser:
         "--fail-on-violation", action="store_true",
         help="exit 3 when a true state or input constraint was violated",
     )  # fmt: skip
+    run.add_argument(
+        "--fail-outside-assumption",
+        action="store_true",
+        help="exit 4 when the plant lay outside the design's [assume] bounds",
+    )
     compare = sub.add_parser("compare", help="no ISM vs sign ISM vs discrete ISM on one file")
     compare.add_argument("config", help=f"a name in controllers/ {names} or a path")
     _add_common(compare, "folder for comparison.{md,json,png} (default runs/compare-...)",
@@ -149,14 +154,21 @@ def _run(args: argparse.Namespace) -> int:
     print(metrics_mod.format_table(metrics))
     print(f"run folder: {folder}")
     status = metrics["status"]
-    if status == "constraint_violated":
+    flags = metrics_mod.status_flags(status)
+    if metrics_mod.ASSUMPTION_VIOLATED in flags:
+        line = assumption.violated_line(metrics["assumption_report"])
+        print(f"mpcism-mj: {line}", file=sys.stderr)
+    if "constraint_violated" in flags:
         steps = (metrics["state_violation_steps"], metrics["input_violation_steps"])
         print(f"mpcism-mj: true constraints violated ({steps[0]} state, {steps[1]} input steps)",
               file=sys.stderr)  # fmt: skip
-        return 3 if args.fail_on_violation else 0
-    if status != "ok":
+    if not flags <= {"ok", "constraint_violated", metrics_mod.ASSUMPTION_VIOLATED}:
         print(f"mpcism-mj: run {status}", file=sys.stderr)
         return 1
+    if "constraint_violated" in flags and args.fail_on_violation:
+        return 3
+    if metrics_mod.ASSUMPTION_VIOLATED in flags and args.fail_outside_assumption:
+        return 4
     return 0
 
 

@@ -57,7 +57,7 @@ VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
 # ism.Umax per joint: an allocation table is per joint count).
 # The multirate design's gamma on the arm is stated, as in arm_multirate.toml: its derived
 # bound leaves no box (docs/manipulator.md).
-ARM_MULTIRATE = ("discrete_ism.delta=2.0", "mpc.gamma=0.03", "mpc.tightening='ball'")
+ARM_MULTIRATE = ("assume.matched_change=2.0", "mpc.gamma=0.03", "mpc.tightening='ball'")
 ARM_EVENT_TRIGGERED = ("trigger.eps1=0.02", "trigger.eps2=0.002", "trigger.nominal_input='mpc'")
 ARM_VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("computed-torque PD", "ism_mpc", ("inner_loop.outer='pd'",)),

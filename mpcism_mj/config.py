@@ -46,6 +46,15 @@ VIDEO_KINDS = ("auto", "mp4", "filmstrip", "none")
 # --- end manipulator --------------------------------------------------------------------------
 
 
+# Keys that moved: what the design assumes is declared in [assume] (the belief), apart from
+# the sections that make the plant (the truth).
+MOVED = {
+    "inner_loop.payload_bound": "assume.payload_mass (the payload the design allows for) [kg]",
+    "discrete_ism.matched_bound": "assume.matched_amplitude (the W the design assumes)",
+    "discrete_ism.delta": "assume.matched_change (the design bound of w_m's change per ISM step)",
+}
+
+
 def _positive(key: str, value: float) -> None:
     if not value > 0:
         raise ConfigError(f"{key} must be > 0, got {value}")
@@ -242,6 +251,71 @@ class DisturbanceConfig:
                 _nonnegative(f"disturbance.{key}", value)
 
 
+MATCHED_KINDS = ("any", "paper", "constant", "switching")
+
+
+@dataclass(frozen=True)
+class AssumeConfig:
+    """What the design may know of the uncertainty: the belief, apart from the truth.
+
+    The design (gamma, the radii, the tightening, the terminal set, the v box and eta's bound,
+    the U_max checks) reads this section and the nominal model only; ``[plant]``,
+    ``[disturbance]`` (and ``[sensing]``, ``[actuation]``) make the plant and nothing else.
+    Every run measures whether the truth lay inside this belief (``within_assumption``).
+
+    Per-channel values, one for every channel or one per channel; empty (or < 0 for a
+    scalar) means undeclared, and a design that needs an undeclared bound is refused:
+
+    * ``matched_amplitude`` (m,) [N, N m]: |w_m_j| <= W_j, the matched force besides friction
+      and damping (the paper's W_m);
+    * ``unmatched_bound`` (nq,) [m/s, rad/s]: |w_u_i| on the position derivatives;
+    * ``frictionloss`` (nv,) [N, N m]: Coulomb friction on each joint (matched through the
+      actuation; an unactuated joint must have none);
+    * ``damping`` (nv,) [N s/m, N m s/rad]: extra viscous damping on each joint, a matched
+      force of at most damping_j |v_j|max;
+    * ``payload_mass`` [kg]: the largest payload at the model's payload site (manipulators);
+    * ``matched_kind``: what is known of w_m's shape, for the multirate design's bound of its
+      change between two ISM steps: 'any' (nothing: a reversal every step, 2 W), 'paper'
+      (W sin(v): its rate follows from the dynamics), 'constant' (no change), 'switching'
+      (piecewise constant, reversals at least ``reversal_interval`` [s] apart);
+    * ``matched_change`` (m,) [N, N m]: that change bound given directly (empty: from the kind);
+    * ``noise`` (n,): the measurement error bound on each state, and ``delay`` [s] the
+      sensing-to-actuation delay; the guarantee of ``docs/guarantees.md`` is derived for exact,
+      undelayed measurement (0, the default).
+    """
+
+    matched_amplitude: tuple[float, ...] = ()
+    unmatched_bound: tuple[float, ...] = ()
+    frictionloss: tuple[float, ...] = ()
+    damping: tuple[float, ...] = ()
+    payload_mass: float = -1.0
+    matched_kind: str = "any"
+    matched_change: tuple[float, ...] = ()
+    reversal_interval: float = 0.0
+    noise: tuple[float, ...] = (0.0,)
+    delay: float = 0.0
+
+    def __post_init__(self) -> None:
+        _one_of("assume.matched_kind", self.matched_kind, MATCHED_KINDS)
+        for key in (
+            "matched_amplitude",
+            "unmatched_bound",
+            "frictionloss",
+            "damping",
+            "matched_change",
+            "noise",
+        ):
+            for value in getattr(self, key):
+                _nonnegative(f"assume.{key}", value)
+        _nonnegative("assume.reversal_interval", self.reversal_interval)
+        _nonnegative("assume.delay", self.delay)
+        if self.matched_kind == "switching" and not self.reversal_interval > 0:
+            raise ConfigError(
+                "assume.reversal_interval must be > 0 with assume.matched_kind = 'switching' "
+                "(the shortest time between two reversals of w_m) [s]"
+            )
+
+
 @dataclass(frozen=True)
 class ReferenceConfig:
     """The reference the MPC tracks (regulation to the origin when ``kind = 'none'``).
@@ -283,13 +357,12 @@ class InnerLoopConfig:
     qd) + pd_kp (q_ref - q), no MPC, no ISM) is designed on the decoupled double integrators
     qddot = v. ``v_max`` [rad/s^2]: the box |v_j| <= v_max_j for v = v_MPC + v_ISM, one value or
     one per joint; empty: derived from the torque limits over the joint and velocity box
-    (checked when given). ``payload_bound`` [kg]: the payload the design assumes; < 0:
-    plant.payload_mass. ``grid``: samples per joint of the joint box for the bounds on M and n.
+    (checked when given). ``grid``: samples per joint of the joint box for the bounds on M and
+    n. The payload, friction and damping the design allows for are declared in ``[assume]``.
     """
 
     kind: str = "none"
     v_max: tuple[float, ...] = ()
-    payload_bound: float = -1.0
     grid: int = 13
     outer: str = "scheme"
     pd_kp: tuple[float, ...] = (100.0,)
@@ -348,17 +421,13 @@ class DiscreteISMConfig:
 
     ``C`` (n,) sliding row of s = C (x - x_hat) (24); empty means C = B' (the nominal input
     column, which does not amplify unmatched terms). ``estimate``: use d_hat = d_{t-1}, the
-    residual observed one ISM step before (false: d_hat = 0). ``delta`` [N]: the design bound
-    on how much the matched force changes between two ISM steps (the estimate error); < 0
-    derives it from the disturbance section (see ``mpcism_mj.allocation``). ``matched_bound``
-    [N]: the bound W of |w_m| the design assumes; < 0 takes the scenario's own (set it lower
-    than the scenario's to see the residual monitor flag a disturbance beyond the design).
+    residual observed one ISM step before (false: d_hat = 0). What the design assumes of the
+    matched force (its bound W, its change between two ISM steps) is declared in ``[assume]``
+    (``assume.matched_amplitude``, ``assume.matched_change``, ``assume.matched_kind``).
     """
 
     C: tuple[float, ...] = ()
     estimate: bool = True
-    delta: float = -1.0
-    matched_bound: float = -1.0
 
 
 @dataclass(frozen=True)
@@ -478,6 +547,7 @@ class Config:
     mpc: MPCConfig = field(default_factory=MPCConfig)
     ism: ISMConfig = field(default_factory=ISMConfig)
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
+    assume: AssumeConfig = field(default_factory=AssumeConfig)
     reference: ReferenceConfig = field(default_factory=ReferenceConfig)
     discrete_ism: DiscreteISMConfig = field(default_factory=DiscreteISMConfig)
     allocation: AllocationConfig = field(default_factory=AllocationConfig)
@@ -588,6 +658,10 @@ def _build_section(section: str, cls: type, table: Any) -> Any:
         raise ConfigError(f"[{section}] must be a table, got {table!r}")
     hints = typing.get_type_hints(cls)
     unknown = sorted(set(table) - set(hints))
+    for key in unknown:
+        moved = MOVED.get(f"{section}.{key}")
+        if moved:
+            raise ConfigError(f"{section}.{key} is now {moved}")
     if unknown:
         raise ConfigError(
             f"unknown key '{section}.{unknown[0]}'. Valid keys in [{section}]: {sorted(hints)}"

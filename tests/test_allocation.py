@@ -102,7 +102,7 @@ def test_monitor_flags_a_disturbance_beyond_the_design_bound():
     # origin U_ism = 0.5 N is taken as enough, the tightening has no saturation term, and the
     # monitor reports both the first ISM step (|d_0| = |B_d| w_m(x0) ~ 3x its bound) and MPC
     # periods whose deviation exceeds the gamma they were tightened with.
-    _, _, m = run("cart_multirate", ["discrete_ism.matched_bound=0.3", *THRESHOLD])
+    _, _, m = run("cart_multirate", ["assume.matched_amplitude=0.3", *THRESHOLD])
     assert m["residual_steps_above"] >= 1 and m["residual_worst_ratio"] > 2.0
     assert m["mpc_residual_periods_above"] >= 1 and m["mpc_residual_worst_ratio"] > 2.0
     _, _, honest = run("cart_multirate")  # designed for the scenario's own W_m = 1 N

@@ -208,7 +208,7 @@ def test_with_zero_mismatch_the_ism_leaves_the_nominal_behaviour_unchanged():
         "plant.payload_mass=0.0",
         "disturbance.kind='none'",
         "disturbance.damping=0.0",
-        "inner_loop.payload_bound=0.0",
+        "assume.payload_mass=0.0",
         *SHORT,
     ]
     _, on, m_on = run("arm_tracking", exact)
@@ -225,7 +225,7 @@ def test_with_zero_mismatch_the_ism_leaves_the_nominal_behaviour_unchanged():
 
 
 def test_a_payload_heavier_than_the_design_bound_is_reported_not_hidden():
-    heavy = ["plant.payload_mass=4.0", "inner_loop.payload_bound=0.5", "sim.duration=1.0"]
+    heavy = ["plant.payload_mass=4.0", "assume.payload_mass=0.5", "sim.duration=1.0"]
     _, _, m = run("arm_tracking", heavy)
     assert m["mpc_residual_periods_above"] > 0  # measured: every period, worst ratio 7.5
     assert m["mpc_residual_worst_ratio"] > 1.0
@@ -332,7 +332,7 @@ def test_a_reference_outside_the_joint_range_is_refused():
     _refused(
         ["reference.value=[1.8, 0.0]"],
         r"^reference\.value: the reference of shoulder position reaches 1\.601 at t = "
-        r"2\.041 s, outside the joint range \[-1\.6, 1\.6\]$",
+        r"2\.041 s, outside the position bound \[-1\.6, 1\.6\]$",
     )
     _refused(
         ["reference.amplitude=[0.6, 2.5]"],
@@ -463,7 +463,7 @@ def test_compare_runs_the_manipulator_stacks(tmp_path):
     text = table(rows)
     assert "| computed-torque PD |" in text and "tracking RMS [mrad]" in text
     paths = write(rows, tmp_path / "cmp", "mpcism-mj compare arm_tracking")
-    data = json.loads(paths[1].read_text())
+    data = json.loads(paths[1].read_text())["variants"]
     assert data["ID + MPC/ISM"]["torque_saturation_steps"] == 0
     assert data["ID + event-triggered MPC/ISM"]["n_up"] < data["ID + MPC/ISM"]["n_up"]
     assert data["computed-torque PD"]["n_mpc_solves"] is None

@@ -123,7 +123,7 @@ def test_local_campaign_writes_the_table_summary_and_provenance(local):
     assert {"numpy", "scipy", "mujoco", "pinocchio", "casadi", "python", "platform"} <= set(
         versions
     )
-    assert "git" in meta and "seed_rule" in meta
+    assert "git" in meta["provenance"] and "seed_rule" in meta
     text = (local / "summary.md").read_text()
     assert "8 runs." in text and "| constraint_violated | 0 |" in text
     assert "## The 5 worst runs by min_state_margin" in text and "| p0 | p50 | p90 | p99 |" in text
@@ -271,7 +271,7 @@ def test_monitor_alarms_reach_the_table_and_only_violations_fail(tmp_path, capsy
     # the threshold allocation gives the far-from-origin level U_ism = 0.5 N, under the
     # plant's 1 N: with a design assuming 0.3 N the monitor must raise its alarms
     beyond = ["cart_multirate", "--runs", "4", "--set", "sim.duration=1.0",
-              "--set", "discrete_ism.matched_bound=0.3", "--set", "allocation.rule='threshold'",
+              "--set", "assume.matched_amplitude=0.3", "--set", "allocation.rule='threshold'",
               "--vary", "sim.x0[1]=uniform(1.5,1.9)", "--fail-on-violation"]  # fmt: skip
     assert run_campaign([*beyond, "--workers", "2", "--out", str(tmp_path / "alarm")]) == 0
     frame = pd.read_parquet(tmp_path / "alarm" / "runs.parquet")

@@ -15,6 +15,8 @@ D = 0.5  # constant matched force [N]
 CONSTANT = [
     "disturbance.kind='constant'", f"disturbance.matched_amplitude={D}",
     "disturbance.unmatched_bound=0.0", "allocation.table=[]",  # fixed U_ism = ism.Umax > D
+    # the design assumes what the plant has: a constant force D, no unmatched term
+    "assume.matched_kind='constant'", f"assume.matched_amplitude={D}", "assume.unmatched_bound=0.0",
 ]  # fmt: skip
 
 

@@ -30,6 +30,14 @@ FILES = {
 # the payload (0.5 kg) and the extra damping the model does not know stay in the plant.
 AMPLITUDE = {"cart": [], "two": ["disturbance.matched_amplitude=0.2"],
              "arm": ["disturbance.matched_amplitude=[1.0, 0.5]"]}  # fmt: skip
+# What the design assumes of w_m's shape for each adversary (the belief, apart from the truth):
+# the adversary stays inside it, so each run is a run within the assumption.
+BELIEF = {
+    "constant_sign": ["assume.matched_kind='constant'"],
+    "aligned": ["assume.matched_kind='any'"],
+    "worst_margin": ["assume.matched_kind='any'"],
+    "switching": ["assume.matched_kind='switching'", "assume.reversal_interval=0.5"],
+}
 # Cases that are a shipped file with overrides: the arm regulated to q = 0 with the robust
 # terminal set (the by-construction design; the shipped arm files track, terminal 'none').
 CASES = {"arm_regulation": ("arm_tracking", ["reference.kind='none'", "mpc.terminal='polytope'"])}
@@ -60,7 +68,7 @@ def feasible_starts(
     the build's admissibility check over the run (else the build refuses the start)."""
     path, extra = _file(name)
     overrides = ["sim.duration=0.2", f"disturbance.kind='{kind}'", *AMPLITUDE[FILES[name]],
-                 *extra]  # fmt: skip
+                 *BELIEF[kind], *extra]  # fmt: skip
     stack = build(load_config(path, overrides))
     mpc = stack.controller.supervisor.mpc
     lo, hi = stack.x_bounds[:, 0], stack.x_bounds[:, 1]
@@ -89,7 +97,7 @@ def one_run(args: tuple[str, str, int, list[float], float]) -> dict:
     path, extra = _file(name)
     overrides = [f"disturbance.kind='{kind}'", f"disturbance.sign={sign}",
                  f"sim.x0={x0}", f"sim.duration={duration}", *AMPLITUDE[FILES[name]],
-                 *extra]  # fmt: skip
+                 *BELIEF[kind], *extra]  # fmt: skip
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)  # the ISM's dominance note
         _, _, m = run(path, overrides)
@@ -136,7 +144,10 @@ def test_guarantee_on_a_coarse_grid(name):
 @pytest.mark.parametrize("name", ["cart_multirate", "two_carts_multirate"])
 def test_the_multirate_design_refuses_what_it_cannot_guarantee(name, kind):
     with pytest.raises(ConfigError, match="no robust terminal set"):
-        build(load_config(name, [f"disturbance.kind='{kind}'", *AMPLITUDE[FILES[name]]]))
+        # the belief at the adversary's bound (the two-cart file assumes 0.3 N of W sin(v))
+        same = [a.replace("disturbance.", "assume.") for a in AMPLITUDE[FILES[name]]]
+        build(load_config(name, [f"disturbance.kind='{kind}'", *AMPLITUDE[FILES[name]],
+                                 *BELIEF[kind], *same]))  # fmt: skip
 
 
 def test_the_paper_example_is_reported_as_not_dominated():

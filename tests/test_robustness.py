@@ -99,6 +99,8 @@ def test_a_path_model_is_saved_absolute_in_the_resolved_config(tmp_path):
     model.write_text(CART.read_text())
     controller.write_text(
         "[plant]\nmodel = 'cart.xml'\n[sim]\nduration = 0.2\n[constraints]\nx_max = [3.0, 3.0]\n"
+        "[assume]\nmatched_amplitude = 1.0\nunmatched_bound = 0.02\nfrictionloss = 0.0\n"
+        "damping = 0.0\n"
     )
     out = tmp_path / "run"
     assert main(["run", str(controller), "--out", str(out), "--quiet"]) == 0

@@ -61,7 +61,11 @@ def test_position_bounds_come_from_jnt_range_and_may_only_be_tightened(tmp_path)
     model = (DATA.parent.parent / "models" / "cart_spring_damper.xml").read_text()
     model = model.replace('type="slide"', 'type="slide" range="-2.5 2.5"')
     (tmp_path / "cart_range.xml").write_text(model)
-    base = {"plant": {"model": str(tmp_path / "cart_range.xml")}, "sim": {"x0": [-2.2, 1.7]}}
+    base = {
+        "plant": {"model": str(tmp_path / "cart_range.xml")}, "sim": {"x0": [-2.2, 1.7]},
+        "assume": {"matched_amplitude": 1.0, "unmatched_bound": 0.02, "frictionloss": 0.0,
+                   "damping": 0.0},
+    }  # fmt: skip
     with pytest.raises(ConfigError, match=r"constraints\.x_max: no bound for \['slide velocity'\]"):
         build(load_config(base))  # the velocity has no MJCF bound: the file must give it
     with pytest.raises(ConfigError, match=r"constraints\.x_max\[0\]: \[-3, 3\] is looser"):

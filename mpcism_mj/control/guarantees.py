@@ -76,6 +76,22 @@ def _integral_of_entries(grid, M: np.ndarray) -> np.ndarray:
     return np.trapezoid(values, s, axis=0)
 
 
+def sliding_margin(
+    B: np.ndarray, G: np.ndarray, Umax: np.ndarray, W: np.ndarray, w_u: np.ndarray, nq: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(U_max - (W + c), c) per input (m,): the sliding condition's margin, with
+    c = |(G B)^-1 G B_perp| w_u the unmatched part the ISM's channel re-injects.
+
+    B (n, m), G (m, n); Umax, W (m,) [input units]; w_u (nq,) on the position derivatives.
+    The ISM dominates where the margin is >= 0.
+    """
+    n = B.shape[0]
+    E_u = np.zeros((n, nq))
+    E_u[:nq, :nq] = np.eye(nq)
+    c = np.abs(np.linalg.inv(G @ B) @ G @ E_u) @ w_u
+    return Umax - (W + c), c
+
+
 def ism_residual(
     A: np.ndarray,
     B: np.ndarray,
@@ -106,8 +122,7 @@ def ism_residual(
     E_u = np.zeros((n, nq))
     E_u[:nq, :nq] = np.eye(nq)  # B_perp w_u: rates on the position derivatives
     P = B @ GB_inv @ G
-    c = np.abs(GB_inv @ G @ E_u) @ w_u
-    margin = Umax - (W + c)
+    margin, c = sliding_margin(B, G, Umax, W, w_u, nq)
     deficit = np.maximum(0.0, -margin)
     rate = np.abs((np.eye(n) - P) @ E_u) @ w_u + np.abs(B) @ deficit
     grid = _exp_grid(A, period)

@@ -24,7 +24,7 @@ Design (``design``, at build time; docs/manipulator.md gives the derivation):
   programme, ``_largest_share_box``). v is v_MPC + v_ISM: the MPC gets v_bar - U_max (18).
 * eta's bound (the disturbance ``Bounds`` the scheme sees, in v units): friction and damping
   through |Mp^-1|, the input-gain error |Mp^-1 dM| v_bar, the payload's gravity and Coriolis
-  through Mp^-1, for every payload up to ``inner_loop.payload_bound`` (``EtaBound``); and its
+  through Mp^-1, for every payload up to ``assume.payload_mass`` (``EtaBound``); and its
   change between two ISM steps (the multirate design's Delta_m).
 
 All bounds are maxima over a grid of the joint box plus the grid-neighbour margin
@@ -43,6 +43,7 @@ import scipy.optimize
 
 from mpcism_mj.config import Config
 from mpcism_mj.control.base import Controller
+from mpcism_mj.control.belief import Belief
 from mpcism_mj.control.mpc import residual_bound
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.errors import ConfigError
@@ -92,10 +93,22 @@ class InnerLoopDesign:
     outer: str  # 'scheme' or 'pd'
     pd_kp: np.ndarray  # (nq,)
     pd_kd: np.ndarray  # (nq,)
+    path: Path  # the MJCF the nominal model was built from
+    samples: Any  # the nominal M, g, Coriolis on the joint grid (``sample_box``)
+    grid: np.ndarray  # the joint grid
+    qd_max: np.ndarray  # (nv,) the velocity bounds [rad/s]
 
     @property
     def eta_bound(self) -> np.ndarray:
         return self.bounds.matched
+
+    def eta_for(self, payload: float, friction: np.ndarray, damping: np.ndarray) -> np.ndarray:
+        """eta's bound (nv,) [rad/s^2] over the box for one plant: ``payload`` [kg] at the
+        payload site, joint ``friction`` [N m] and extra ``damping`` [N m s/rad] (nv,), at the
+        design's v box; the truth's, for ``within_assumption``."""
+        rate = np.asarray(friction, dtype=float) + np.asarray(damping, dtype=float) * self.qd_max
+        eta = EtaBound(self.path, self.samples, self.grid, payload, rate, self.qd_max, (1.0,))
+        return eta.at(self.v_bounds[:, 1])
 
     def wrap(self, controller: Controller) -> InverseDynamicsLoop:
         """The scheme's (or a user's) v controller under the inverse dynamics."""
@@ -144,34 +157,6 @@ def check_actuators(info: ModelInfo, path: Path) -> None:
         )
 
 
-def check_reference(
-    reference: Reference, x_bounds: np.ndarray, schedule: Schedule, names: tuple[str, ...]
-) -> None:
-    """The reference stays inside the joint range and below the velocity bound."""
-    if reference.is_zero:
-        return
-    nq = reference.nq
-    t = np.arange(schedule.n_steps + 1) * schedule.dt
-    x_ref = reference.states(t)
-    position_key = {"sinusoid": "reference.amplitude", "min_jerk": "reference.value"}.get(
-        reference.kind, "reference.value"
-    )
-    speed_key = {"sinusoid": "reference.frequency", "min_jerk": "reference.duration"}.get(
-        reference.kind, "reference.value"
-    )
-    for j in range(2 * nq):
-        lo, hi = x_bounds[j]
-        outside = (x_ref[:, j] < lo) | (x_ref[:, j] > hi)
-        if outside.any():
-            k = int(np.flatnonzero(outside)[0])
-            what = "joint range" if j < nq else "velocity bound"
-            key = position_key if j < nq else speed_key
-            raise ConfigError(
-                f"{key}: the reference of {names[j]} reaches {x_ref[k, j]:.4g} at t = "
-                f"{t[k]:.3f} s, outside the {what} [{lo:g}, {hi:g}]"
-            )
-
-
 def _ism_umax(config: Config, m: int) -> np.ndarray:
     values = config.ism.Umax
     if len(values) not in (1, m):
@@ -189,11 +174,13 @@ def design(
     reference: Reference,
     torque_bounds: Bounds,
     schedule: Schedule,
+    belief: Belief,
 ) -> InnerLoopDesign:
     """The inner-loop design of the module docstring; a ConfigError for bad input.
 
-    ``torque_bounds``: the disturbance set's own bounds (matched in actuator units, e.g. the
-    friction's frictionloss; unmatched on the position derivatives).
+    ``torque_bounds``: the design's bounds (``control.belief.design_bounds``: the matched
+    torque the design assumes, friction included, in actuator units; the unmatched bound on
+    the position derivatives); ``belief``: the declared payload and damping.
     """
     cfg = config.inner_loop
     check_actuators(info, path)
@@ -207,8 +194,8 @@ def design(
             f"{path}: Pinocchio's M(q) differs from MuJoCo's by {gap:.3g}; give every body an "
             f"explicit <inertial> (Pinocchio ignores mass inferred from geoms)"
         )
-    check_reference(reference, x_bounds, schedule, info.state_names)
-    payload = cfg.payload_bound if cfg.payload_bound >= 0 else config.plant.payload_mass
+    belief.need("payload_mass", "damping", why="eta's bound, the v box")
+    payload = belief.payload_mass
     dofs = np.array([int(np.flatnonzero(info.S[:, a])[0]) for a in range(info.nu)])
     gains = np.abs(info.S[dofs, np.arange(info.nu)])
     tau_max = np.zeros(nv)
@@ -234,7 +221,7 @@ def design(
     # f_bar: the disturbances' matched torque bound (the friction's frictionloss, a user's)
     friction = np.zeros(nv)
     friction[dofs] = gains * np.asarray(torque_bounds.matched, dtype=float)
-    damping = _per_joint("disturbance.damping", config.disturbance.damping, nv)
+    damping = belief.damping
     eta = EtaBound(path, hat, grid, payload, friction + damping * qd_max, qd_max)
     if cfg.v_max:
         v_bar = _per_joint("inner_loop.v_max", cfg.v_max, nq)
@@ -279,6 +266,10 @@ def design(
         outer=cfg.outer,
         pd_kp=_per_joint("inner_loop.pd_kp", cfg.pd_kp, nq),
         pd_kd=_per_joint("inner_loop.pd_kd", cfg.pd_kd, nq),
+        path=path,
+        samples=hat,
+        grid=grid,
+        qd_max=qd_max,
     )
 
 
@@ -337,6 +328,7 @@ class EtaBound:
         payload: float,
         rate: np.ndarray,
         qd_max: np.ndarray,
+        fractions: tuple[float, ...] = PAYLOAD_FRACTIONS,
     ) -> None:
         self.nq = grid.ndim - 1
         self.spacing = [
@@ -344,7 +336,7 @@ class EtaBound:
         ]
         self.qd_max = qd_max
         self.terms = []  # per payload: (fixed samples, gain samples, |Mp^-1| samples, gravity)
-        for fraction in PAYLOAD_FRACTIONS if payload > 0 else (0.0,):
+        for fraction in fractions if payload > 0 else (0.0,):
             loaded = hat
             if fraction:
                 model = load_mujoco(path)
@@ -434,7 +426,7 @@ def _largest_share_box(
             f"leaves the MPC any input (best share {share:.4g} rad/s^2 on "
             f"{[n.split()[0] for n in names[:nv]]}); raise the torque limits, lower the "
             f"velocity bounds in constraints.x_max or the design payload "
-            f"inner_loop.payload_bound"
+            f"assume.payload_mass"
         )
     return res.x[:nv]
 
@@ -614,7 +606,6 @@ __all__ = [
     "InnerLoopDesign",
     "InverseDynamicsLoop",
     "check_actuators",
-    "check_reference",
     "design",
     "metrics",
     "one_line",

@@ -162,3 +162,32 @@ class Reference:
     def peak_speed(self, t: np.ndarray) -> np.ndarray:
         """max |v_ref| over the times t, per position (nq,)."""
         return np.abs(self.states(t)[:, self.nq :]).max(axis=0) if t.size else np.zeros(self.nq)
+
+
+def check_reference(
+    reference: Reference, x_bounds: np.ndarray, times: np.ndarray, names: tuple[str, ...]
+) -> None:
+    """Refuse a reference that leaves the true state box at one of ``times`` (k,) [s]:
+    x_bounds (n, 2), ``names`` (n,) the states'. The key named is the one that sets the
+    offending value (the amplitude for a position, the frequency or duration for a speed)."""
+    if reference.is_zero:
+        return
+    nq = reference.nq
+    x_ref = reference.states(times)
+    position_key = {"sinusoid": "reference.amplitude", "min_jerk": "reference.value"}.get(
+        reference.kind, "reference.value"
+    )
+    speed_key = {"sinusoid": "reference.frequency", "min_jerk": "reference.duration"}.get(
+        reference.kind, "reference.value"
+    )
+    for j in range(x_ref.shape[1]):
+        lo, hi = x_bounds[j]
+        outside = (x_ref[:, j] < lo) | (x_ref[:, j] > hi)
+        if outside.any():
+            k = int(np.flatnonzero(outside)[0])
+            what = "position bound" if j < nq else "velocity bound"
+            key = position_key if j < nq else speed_key
+            raise ConfigError(
+                f"{key}: the reference of {names[j]} reaches {x_ref[k, j]:.4g} at t = "
+                f"{times[k]:.3f} s, outside the {what} [{lo:g}, {hi:g}]"
+            )

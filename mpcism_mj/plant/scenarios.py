@@ -7,7 +7,7 @@ dotted keys; a file's own values always win (``mpcism_mj.config.with_scenario``)
 from mpcism_mj.registry import SCENARIOS
 
 # The paper's Sec. 7 example: x(0) = [-2.2, 1.7], |x_i| <= 3, |u| <= 2 N, G = [m1, 1] = [1, 1],
-# Q = I2, R = 1, U_max = 1 N, T = 0.2 s, N = 3.
+# Q = I2, R = 1, U_max = 1 N, T = 0.2 s, N = 3, and what its design assumes of w.
 SCENARIOS.add("cart_spring_damper")(
     {
         "sim.x0": [-2.2, 1.7],
@@ -17,6 +17,12 @@ SCENARIOS.add("cart_spring_damper")(
         "ism.Umax": 1.0,
         "mpc.Q": [[1.0, 0.0], [0.0, 1.0]],
         "mpc.R": [[1.0]],
+        # the design's belief of Sec. 7: |w_m| <= W_m = 1 N, w_m = W_m sin(x2), |w_u| <= 0.02
+        "assume.matched_amplitude": 1.0,
+        "assume.matched_kind": "paper",
+        "assume.unmatched_bound": 0.02,
+        "assume.frictionloss": 0.0,
+        "assume.damping": 0.0,
     }
 )
 

@@ -21,7 +21,8 @@ from threadpoolctl import threadpool_limits
 from mpcism_mj.config import Config
 from mpcism_mj.control import inner_loop
 from mpcism_mj.control.base import Controller, SimpleController
-from mpcism_mj.control.reference import Reference
+from mpcism_mj.control.belief import belief, design_bounds
+from mpcism_mj.control.reference import Reference, check_reference
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal import NominalModel
 from mpcism_mj.plant.disturbances import Disturbance, WorstMargin, _per_channel, from_section
@@ -169,6 +170,9 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
             f"regulate the nominal model about the origin, which must be its equilibrium"
         )
     reference = Reference(config.reference, info.nq, n, x0)
+    check_reference(
+        reference, x_bounds, np.arange(schedule.n_steps + 1) * schedule.dt, info.state_names
+    )
     Q, R = _weights(config, n, m) if controller is None else (np.eye(n), np.eye(m))
     _plant_changes(config, mj, info)
     disturbances = from_section(config.disturbance, extra)
@@ -176,13 +180,27 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
         if isinstance(item, WorstMargin):
             item.x_max = np.max(np.abs(x_bounds), axis=1)
     plant = Plant(path, disturbances, u_bounds, schedule.n_steps, config.sim.seed, model=mj)
-    design_nominal, design_u, design_w = nominal, u_bounds, disturbances.bounds(m, info.nq)
+    # The design reads the belief only ([assume] and the nominal model), never the truth.
+    assumed = belief(config.assume, info)
+    inner_loop_on = config.inner_loop.kind == "inverse_dynamics"
+    designed = controller is None or inner_loop_on  # a user's own law needs no design
+    design_w = design_bounds(assumed, info, x_bounds, inner_loop_on) if designed else None
+    design_nominal, design_u = nominal, u_bounds
     # --- manipulator inner loop (issue 9, docs/manipulator.md): the scheme sees the double
     # integrators qddot = v, the v box and eta's bounds; the stack keeps the true torque limits.
     inner = None
     if config.inner_loop.kind == "inverse_dynamics":
         inner = inner_loop.design(
-            config, path, info, nominal, x_bounds, u_bounds, reference, design_w, schedule
+            config,
+            path,
+            info,
+            nominal,
+            x_bounds,
+            u_bounds,
+            reference,
+            design_w,
+            schedule,
+            assumed,
         )
         design_nominal, design_u, design_w = inner.model, inner.v_bounds, inner.bounds
     # --- end manipulator inner loop
@@ -208,7 +226,7 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     return Stack(
         config=config, plant=plant, controller=controller, schedule=schedule, x0=x0,
         x_bounds=x_bounds, u_bounds=u_bounds, info=info, reference=reference, nominal=nominal,
-        model_path=path,
+        model_path=path, belief=assumed, design_bounds=design_w, inner=inner,
     )  # fmt: skip
 
 

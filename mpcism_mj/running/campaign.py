@@ -582,7 +582,9 @@ def _finish(
     bad = report.violations(frame)
     print(f"campaign {name}: {spec.total} runs ({ran} run now) on {backend.name} in "
           f"{elapsed:.1f} s: {counts['ok']} ok, {counts['constraint_violated']} violated a true "
-          f"constraint, {counts['diverged']} diverged, {counts['error']} errors")  # fmt: skip
+          f"constraint ({counts['constraint_violated outside the assumption']} of them outside "
+          f"the assumption), {counts['outside the assumption']} outside the assumption, "
+          f"{counts['diverged']} diverged, {counts['error']} errors")  # fmt: skip
     shown = [("min_state_margin", False)]
     if worst_key and worst_key != shown[0]:
         shown.append(worst_key)

@@ -87,14 +87,38 @@ def _numeric(column: Any) -> bool:
 # -- violations -----------------------------------------------------------------------------
 
 
+def outside(frame: Any) -> Any:
+    """(rows,) bool: the runs whose plant lay outside the design's assumption."""
+    if "within_assumption" not in frame:
+        return frame["status"].astype(str).str.contains("assumption_violated")
+    return frame["within_assumption"].astype(object).eq(False)
+
+
 def violations(frame: Any) -> Any:
-    """Rows that violated a true constraint, diverged or errored (``--fail-on-violation``)."""
+    """Rows that broke the guarantee (``--fail-on-violation``): a true constraint violated
+    within the design's assumption, a divergence or an error. A violation outside the
+    assumption is expected and measured, not a failure (``outside_violations``)."""
     status = frame["status"].astype(str)
-    bad = (status != "ok") & (status != "")
+    parts = status.str.split("+")
+    failed = (status != "") & ~parts.map(lambda p: set(p) <= FINE)
+    violated = parts.map(lambda p: "constraint_violated" in p).astype(bool)
     for column in ("max_state_violation", "max_input_violation"):
         if column in frame:
-            bad |= frame[column].fillna(0) > 0
-    return frame[bad]
+            violated |= frame[column].fillna(0) > 0
+    return frame[failed | (violated & ~outside(frame))]
+
+
+def outside_violations(frame: Any) -> Any:
+    """Rows that violated a true constraint with the plant outside the assumption."""
+    status = frame["status"].astype(str)
+    violated = status.str.contains("constraint_violated")
+    for column in ("max_state_violation", "max_input_violation"):
+        if column in frame:
+            violated |= frame[column].fillna(0) > 0
+    return frame[violated & outside(frame)]
+
+
+FINE = {"ok", "constraint_violated", "assumption_violated"}  # statuses a finished run can have
 
 
 def reason(row: Any) -> str:
@@ -117,7 +141,9 @@ def counts(frame: Any) -> dict[str, int]:
     out = {
         "runs": len(frame),
         "ok": int((status == "ok").sum()),
-        "constraint_violated": int((status == "constraint_violated").sum()),
+        "constraint_violated": int(status.str.contains("constraint_violated").sum()),
+        "outside the assumption": int(outside(frame).sum()),
+        "constraint_violated outside the assumption": len(outside_violations(frame)),
         "max_state_violation > 0": _positive(frame, "max_state_violation"),
         "max_input_violation > 0": _positive(frame, "max_input_violation"),
         "diverged": int(status.str.startswith("diverged").sum()),

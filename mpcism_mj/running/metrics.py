@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj.control import inner_loop
-from mpcism_mj.running import provenance
+from mpcism_mj.running import assumption, provenance
 from mpcism_mj.running.loop import Result
 from mpcism_mj.running.stack import Stack
 
@@ -49,7 +49,10 @@ def compute(stack: Stack, result: Result) -> dict[str, Any]:
     """The run's metrics as a flat, JSON-able dict (see SPEC 5, run folder).
 
     ``status`` is the run's ('ok', 'diverged ...') unless a true constraint was violated:
-    then 'constraint_violated' (a diverged run stays 'diverged ...').
+    then 'constraint_violated'; a run whose truth lay outside the design's assumption adds
+    'assumption_violated' ('constraint_violated+assumption_violated' when both hold; a
+    diverged run stays 'diverged ...'). ``within_assumption`` and ``assumption_report``:
+    ``mpcism_mj.running.assumption``.
     """
     tr = result.trace
     x_all, u = tr["x"], tr["u"]
@@ -94,24 +97,63 @@ def compute(stack: Stack, result: Result) -> dict[str, Any]:
     # --- manipulator metrics (issue 9, docs/manipulator.md): only for a run with an inner loop
     out.update(inner_loop.metrics(stack, result))
     # --- end manipulator metrics
+    out.update(assumption.report(stack, result, out))
+    if out["within_assumption"] is False and not status.startswith("diverged"):
+        out["status"] = "+".join([*([status] if status != "ok" else []), ASSUMPTION_VIOLATED])
     out["provenance"] = provenance.record(stack.config, stack.model_path)
     return out
 
 
+ASSUMPTION_VIOLATED = "assumption_violated"
+
+
+def status_flags(status: str) -> set[str]:
+    """The parts of a run's status: ``constraint_violated+assumption_violated`` -> both."""
+    return set(status.split("+"))
+
+
 SUMMARY_KEYS = (
-    "status", "x_rms", "sigma_rms", "tracking_rms", "n_up", "n_mpc_solves", "mpc_fallbacks",
-    "max_state_violation", "max_input_violation", "state_violation_steps",
-    "input_violation_steps", "min_state_margin", "max_dev_nominal", "mpc_solve_us",
-    "tightening_radii", "intersample_margin", "terminal_rho_f", "wall_s", "rtf", "u_tv_per_s",
-)  # fmt: skip
+    "status",
+    "within_assumption",
+    "x_rms",
+    "sigma_rms",
+    "tracking_rms",
+    "n_up",
+    "n_mpc_solves",
+    "mpc_fallbacks",
+    "max_state_violation",
+    "max_input_violation",
+    "state_violation_steps",
+    "input_violation_steps",
+    "min_state_margin",
+    "max_dev_nominal",
+    "mpc_solve_us",
+    "tightening_radii",
+    "intersample_margin",
+    "terminal_rho_f",
+    "wall_s",
+    "rtf",
+    "u_tv_per_s",
+)
 # Printed only when a scheme reports them: the multirate scheme's allocation and residual
 # monitor, the event-triggered scheme's network counters.
 OPTIONAL_KEYS = (
-    "allocation_retries", "residual_bound", "residual_worst_ratio",
-    "residual_steps_above", "mpc_residual_worst_ratio", "mpc_residual_periods_above",
-    "state_packets_sent", "state_packets_lost", "state_packets_delivered",
-    "plan_packets_sent", "plan_packets_lost", "plan_packets_delivered", "sensor_timeouts",
-)  # fmt: skip
+    "ism_dominates",
+    "ism_dominates_true",
+    "allocation_retries",
+    "residual_bound",
+    "residual_worst_ratio",
+    "residual_steps_above",
+    "mpc_residual_worst_ratio",
+    "mpc_residual_periods_above",
+    "state_packets_sent",
+    "state_packets_lost",
+    "state_packets_delivered",
+    "plan_packets_sent",
+    "plan_packets_lost",
+    "plan_packets_delivered",
+    "sensor_timeouts",
+)
 
 
 # --- manipulator metrics (issue 9): printed only for a run with an inner loop

@@ -9,7 +9,10 @@ import numpy as np
 
 from mpcism_mj.config import Config
 from mpcism_mj.control.base import Controller
+from mpcism_mj.control.belief import Belief
+from mpcism_mj.control.inner_loop import InnerLoopDesign
 from mpcism_mj.control.reference import Reference
+from mpcism_mj.plant.disturbances import Bounds
 from mpcism_mj.plant.mjcf import ModelInfo
 from mpcism_mj.plant.mujoco_plant import Plant
 from mpcism_mj.running.rates import Schedule
@@ -30,6 +33,9 @@ class Stack:
     reference: Reference
     nominal: object | None = None  # the NominalModel the controller was designed on
     model_path: Path | None = None  # the MJCF file the plant was built from
+    belief: Belief | None = None  # the declared [assume] bounds, per channel
+    design_bounds: Bounds | None = None  # what the scheme was designed with (eta's on an arm)
+    inner: InnerLoopDesign | None = None  # the manipulator's inner-loop design
     ran: bool = False  # set by loop.simulate: a stack runs once
 
     @property

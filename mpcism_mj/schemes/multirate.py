@@ -28,6 +28,7 @@ from mpcism_mj.control.base import (
     NominalPropagator,
     mpc_design_metrics,
 )
+from mpcism_mj.control.belief import per_channel
 from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
 from mpcism_mj.control.monitor import TOLERANCE, PeriodMonitor, ratio
 from mpcism_mj.control.mpc import LinearMPC, MPCDesign, design_mpc
@@ -286,10 +287,10 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
     C = np.array(cfg.C, dtype=float) if cfg.C else nominal.B0.T.copy()
     ism = DiscreteISM(nominal_map, C, cfg.estimate, parts.u_bounds)  # checks C
     C = ism.C
-    W = np.full(m, cfg.matched_bound) if cfg.matched_bound >= 0 else bounds.matched
+    W = bounds.matched
     jumps, jump = 0, None
-    if cfg.delta >= 0:
-        delta_m = np.full(m, cfg.delta)
+    if config.assume.matched_change:
+        delta_m = per_channel("assume.matched_change", config.assume.matched_change, m, "input")
     elif bounds.reversal_interval and config.mpc.design == "robust":
         # piecewise constant w_m: no change between reversals, at most J reversals a period
         delta_m = np.zeros(m)
