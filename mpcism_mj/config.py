@@ -9,6 +9,7 @@ tables before validation, so they are checked exactly like the file.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import tomllib
 import types
@@ -521,8 +522,15 @@ def _plain(value: Any) -> Any:
     return value
 
 
+@functools.cache
+def _hints(cls: type) -> dict[str, Any]:
+    """``typing.get_type_hints(cls)``, once per class: it evaluates every annotation's text
+    again on each call, 4 ms of a config load's 6 ms (a campaign loads every run's)."""
+    return typing.get_type_hints(cls)
+
+
 def _section_classes() -> dict[str, type]:
-    hints = typing.get_type_hints(Config)
+    hints = _hints(Config)
     return {name: hints[name] for name in hints if dataclasses.is_dataclass(hints[name])}
 
 
@@ -586,7 +594,7 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
 def _build_section(section: str, cls: type, table: Any) -> Any:
     if not isinstance(table, dict):
         raise ConfigError(f"[{section}] must be a table, got {table!r}")
-    hints = typing.get_type_hints(cls)
+    hints = _hints(cls)
     unknown = sorted(set(table) - set(hints))
     if unknown:
         raise ConfigError(
