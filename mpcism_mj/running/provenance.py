@@ -96,10 +96,17 @@ def config_hash(resolved: dict[str, Any]) -> str:
     return hashlib.sha256(canonical_json(resolved).encode()).hexdigest()
 
 
-@functools.cache
 def file_hash(path: Path) -> str:
-    """SHA-256 (hex) of a file's bytes (cached per path and process)."""
-    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+    """SHA-256 (hex) of a file's bytes (cached per path, size and modification time: a file
+    edited while the process runs, as between a campaign and its ``--resume`` from Python, is
+    hashed again)."""
+    stat = Path(path).stat()
+    return _file_hash(Path(path), stat.st_size, stat.st_mtime_ns)
+
+
+@functools.cache
+def _file_hash(path: Path, size: int, mtime_ns: int) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
 
 
 def qp_backend(solver: str) -> dict[str, str]:
