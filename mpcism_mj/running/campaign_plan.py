@@ -14,6 +14,11 @@ difference between two grid points is the grid value's, not the sample's.
 Keys: any dotted config key, with ``[i]`` element indices for list keys
 (``sim.x0[0]``, ``mpc.Q[1][1]``): the element is replaced in the resolved config's list (the
 file's value with the ``--set`` overrides applied) and the whole list is set.
+
+Size: at most ``MAX_RUNS`` runs (``--runs`` times the grid points), and no more than the
+memory available holds at ``BYTES_PER_RUN``: the plan is made, and every run's configuration
+loaded and checked, before the first run starts (about 2 ms a run), so a plan too large is
+refused before anything is made.
 """
 
 from __future__ import annotations
@@ -21,6 +26,7 @@ from __future__ import annotations
 import copy
 import itertools
 import math
+import os
 import re
 import shlex
 import tomllib
@@ -37,6 +43,43 @@ _KEY = re.compile(r"^([A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*)((?:\[\d+\])*)$")
 _DIST = re.compile(r"^\s*(uniform|normal|choice)\s*\((.*)\)\s*$", re.DOTALL)
 DIST_FORMS = "uniform(a,b), normal(mu,sigma) or choice(v1,v2,...)"
 SEED_KEY = "sim.seed"
+MAX_RUNS = 100_000  # runs of one campaign, --runs times the grid points
+# memory one planned run takes while the campaign runs: its plan entry, its JSON for
+# campaign.json, its row in the table (measured about 2 kB on the cart; 4x that)
+BYTES_PER_RUN = 8_000
+
+
+def available_memory() -> int | None:
+    """Bytes of memory this machine can still give (Linux ``MemAvailable``), or None."""
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except (OSError, ValueError, IndexError):
+        pass
+    try:
+        return os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (ValueError, OSError, AttributeError):
+        return None
+
+
+def check_size(runs: int, points: int) -> None:
+    """Refuse a plan beyond ``MAX_RUNS`` or beyond the memory available (``ConfigError``)."""
+    total = runs * points
+    what = f"--runs {runs}" + (f" x {points} grid points = {total} runs" if points > 1 else "")
+    if total > MAX_RUNS:
+        raise ConfigError(
+            f"{what}: a campaign has at most {MAX_RUNS} runs (every run is planned and checked "
+            f"before the first starts); split it into campaigns with different --seed"
+        )
+    memory = available_memory()
+    if memory is not None and total * BYTES_PER_RUN > memory:
+        raise ConfigError(
+            f"{what}: the plan needs about {total * BYTES_PER_RUN / 1e9:.2g} GB at "
+            f"{BYTES_PER_RUN} bytes a run, more than the {memory / 1e9:.2g} GB of memory "
+            f"available; plan fewer runs"
+        )
 
 
 def split_top(text: str) -> list[str]:
@@ -228,8 +271,10 @@ class Spec:
             raise ConfigError(f"--runs must be >= 1, got {runs}")
         if seed < 0:
             raise ConfigError(f"--seed must be >= 0, got {seed}")
+        check_size(runs, 1)
         dists = tuple(Dist.parse(v) for v in vary)
         axes = tuple(GridAxis.parse(g) for g in grid)
+        check_size(runs, math.prod(len(a.values) for a in axes))
         set_keys = []
         for text in sets:
             parts, _ = config_mod.parse_override(text)
@@ -266,7 +311,7 @@ class Spec:
 
     @property
     def total(self) -> int:
-        return self.runs * len(self.grid_points)
+        return self.runs * math.prod(len(a.values) for a in self.axes)
 
     def to_dict(self) -> dict[str, Any]:
         return {
@@ -417,7 +462,22 @@ def reproduce_command(config: str, run: PlannedRun) -> str:
 
 
 __all__ = [
-    "DIST_FORMS", "Base", "Dist", "GridAxis", "Key", "PlannedRun", "Spec",
-    "check_arguments", "check_runs", "make_plan", "planned_run", "reproduce_command", "seeds",
+    "BYTES_PER_RUN",
+    "DIST_FORMS",
+    "MAX_RUNS",
+    "Base",
+    "Dist",
+    "GridAxis",
+    "Key",
+    "PlannedRun",
+    "Spec",
+    "available_memory",
+    "check_arguments",
+    "check_runs",
+    "check_size",
+    "make_plan",
+    "planned_run",
+    "reproduce_command",
+    "seeds",
     "toml_value",
-]  # fmt: skip
+]

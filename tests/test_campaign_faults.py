@@ -1,0 +1,123 @@
+"""Campaigns that survive faults and hostile input (issue 14, D1-D20): each ends with the
+contract's exit code (2 bad input and nothing written, 1 a failure outside the runs with the
+finished runs kept, 128 + signal when stopped) and one line on stderr, never a traceback."""
+
+from __future__ import annotations
+
+import math
+import os
+import shutil
+import threading
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from mpcism_mj.cli import main
+from mpcism_mj.running import (
+    campaign_plan,
+)
+from mpcism_mj.running.campaign_report import is_timing
+
+SHORT = ["--set", "sim.duration=0.2"]
+X0 = ["--vary", "sim.x0[0]=uniform(-2.2,-1.8)"]
+FIVE = ["cart_ism_mpc", "--runs", "5", "--seed", "1", *SHORT, *X0, "--workers", "1", "--quiet"]
+
+
+def errors(err: str) -> list[str]:
+    """stderr lines without the design warnings printed before the runs."""
+    return [line for line in err.strip().splitlines() if not line.startswith("mpcism-mj: warning:")]
+
+
+def one_line(capsys, argv: list[str], code: int) -> str:
+    """Run ``mpcism-mj campaign argv`` in-process; it must exit ``code`` with one line."""
+    rc = main(["campaign", *argv])
+    err = capsys.readouterr().err
+    assert rc == code, err
+    assert "Traceback" not in err and len(errors(err)) == 1, err
+    return errors(err)[0]
+
+
+def deterministic(folder: Path) -> pd.DataFrame:
+    frame = pd.read_parquet(folder / "runs.parquet")
+    return frame[[c for c in frame.columns if not is_timing(c)]]
+
+
+class Sender(threading.Thread):
+    """Sends ``signum`` to this process ``delay`` s after ``event`` is set; ``sent``: when
+    (``time.perf_counter``)."""
+
+    def __init__(self, event: threading.Event, signum: int, delay: float = 0.3) -> None:
+        super().__init__(daemon=True)
+        self.event, self.signum, self.delay = event, signum, delay
+        self.sent = math.inf
+        self.start()
+
+    def run(self) -> None:
+        if self.event.wait(60):
+            time.sleep(self.delay)
+            self.sent = time.perf_counter()
+            os.kill(os.getpid(), self.signum)
+
+    def since(self) -> float:
+        """Seconds since the signal was sent (after ``join``)."""
+        self.join()
+        return time.perf_counter() - self.sent
+
+
+def flagging(event: threading.Event, function: Callable) -> Callable:
+    def wrapper(*args, **kwargs):
+        event.set()
+        return function(*args, **kwargs)
+
+    return wrapper
+
+
+@pytest.fixture(scope="module")
+def finished(tmp_path_factory) -> Path:
+    """A finished campaign of five short runs, to copy and damage."""
+    out = tmp_path_factory.mktemp("faults") / "five"
+    assert main(["campaign", *FIVE, "--out", str(out)]) == 0
+    return out
+
+
+@pytest.fixture
+def copy(finished, tmp_path) -> Path:
+    out = tmp_path / "copy"
+    shutil.copytree(finished, out)
+    return out
+
+
+def resume(out: Path) -> list[str]:
+    return ["campaign", *FIVE, "--out", str(out), "--resume"]
+
+
+# -- D1: a plan too large is refused up front --------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--runs", "1000000000"], "--runs 1000000000: a campaign has at most 100000 runs"),
+        (
+            ["--runs", "2000", "--grid", "mpc.horizon=" + ",".join(map(str, range(3, 63)))],
+            "--runs 2000 x 60 grid points = 120000 runs: a campaign has at most 100000 runs",
+        ),
+    ],
+)
+def test_a_plan_beyond_the_run_limit_is_refused_at_once(tmp_path, capsys, args, message):
+    start = time.perf_counter()
+    line = one_line(capsys, ["cart_ism_mpc", *args, "--out", str(tmp_path / "c")], 2)
+    assert time.perf_counter() - start < 1.0  # no SeedSequence was spawned
+    assert line.startswith("mpcism-mj: error: ") and message in line
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_a_plan_larger_than_the_memory_available_is_refused(tmp_path, capsys, monkeypatch):
+    monkeypatch.setattr(campaign_plan, "available_memory", lambda: 4_000_000)
+    line = one_line(capsys, ["cart_ism_mpc", "--runs", "1000", "--out", str(tmp_path / "c")], 2)
+    assert "--runs 1000: the plan needs about 0.008 GB at 8000 bytes a run" in line
+    assert "more than the 0.004 GB of memory available" in line
+    assert list(tmp_path.iterdir()) == []
