@@ -12,12 +12,14 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from mpcism_mj.cli import main
 from mpcism_mj.running import (
     campaign_plan,
+    campaign_report,
 )
 from mpcism_mj.running.campaign_report import is_timing
 
@@ -121,3 +123,60 @@ def test_a_plan_larger_than_the_memory_available_is_refused(tmp_path, capsys, mo
     assert "--runs 1000: the plan needs about 0.008 GB at 8000 bytes a run" in line
     assert "more than the 0.004 GB of memory available" in line
     assert list(tmp_path.iterdir()) == []
+
+
+# -- D9: the report survives any values --------------------------------------------------------
+
+
+HOSTILE = [
+    [0.6, 0.5, -1e17, 0.7, 0.55],
+    [-1e17, float(np.nextafter(-1e17, 0)), -1e17, -1e17, -1e17],  # "too many bins" before
+    [1e308, -1e308, 1.0, 2.0, math.nan],
+    [math.inf, -math.inf, math.nan, 0.5, 0.5],
+    [0.5] * 5,
+]
+
+
+@pytest.mark.filterwarnings("error::RuntimeWarning")  # a warning would be a line on stderr
+@pytest.mark.parametrize("values", HOSTILE)
+def test_the_report_draws_and_lists_diverged_runs_whatever_their_values(tmp_path, values):
+    frame = pd.DataFrame(
+        {
+            "run": range(5),
+            "seed": range(5),
+            "status": ["ok", "ok", "diverged at t = 1 s", "ok", "error: X"],
+            "g": [1, 1, 2, 2, 2],
+            "min_state_margin": values,
+            "x_rms": values[::-1],
+            "max_state_violation": [0.0, 0.0, 1e17, 0.0, math.nan],
+        }
+    )
+    assert campaign_report.histograms(frame, tmp_path, "cart", ["m"]) == ["histograms.png"]
+    pair = ("x_rms", "min_state_margin")
+    assert campaign_report.tradeoff(frame, tmp_path, "cart", ["g"], pair, ["m"]) == "tradeoff.png"
+    text = campaign_report.summary(
+        frame,
+        title="cart",
+        command="c",
+        varied=["g"],
+        commands={i: f"cmd {i}" for i in range(5)},
+        objective=None,
+        grid_keys=["g"],
+        figures=[],
+        search_log=None,
+    )
+    assert "- run 2: diverged at t = 1 s, max_state_violation 1e+17: `cmd 2`" in text
+    assert "- run 4: error: X: `cmd 4`" in text
+    assert (tmp_path / "histograms.png").stat().st_size > 5000
+    assert not list(tmp_path.glob(".*"))
+
+
+def test_an_axis_shows_the_bulk_and_says_what_it_left_at_the_edge():
+    axis = campaign_report.AxisRange.of(np.array([0.6, 0.5, -1e17, 0.7, 0.55, math.nan]))
+    assert (axis.lo, axis.hi) == (0.5, 0.7) and axis.outside == 1 and axis.dropped == 1
+    assert axis.note == "1 run outside [0.5, 0.7] drawn at the edge; 1 non-finite not drawn"
+    assert list(axis.clip(np.array([-1e17, 0.6, math.inf]))) == [0.5, 0.6]
+    tight = campaign_report.AxisRange.of(np.array([-1e17, np.nextafter(-1e17, 0)]))
+    edges = np.linspace(tight.lo, tight.hi, 6)
+    assert np.all(np.diff(edges) > 0) and tight.lo < -1e17 < tight.hi and tight.note == ""
+    assert campaign_report.AxisRange.of(np.array([math.nan, math.inf])) is None

@@ -17,6 +17,8 @@ would save at most 4 ms a run for a reach into the controller's internals.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import signal
 import time
@@ -51,20 +53,30 @@ def one_line(exc: BaseException) -> str:
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``path`` whole or not at all: a temporary file beside it, then ``os.replace``."""
+    """Write ``path`` whole or not at all: a temporary file beside it, then ``os.replace``.
+
+    On any failure (a full disk: ``OSError`` ENOSPC; a signal) the temporary file is removed
+    and the error raised, with ``filename`` set to ``path`` when the OS did not name it.
+    """
     tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
-    with tmp.open("wb") as fh:
-        fh.write(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.filename is None:
+            exc.filename = str(path)
+        raise
 
 
 def _write_trace(out_dir: str, index: int, trace: dict[str, np.ndarray]) -> None:
     folder = Path(out_dir) / "traces"
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / f".{index}.npz.tmp-{os.getpid()}"
-    with tmp.open("wb") as fh:
-        np.savez_compressed(fh, **trace)
-    os.replace(tmp, folder / f"{index}.npz")
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **trace)
+    write_atomic(folder / f"{index}.npz", buffer.getvalue())
 
 
 def run_one(
