@@ -7,6 +7,9 @@ from __future__ import annotations
 import math
 import os
 import shutil
+import signal
+import subprocess
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -180,3 +183,86 @@ def test_an_axis_shows_the_bulk_and_says_what_it_left_at_the_edge():
     edges = np.linspace(tight.lo, tight.hi, 6)
     assert np.all(np.diff(edges) > 0) and tight.lo < -1e17 < tight.hi and tight.note == ""
     assert campaign_report.AxisRange.of(np.array([math.nan, math.inf])) is None
+
+
+# -- D18: the pool dies with the campaign ------------------------------------------------------
+
+
+def _stat(pid: int) -> tuple[str, int] | None:
+    """(state, parent pid) of a process from /proc, None when it is gone."""
+    try:
+        text = Path(f"/proc/{pid}/stat").read_text()
+    except OSError:
+        return None
+    state, parent = text[text.rindex(")") + 2 :].split()[:2]
+    return state, int(parent)
+
+
+def _descendants(pid: int) -> set[int]:
+    stats = {int(p.name): _stat(int(p.name)) for p in Path("/proc").glob("[0-9]*")}
+    parents = {child: stat[1] for child, stat in stats.items() if stat is not None}
+    found, frontier = set(), {pid}
+    while frontier:
+        frontier = {p for p, parent in parents.items() if parent in frontier} - found
+        found |= frontier
+    return found
+
+
+def _alive(pids: set[int]) -> set[int]:
+    """The processes of ``pids`` still running (a zombie has ended)."""
+    return {pid for pid in pids if (stat := _stat(pid)) is not None and stat[0] != "Z"}
+
+
+WATCHER = """
+import os, sys, time
+from mpcism_mj.running.campaign_worker import die_with
+if sys.argv[2] == "poll":
+    del os.pidfd_open  # the fallback of a system without pidfd
+die_with(int(sys.argv[1]))
+print("watching", flush=True)
+time.sleep(60)
+"""
+
+
+@pytest.mark.parametrize("how", ["pidfd", "poll"])
+def test_a_worker_ends_itself_when_its_campaign_is_gone(how):
+    pipe = subprocess.PIPE
+    stand_in = subprocess.Popen([sys.executable, "-c", "input()"], stdin=pipe)  # the campaign
+    watcher = subprocess.Popen(
+        [sys.executable, "-c", WATCHER, str(stand_in.pid), how], stdout=pipe, text=True
+    )
+    try:
+        assert watcher.stdout.readline() == "watching\n"
+        stand_in.communicate(b"\n", timeout=30)  # it ends (and is reaped)
+        assert watcher.wait(timeout=10) == 1  # os._exit(1) within WATCH_S, not after 60 s
+    finally:
+        for proc in (stand_in, watcher):
+            proc.kill()
+            proc.wait()
+
+
+@pytest.mark.slow  # a subprocess campaign with its pool: several seconds
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="reads /proc")
+def test_sigkill_of_the_campaign_leaves_no_process_behind(tmp_path):
+    out = tmp_path / "c"
+    command = [sys.executable, "-m", "mpcism_mj", "campaign", "cart_ism_mpc", "--runs", "40"]
+    command += ["--set", "sim.duration=2.0", *X0, "--workers", "2", "--quiet", "--out", str(out)]
+    proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    family: set[int] = set()
+    try:
+        deadline = time.monotonic() + 120
+        while not list(out.glob("runs/*.json")):
+            assert proc.poll() is None and time.monotonic() < deadline
+            time.sleep(0.05)
+        family = _alive(_descendants(proc.pid))
+        assert len(family) >= 3  # the fork server, two workers (and the resource tracker)
+    finally:
+        proc.kill()
+        proc.wait(timeout=30)
+    deadline = time.monotonic() + 15
+    while _alive(family) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    left = _alive(family)
+    for pid in left:  # do not leave them to the next test
+        os.kill(pid, signal.SIGKILL)
+    assert not left, f"still running after the campaign's SIGKILL: {sorted(left)}"

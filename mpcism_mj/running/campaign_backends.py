@@ -7,6 +7,8 @@ which one ran it (every run is deterministic for its overrides and seed).
 - Local: ``ProcessPoolExecutor`` with the ``forkserver`` start method where the platform has
   it (``spawn`` elsewhere); the fork server imports the package once and every worker is
   forked from it, so a worker's import cost is paid once per campaign, not once per run.
+  Each worker watches the campaign process and ends with it, even after a SIGKILL
+  (``campaign_worker.die_with``).
 - Dask: ``distributed.Client(address, timeout)``. The workers need the package installed in
   the same version and, with ``--keep-traces``, a file system shared with the client (the
   run files are written by the client). Start them with ``--nthreads 1``: MuJoCo's warning
@@ -68,7 +70,9 @@ def local(workers: int | None) -> Backend:
     context = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
     if context.get_start_method() == "forkserver":
         context.set_forkserver_preload(["mpcism_mj.running.campaign_worker", "mpcism_mj.api"])
-    executor = cf.ProcessPoolExecutor(workers, mp_context=context, initializer=init_worker)
+    executor = cf.ProcessPoolExecutor(
+        workers, mp_context=context, initializer=init_worker, initargs=(os.getpid(),)
+    )
     return Backend(f"local pool ({workers} workers)", executor, workers)
 
 

@@ -20,7 +20,9 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import select
 import signal
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -30,6 +32,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 MAX_MESSAGE = 300  # characters of an error message kept in the status
+WATCH_S = 1.0  # how often a pool worker without pidfd looks for its campaign process [s]
 
 
 def flatten(metrics: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -111,12 +114,48 @@ def run_one(
     return row
 
 
-def init_worker() -> None:
+def init_worker(campaign_pid: int | None = None) -> None:
     """A pool process: Ctrl-C goes to the campaign (which stops the pool), not to the runs;
-    one BLAS thread (small matrices, SPEC 6); the package imported once, here."""
+    one BLAS thread (small matrices, SPEC 6); the package imported once, here; and it ends
+    itself when the campaign process ``campaign_pid`` is gone (``die_with``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     threadpool_limits(limits=1, user_api="blas")
+    if campaign_pid is not None:
+        die_with(campaign_pid)
     import mpcism_mj.api  # noqa: F401
 
 
-__all__ = ["flatten", "init_worker", "run_one", "write_atomic"]
+def die_with(pid: int) -> threading.Thread:
+    """A daemon thread that ends this process (``os._exit``) once process ``pid`` has exited.
+
+    A campaign killed by SIGKILL cannot stop its pool, and a pool worker's parent is the
+    fork server, not the campaign, so ``PR_SET_PDEATHSIG`` would not fire: the worker
+    watches the campaign itself, through a pidfd where Linux has one (readable when the
+    process exits, no pid reuse), else by polling ``os.kill(pid, 0)`` every ``WATCH_S``.
+    The fork server then exits by itself once no worker and no campaign hold its pipe.
+    """
+    try:
+        fd: int | None = os.pidfd_open(pid)
+    except (AttributeError, OSError):  # no pidfd here, or the campaign already gone
+        fd = None
+
+    def watch() -> None:
+        if fd is not None:
+            select.select([fd], [], [])
+        else:
+            while True:
+                try:
+                    os.kill(pid, 0)
+                except ProcessLookupError:
+                    break
+                except PermissionError:  # alive, another user's (pid reused): keep watching
+                    pass
+                time.sleep(WATCH_S)
+        os._exit(1)
+
+    thread = threading.Thread(target=watch, name="campaign-watch", daemon=True)
+    thread.start()
+    return thread
+
+
+__all__ = ["die_with", "flatten", "init_worker", "run_one", "write_atomic"]
