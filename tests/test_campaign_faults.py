@@ -8,6 +8,7 @@ import math
 import os
 import shutil
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -125,6 +126,91 @@ def test_a_plan_larger_than_the_memory_available_is_refused(tmp_path, capsys, mo
     line = one_line(capsys, ["cart_ism_mpc", "--runs", "1000", "--out", str(tmp_path / "c")], 2)
     assert "--runs 1000: the plan needs about 0.008 GB at 8000 bytes a run" in line
     assert "more than the 0.004 GB of memory available" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+# -- D4, D5: the scheduler address ---------------------------------------------------------
+
+
+class Server:
+    """A TCP server on loopback that is not a Dask scheduler: on each connection it sends
+    ``reply`` (garbage bytes, or nothing) and then closes it or keeps it open, silent."""
+
+    def __init__(self, reply: bytes, close: bool) -> None:
+        self.sock = socket.create_server(("127.0.0.1", 0))
+        self.address = f"tcp://127.0.0.1:{self.sock.getsockname()[1]}"
+        self.accepted = threading.Event()
+        self.connections: list[socket.socket] = []
+        self.reply, self.close = reply, close
+        threading.Thread(target=self._serve, daemon=True).start()
+
+    def _serve(self) -> None:
+        while True:
+            try:
+                conn, _ = self.sock.accept()
+            except OSError:
+                return
+            self.accepted.set()
+            if self.reply:
+                conn.sendall(self.reply)
+            if self.close:
+                conn.close()
+            else:
+                self.connections.append(conn)
+
+    def stop(self) -> None:
+        self.sock.close()
+        for conn in self.connections:
+            conn.close()
+
+
+@pytest.fixture
+def server(request):
+    made: list[Server] = []
+
+    def make(reply: bytes, close: bool) -> Server:
+        made.append(Server(reply, close))
+        return made[-1]
+
+    yield make
+    for s in made:
+        s.stop()
+
+
+GARBAGE = b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n" * 4
+
+
+@pytest.mark.parametrize(
+    ("reply", "close", "message"),
+    [
+        (GARBAGE, True, "not a Dask scheduler ("),
+        # what other bytes do to Dask's reader depends on them: an error or a wait
+        (GARBAGE, False, ("not a Dask scheduler (", "no answer from a Dask scheduler within")),
+        (b"", False, "no answer from a Dask scheduler within 0.5 s"),  # D5: silent
+    ],
+)
+def test_a_server_that_is_not_a_dask_scheduler_is_one_line(
+    tmp_path, capsys, server, reply, close, message
+):
+    pytest.importorskip("distributed")
+    address = server(reply, close).address
+    argv = [
+        "cart_ism_mpc",
+        "--runs",
+        "2",
+        *SHORT,
+        "--scheduler",
+        address,
+        "--scheduler-timeout",
+        "0.5",
+        "--out",
+        str(tmp_path / "c"),
+    ]
+    start = time.perf_counter()
+    line = one_line(capsys, argv, 2)
+    assert time.perf_counter() - start < 5.0  # the checks, then at most the timeout
+    messages = (message,) if isinstance(message, str) else message
+    assert line.startswith(tuple(f"mpcism-mj: error: --scheduler {address}: {m}" for m in messages))
     assert list(tmp_path.iterdir()) == []
 
 

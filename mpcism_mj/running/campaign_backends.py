@@ -9,15 +9,22 @@ which one ran it (every run is deterministic for its overrides and seed).
   forked from it, so a worker's import cost is paid once per campaign, not once per run.
   Each worker watches the campaign process and ends with it, even after a SIGKILL
   (``campaign_worker.die_with``).
-- Dask: ``distributed.Client(address, timeout)``. The workers need the package installed in
-  the same version and, with ``--keep-traces``, a file system shared with the client (the
-  run files are written by the client). Start them with ``--nthreads 1``: MuJoCo's warning
-  callback is per process, so two runs must not share a process.
+- Dask: ``tcp://HOST:PORT`` only (``tls://`` needs certificates this command does not take,
+  ``inproc://`` is a cluster inside this process). Before ``distributed.Client`` the address
+  is checked in three steps, all within ``--scheduler-timeout`` and all interruptible: a TCP
+  connect, Dask's handshake, and the scheduler's ``identity`` (a server that accepts and
+  stays silent, or answers in another protocol, is one line, not a hang or a traceback).
+  The workers need the package installed in the same version and, with ``--keep-traces``, a
+  file system shared with the client (the run files are written by the client). Start them
+  with ``--nthreads 1``: MuJoCo's warning callback is per process, so two runs must not
+  share a process.
 """
 
 from __future__ import annotations
 
+import asyncio
 import concurrent.futures as cf
+import math
 import multiprocessing
 import os
 import socket
@@ -29,6 +36,7 @@ from mpcism_mj.errors import ConfigError
 from mpcism_mj.running.campaign_worker import init_worker
 
 EXTRA = "pip install 'mpcism-mj[campaign]'"
+SCHEMES = ("tcp",)  # the Dask protocols --scheduler takes
 
 
 @dataclass
@@ -76,37 +84,105 @@ def local(workers: int | None) -> Backend:
     return Backend(f"local pool ({workers} workers)", executor, workers)
 
 
-def check_reachable(address: str, timeout: float) -> None:
-    """A quick TCP connect to a ``tcp://HOST:PORT`` scheduler (other protocols: skipped)."""
-    parts = urlsplit(address if "://" in address else f"tcp://{address}")
-    if parts.scheme != "tcp":
-        return
+def check_address(address: str) -> tuple[str, int]:
+    """``tcp://HOST:PORT`` (or ``HOST:PORT``) -> (host, port); ``ConfigError`` naming the
+    scheme or the part that is wrong."""
+    expected = f"expected tcp://HOST:PORT (supported schemes: {', '.join(SCHEMES)})"
+    text = address if "://" in address else f"tcp://{address}"
     try:
+        parts = urlsplit(text)
         port = parts.port
-    except ValueError:
-        port = None
-    if not parts.hostname or port is None:
-        raise ConfigError(f"--scheduler {address}: expected tcp://HOST:PORT")
+    except ValueError as exc:
+        raise ConfigError(f"--scheduler {address}: {exc}; {expected}") from None
+    if parts.scheme not in SCHEMES:
+        unsupported = f"scheme '{parts.scheme}' is not supported"
+        raise ConfigError(f"--scheduler {address}: {unsupported}; {expected}")
+    if not parts.hostname or port is None or parts.path not in ("", "/"):
+        raise ConfigError(f"--scheduler {address}: {expected}")
+    return parts.hostname, port
+
+
+def check_timeout(seconds: float) -> None:
+    """``--scheduler-timeout``: a positive, finite number of seconds."""
+    if not (math.isfinite(seconds) and seconds > 0):
+        raise ConfigError(
+            f"--scheduler-timeout must be a positive number of seconds, got {seconds:g}"
+        )
+
+
+def check_reachable(address: str, timeout: float) -> None:
+    """A quick TCP connect to the scheduler (a refused port is one line at once)."""
+    host, port = check_address(address)
     try:
-        with socket.create_connection((parts.hostname, port), timeout=min(timeout, 5.0)):
+        with socket.create_connection((host, port), timeout=timeout):
             pass
     except OSError as exc:
         reason = exc.strerror or type(exc).__name__
         raise ConfigError(f"--scheduler {address}: cannot connect ({reason})") from None
 
 
+async def _identity(address: str, timeout: float) -> Any:
+    from distributed.comm import connect
+
+    comm = await connect(address, timeout=timeout)  # the TCP connect and Dask's handshake
+    try:
+        await comm.write({"op": "identity", "reply": True})
+        return await comm.read()
+    finally:
+        comm.abort()
+
+
+def identify(address: str, timeout: float) -> dict[str, Any]:
+    """The scheduler's ``identity`` reply, within ``timeout`` seconds in all.
+
+    Dask's own ``connect`` waits for the handshake without a deadline, so a server that
+    accepts and stays silent would hang ``distributed.Client``. Here the whole exchange runs
+    under ``asyncio.wait_for`` in a thread of its own (whatever event loop the caller's
+    thread runs); the caller waits on it in small steps, so a stop signal still ends it.
+    """
+    target = address if "://" in address else f"tcp://{address}"
+    pool = cf.ThreadPoolExecutor(1, thread_name_prefix="scheduler-probe")
+    try:
+        future = pool.submit(asyncio.run, asyncio.wait_for(_identity(target, timeout), timeout))
+        try:
+            reply = future.result()
+        except TimeoutError:
+            raise ConfigError(
+                f"--scheduler {address}: no answer from a Dask scheduler within {timeout:g} s "
+                f"(--scheduler-timeout); the address takes connections but does not speak Dask"
+            ) from None
+        except Exception as exc:  # whatever another protocol's bytes raise
+            raise ConfigError(
+                f"--scheduler {address}: not a Dask scheduler ({_reason(exc)})"
+            ) from None
+    finally:
+        pool.shutdown(wait=False, cancel_futures=True)
+    if not isinstance(reply, dict) or reply.get("type") != "Scheduler":
+        kind = reply.get("type") if isinstance(reply, dict) else type(reply).__name__
+        raise ConfigError(f"--scheduler {address}: not a Dask scheduler (it says {kind!r})")
+    return reply
+
+
+def _reason(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0]}"[:200] if text else type(exc).__name__
+
+
 def dask(address: str, timeout: float) -> Backend:
-    """An executor on the Dask cluster at ``address`` (``ConfigError`` if unreachable)."""
+    """An executor on the Dask cluster at ``address`` (``ConfigError`` if the address is not
+    a reachable Dask scheduler with workers)."""
+    check_timeout(timeout)
+    check_address(address)
     try:
         import distributed
     except ImportError:
         raise ConfigError(f"--scheduler needs dask[distributed]: {EXTRA}") from None
     check_reachable(address, timeout)
+    identify(address, timeout)
     try:
         client = distributed.Client(address, timeout=f"{timeout}s", set_as_default=False)
-    except (OSError, TimeoutError) as exc:
-        reason = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise ConfigError(f"--scheduler {address}: cannot connect ({reason})") from None
+    except Exception as exc:  # the scheduler went away since, or refused us
+        raise ConfigError(f"--scheduler {address}: cannot connect ({_reason(exc)})") from None
     slots = sum(client.nthreads().values())
     if slots < 1:
         client.close()
@@ -115,4 +191,13 @@ def dask(address: str, timeout: float) -> Backend:
     return Backend(f"Dask cluster {address} ({slots} threads)", executor, slots, client)
 
 
-__all__ = ["Backend", "check_reachable", "dask", "local"]
+__all__ = [
+    "SCHEMES",
+    "Backend",
+    "check_address",
+    "check_reachable",
+    "check_timeout",
+    "dask",
+    "identify",
+    "local",
+]
