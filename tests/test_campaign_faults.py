@@ -4,6 +4,8 @@ finished runs kept, 128 + signal when stopped) and one line on stderr, never a t
 
 from __future__ import annotations
 
+import errno
+import json
 import math
 import os
 import shutil
@@ -21,9 +23,14 @@ import pandas as pd
 import pytest
 
 from mpcism_mj.cli import main
+from mpcism_mj.resources import controller_path, model_path
 from mpcism_mj.running import (
+    campaign,
     campaign_plan,
     campaign_report,
+    campaign_worker,
+    provenance,
+    results,
 )
 from mpcism_mj.running.campaign_report import is_timing
 
@@ -129,7 +136,73 @@ def test_a_plan_larger_than_the_memory_available_is_refused(tmp_path, capsys, mo
     assert list(tmp_path.iterdir()) == []
 
 
-# -- D4, D5: the scheduler address ---------------------------------------------------------
+# -- D2: a signal while planning, checking or building stops at once ---------------------------
+
+
+@pytest.mark.parametrize(
+    ("stage", "sig"),
+    [
+        ("planning", signal.SIGTERM),
+        ("validation", signal.SIGINT),
+        ("build", signal.SIGTERM),
+        pytest.param("validation", signal.SIGHUP, marks=pytest.mark.slow),
+    ],
+)
+def test_a_signal_before_the_first_run_stops_at_once(tmp_path, capsys, monkeypatch, stage, sig):
+    from mpcism_mj.running import build
+
+    started = threading.Event()
+    if stage == "planning":
+        monkeypatch.setattr(campaign, "make_plan", flagging(started, campaign.make_plan))
+    elif stage == "validation":
+        monkeypatch.setattr(campaign, "resolve", flagging(started, campaign.resolve))
+    else:  # a build that takes long (a CasADi code generation, say)
+        monkeypatch.setattr(build, "build", flagging(started, lambda cfg: time.sleep(30)))
+    sender = Sender(started, sig, delay=0.1)
+    # planning 20000 runs takes about 2 s, checking 3000 about 6 s
+    runs = {"planning": "20000", "validation": "3000", "build": "2"}[stage]
+    argv = ["cart_ism_mpc", "--runs", runs, *X0, "--out", str(tmp_path / "c")]
+    line = one_line(capsys, argv, 128 + sig)
+    assert sender.since() < 1.0
+    name = signal.Signals(sig).name
+    assert line == f"mpcism-mj: campaign stopped by {name} before its first run; " + (
+        "nothing was written"
+    )
+    assert list(tmp_path.iterdir()) == []
+
+
+# -- D3, D4, D5: the scheduler address ---------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--scheduler", "tls://127.0.0.1:8786"], "scheme 'tls' is not supported"),
+        (["--scheduler", "inproc://x"], "scheme 'inproc' is not supported"),
+        (["--scheduler", "http://127.0.0.1:8786"], "scheme 'http' is not supported"),
+        (["--scheduler", "tcp://[::1:8786"], "--scheduler tcp://[::1:8786: Invalid IPv6 URL"),
+        (["--scheduler", "tcp://127.0.0.1"], "--scheduler tcp://127.0.0.1: expected tcp://"),
+        (
+            ["--scheduler", "tcp://127.0.0.1:1", "--scheduler-timeout", "-1"],
+            "--scheduler-timeout must be a positive number of seconds, got -1",
+        ),
+        (
+            ["--scheduler", "tcp://127.0.0.1:1", "--scheduler-timeout", "nan"],
+            "--scheduler-timeout must be a positive number of seconds, got nan",
+        ),
+        (
+            ["--scheduler", "tcp://127.0.0.1:1", "--scheduler-timeout", "inf"],
+            "--scheduler-timeout must be a positive number of seconds, got inf",
+        ),
+    ],
+)
+def test_a_bad_scheduler_address_is_one_line(tmp_path, capsys, monkeypatch, args, message):
+    monkeypatch.setattr(campaign, "make_plan", None)  # refused before any planning
+    line = one_line(capsys, ["cart_ism_mpc", "--runs", "2", *args, "--out", str(tmp_path / "c")], 2)
+    assert message in line
+    if "scheme" in message or "expected" in message:
+        assert line.endswith("(supported schemes: tcp)")
+    assert list(tmp_path.iterdir()) == []
 
 
 class Server:
@@ -214,6 +287,164 @@ def test_a_server_that_is_not_a_dask_scheduler_is_one_line(
     assert list(tmp_path.iterdir()) == []
 
 
+def test_waiting_for_a_silent_server_stays_interruptible(tmp_path, capsys, server):
+    pytest.importorskip("distributed")
+    silent = server(b"", False)
+    sender = Sender(silent.accepted, signal.SIGTERM, delay=0.5)
+    argv = [
+        "cart_ism_mpc",
+        "--runs",
+        "2",
+        *SHORT,
+        "--scheduler",
+        silent.address,
+        "--scheduler-timeout",
+        "60",
+        "--out",
+        str(tmp_path / "c"),
+    ]
+    line = one_line(capsys, argv, 143)
+    assert sender.since() < 1.0  # not the 60 s of the timeout
+    assert "stopped by SIGTERM before its first run; nothing was written" in line
+    assert list(tmp_path.iterdir()) == []
+
+
+# -- D6, D7: the run files on --resume ---------------------------------------------------------
+
+
+def test_resume_runs_broken_run_files_again_and_says_so(finished, copy, capsys):
+    runs = copy / "runs"
+    whole = (runs / "0.json").read_bytes()
+    (runs / "0.json").write_bytes(whole[: len(whole) // 2])  # cut short
+    (runs / "1.json").write_bytes(b"")  # empty
+    (runs / "2.json").write_text('{"row": [1, 2], "overrides": "x"}')  # another shape
+    (runs / "3.json").rename(runs / "4.json")  # renamed: 4.json holds run 3, 3 is missing
+    assert main(resume(copy)) == 0
+    err = capsys.readouterr().err
+    warned = [line for line in err.splitlines() if "not finished runs" in line]
+    assert len(warned) == 1 and "Traceback" not in err
+    assert warned[0].startswith(f"mpcism-mj: warning: 4 run files in {runs} are not finished ")
+    for part in (
+        "runs/0.json (not whole JSON",
+        "runs/1.json (empty)",
+        "runs/2.json (not a run record)",
+        "runs/4.json (holds run 3)",
+    ):
+        assert part in warned[0]
+    meta = json.loads((copy / "campaign.json").read_text())
+    assert meta["state"] == "done" and meta["runs_this_invocation"] == 5
+    pd.testing.assert_frame_equal(deterministic(copy), deterministic(finished))
+
+
+def test_a_run_file_copied_over_another_runs_again(finished, copy, capsys):
+    runs = copy / "runs"
+    shutil.copy(runs / "1.json", runs / "2.json")  # two rows of run 1
+    record = json.loads((runs / "3.json").read_text())
+    record["provenance"]["config_hash"] = "0" * 64  # another configuration's result
+    (runs / "3.json").write_text(json.dumps(record))
+    before = {p.name: p.stat().st_mtime_ns for p in runs.glob("*.json")}
+    assert main(resume(copy)) == 0
+    err = capsys.readouterr().err
+    assert "runs/2.json (holds run 1)" in err
+    assert "runs/3.json (another configuration (config_hash) than the plan's)" in err
+    assert json.loads((copy / "campaign.json").read_text())["runs_this_invocation"] == 2
+    after = {p.name: p.stat().st_mtime_ns for p in runs.glob("*.json")}
+    assert [n for n in sorted(after) if after[n] != before[n]] == ["2.json", "3.json"]
+    frame = deterministic(copy)
+    assert list(frame["run"]) == [0, 1, 2, 3, 4] and frame["seed"].is_unique
+    pd.testing.assert_frame_equal(frame, deterministic(finished))
+
+
+@pytest.mark.parametrize(
+    ("damage", "message"),
+    [
+        (lambda out: (out / "campaign.json").write_text("[1, 2]"), "is not a campaign record"),
+        (
+            lambda out: (out / "campaign.json").write_text('{"spec": "x", "plan": []}'),
+            "is not a campaign record",
+        ),
+        (
+            lambda out: (out / "campaign.json").write_text('{"spec": {"runs": 5}'),
+            "is not readable JSON",
+        ),
+        (
+            lambda out: (shutil.rmtree(out / "runs"), (out / "runs").write_text("")),
+            "runs is not a folder (the campaign's run files)",
+        ),
+    ],
+)
+def test_a_damaged_campaign_folder_is_refused_on_resume(copy, capsys, damage, message):
+    damage(copy)
+    before = sorted((p.name, p.stat().st_mtime_ns) for p in copy.rglob("*"))
+    line = one_line(capsys, resume(copy)[1:], 2)
+    assert line.startswith("mpcism-mj: error: --resume: ") and message in line
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in copy.rglob("*")) == before
+
+
+# -- D8: a changed configuration is refused on --resume ----------------------------------------
+
+
+def test_resume_refuses_a_plan_whose_configuration_changed(tmp_path, capsys):
+    config = tmp_path / "mine.toml"
+    model = tmp_path / "cart.xml"
+    shutil.copy(controller_path("cart_ism_mpc"), config)
+    shutil.copy(model_path("cart_spring_damper"), model)
+    argv = [
+        str(config),
+        "--runs",
+        "2",
+        *SHORT,
+        *X0,
+        "--set",
+        f"plant.model='{model}'",
+        "--workers",
+        "1",
+        "--quiet",
+        "--out",
+        str(tmp_path / "c"),
+    ]
+    assert main(["campaign", *argv]) == 0
+    capsys.readouterr()
+    meta = json.loads((tmp_path / "c" / "campaign.json").read_text())
+    stored = json.loads((tmp_path / "c" / "runs" / "1.json").read_text())
+    assert meta["plan"][1]["config_hash"] == stored["provenance"]["config_hash"]
+    assert meta["plan"][1]["model_sha256"] == provenance.file_hash(model)
+    files = sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "c").rglob("*"))
+
+    text = config.read_text()
+    assert "horizon = 3" in text
+    config.write_text(text.replace("horizon = 3", "horizon = 4"))
+    line = one_line(capsys, [*argv, "--resume"], 2)
+    assert line.startswith("mpcism-mj: error: --resume: run 0 differs from the plan in ")
+    assert "at mpc.horizon: 3 there, 4 here: the controller file, the model" in line
+
+    config.write_text(text)
+    xml = model.read_text()
+    model.write_text(xml.replace('damping="1.1"', 'damping="1.3"'))
+    assert xml != model.read_text()
+    line = one_line(capsys, [*argv, "--resume"], 2)
+    assert f"run 0 differs from the plan in {tmp_path / 'c' / 'campaign.json'} at " in line
+    assert f"model_sha256: the model file {model} changed" in line
+    assert sorted((p.name, p.stat().st_mtime_ns) for p in (tmp_path / "c").rglob("*")) == files
+
+    model.write_text(xml)  # as it was: the campaign continues (nothing to run)
+    assert main(["campaign", *argv, "--resume"]) == 0
+
+
+def test_campaign_json_and_run_files_carry_their_provenance(finished):
+    meta = json.loads((finished / "campaign.json").read_text())
+    assert {"versions", "git"} <= set(meta["provenance"])
+    assert meta["provenance"]["versions"]["mujoco"] == provenance.versions()["mujoco"]
+    assert meta["base_config"]["mpc"]["horizon"] == 3
+    frame = pd.read_parquet(finished / "runs.parquet")
+    assert not [c for c in frame.columns if c.startswith("provenance")]  # not in the table
+    for entry in meta["plan"]:
+        record = json.loads((finished / "runs" / f"{entry['run']}.json").read_text())
+        assert record["provenance"]["config_hash"] == entry["config_hash"]
+        assert record["provenance"]["model_sha256"] == entry["model_sha256"]
+        assert record["provenance"]["versions"]["numpy"] == np.__version__
+
+
 # -- D9: the report survives any values --------------------------------------------------------
 
 
@@ -269,6 +500,216 @@ def test_an_axis_shows_the_bulk_and_says_what_it_left_at_the_edge():
     edges = np.linspace(tight.lo, tight.hi, 6)
     assert np.all(np.diff(edges) > 0) and tight.lo < -1e17 < tight.hi and tight.note == ""
     assert campaign_report.AxisRange.of(np.array([math.nan, math.inf])) is None
+
+
+# -- D10, D11: the campaign folder and the disk ------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", ["under_file", "too_long", "proc"])
+def test_an_unusable_out_is_refused_before_planning(tmp_path, capsys, monkeypatch, kind):
+    monkeypatch.setattr(campaign, "make_plan", None)  # checked before the plan is made
+    (tmp_path / "file").write_text("x")
+    out = {
+        "under_file": tmp_path / "file" / "c",
+        "too_long": tmp_path / ("a" * 300),
+        "proc": Path("/proc/mpcism-campaign"),
+    }[kind]
+    line = one_line(capsys, ["cart_ism_mpc", "--runs", "2", "--out", str(out)], 2)
+    assert line.startswith("mpcism-mj: error: --out")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["file"]
+
+
+class FullDisk:
+    """``open`` for ``campaign_worker.write_atomic``: from the ``after``-th file whose name
+    matches ``which`` on, writing fails as on a full disk (the temporary file is made)."""
+
+    def __init__(self, which: Callable[[Path], bool], after: int = 0) -> None:
+        self.which, self.left = which, after
+
+    def __call__(self, path, mode="r", *args, **kwargs):
+        fh = open(path, mode, *args, **kwargs)  # noqa: SIM115 - the caller closes it
+        if not self.which(Path(path)):
+            return fh
+        if self.left > 0:
+            self.left -= 1
+            return fh
+        real_write = fh.write
+
+        def write(data):
+            real_write(data[:10])
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+        fh.write = write
+        return fh
+
+
+def no_temporaries(folder: Path) -> bool:
+    return not [p for p in folder.rglob("*") if ".tmp" in p.name]
+
+
+def test_a_full_disk_during_the_runs_keeps_the_finished_ones(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "c"
+    full = FullDisk(lambda p: p.parent.name == "runs", after=2)
+    monkeypatch.setattr(campaign_worker, "open", full, raising=False)
+    line = one_line(capsys, [*FIVE, "--out", str(out)], 1)
+    assert line.startswith(f"mpcism-mj: error: cannot write {out / 'runs'}/")
+    assert ": No space left on device; 2 of 5 runs on disk in " in line
+    assert line.endswith(f"--out {out} --resume")
+    assert no_temporaries(out)
+    assert sorted(p.name for p in (out / "runs").iterdir()) == ["0.json", "1.json"]
+    assert json.loads((out / "campaign.json").read_text())["state"] == "failed"
+    monkeypatch.undo()
+    assert main(["campaign", *FIVE, "--out", str(out), "--resume"]) == 0
+    assert json.loads((out / "campaign.json").read_text())["runs_this_invocation"] == 3
+
+
+@pytest.mark.parametrize(
+    ("which", "message", "left"),
+    [
+        ("campaign.json", "nothing was run", False),
+        ("summary.md", "5 of 5 runs on disk", True),
+        ("runs.parquet", "5 of 5 runs on disk", True),
+    ],
+)
+def test_a_full_disk_before_or_after_the_runs_is_one_line(
+    tmp_path, capsys, monkeypatch, which, message, left
+):
+    out = tmp_path / "c"
+    full = FullDisk(lambda p: p.name.startswith(f".{which}.tmp-"))  # write_atomic's
+    monkeypatch.setattr(campaign_worker, "open", full, raising=False)
+    line = one_line(capsys, [*FIVE, "--out", str(out)], 1)
+    assert "No space left on device" in line and message in line
+    assert out.exists() == left and (not left or no_temporaries(out))
+
+
+def test_a_full_disk_at_the_target_check_is_bad_input(tmp_path, capsys, monkeypatch):
+    def full(*args, **kwargs):
+        raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+
+    monkeypatch.setattr(results.tempfile, "TemporaryDirectory", full)
+    line = one_line(capsys, ["cart_ism_mpc", "--runs", "2", "--out", str(tmp_path / "c")], 2)
+    assert line == f"mpcism-mj: error: --out {tmp_path / 'c'}: cannot write in {tmp_path}: " + (
+        "No space left on device"
+    )
+    assert list(tmp_path.iterdir()) == []
+
+
+# -- D16, D19: --search and --tradeoff name numeric metrics ------------------------------------
+
+
+AMPLITUDE = ["--vary", "disturbance.matched_amplitude=uniform(0,1)"]
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (
+            ["--search", "min:ism_dominates", *AMPLITUDE],
+            "--search min:ism_dominates: 'ism_dominates' is a boolean metric; only numeric, "
+            "non-boolean scalar metrics can be searched. Metrics: [",
+        ),
+        (
+            ["--tradeoff", "x_rms,min_state_margin"],
+            "--tradeoff x_rms,min_state_margin: the trade-off figure is drawn over the points of "
+            "a --grid",
+        ),
+        (
+            ["--tradeoff", "x_rms,nonsense", "--grid", "mpc.horizon=3,4"],
+            "--tradeoff x_rms,nonsense: no numeric metric 'nonsense'; a trade-off axis is a "
+            "varied key or a numeric metric: ['mpc.horizon', ",
+        ),
+        (
+            ["--tradeoff", "ism_dominates,x_rms", "--grid", "mpc.horizon=3,4"],
+            "--tradeoff ism_dominates,x_rms: boolean metric 'ism_dominates'",
+        ),
+    ],
+)
+def test_search_and_tradeoff_need_numeric_metrics(tmp_path, capsys, args, message):
+    argv = ["cart_ism_mpc", "--runs", "2", *SHORT, *args, "--out", str(tmp_path / "c")]
+    assert message in one_line(capsys, argv, 2)
+    assert list(tmp_path.iterdir()) == []
+
+
+# -- D20: a signal while the report is written -------------------------------------------------
+
+
+def test_a_signal_during_the_report_stops_and_resume_writes_it(tmp_path, capsys, monkeypatch):
+    out = tmp_path / "c"
+
+    sent = []
+
+    def slow_histograms(*args, **kwargs):
+        sent.append(time.perf_counter())
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(30)  # a report that takes long: the signal must cut it short
+
+    monkeypatch.setattr(campaign_report, "histograms", slow_histograms)
+    line = one_line(capsys, [*FIVE, "--out", str(out)], 130)
+    assert time.perf_counter() - sent[0] < 2.0
+    assert line == (
+        f"mpcism-mj: campaign interrupted by SIGINT while writing its report: 5 of 5 runs on "
+        f"disk in {out}; write it with: {campaign.canonical_command(spec_of(FIVE))} "
+        f"--out {out} --resume"
+    )
+    assert json.loads((out / "campaign.json").read_text())["state"] == "interrupted"
+    assert not (out / "summary.md").exists() and no_temporaries(out)
+    monkeypatch.undo()
+    assert main(["campaign", *FIVE, "--out", str(out), "--resume"]) == 0
+    meta = json.loads((out / "campaign.json").read_text())
+    assert meta["state"] == "done" and meta["runs_this_invocation"] == 0
+    assert "5 runs." in (out / "summary.md").read_text()
+
+
+def spec_of(argv: list[str]) -> campaign_plan.Spec:
+    args = campaign.parse_args(argv)
+    return campaign_plan.Spec.make(
+        args.config, args.runs, args.seed, args.vary, args.grid, args.overrides
+    )
+
+
+# -- D17: a Dask cluster that loses its workers ------------------------------------------------
+
+
+@pytest.mark.slow  # a Dask scheduler and a worker process: several seconds
+def test_a_dask_cluster_without_workers_ends_the_campaign(tmp_path, capsys):
+    distributed = pytest.importorskip("distributed")
+    out = tmp_path / "c"
+    with distributed.LocalCluster(n_workers=0, processes=True, dashboard_address=":0") as cluster:
+        address = cluster.scheduler_address
+        options = ["--no-nanny", "--nthreads", "1", "--no-dashboard"]  # no nanny to restart it
+        worker = subprocess.Popen(
+            [sys.executable, "-m", "distributed.cli.dask_worker", address, *options],
+            stdout=subprocess.DEVNULL,
+            stderr=subprocess.DEVNULL,
+        )
+        try:
+            with distributed.Client(address, set_as_default=False) as client:
+                client.wait_for_workers(1, timeout=60)
+
+            def kill_worker() -> None:
+                deadline = time.monotonic() + 60
+                while len(list((out / "runs").glob("*.json"))) < 2:
+                    if time.monotonic() > deadline:
+                        return
+                    time.sleep(0.01)
+                worker.kill()  # SIGKILL: the scheduler sees its connection drop
+
+            killer = threading.Thread(target=kill_worker, daemon=True)
+            killer.start()
+            argv = ["cart_ism_mpc", "--runs", "30", "--set", "sim.duration=1.0", *X0]
+            argv += ["--scheduler", address, "--scheduler-timeout", "2", "--out", str(out)]
+            start = time.perf_counter()
+            line = one_line(capsys, argv, 1)
+            killer.join()
+        finally:
+            worker.kill()
+            worker.wait(timeout=30)
+    assert time.perf_counter() - start < 60.0
+    assert "the Dask cluster has had no workers for 2 s" in line
+    assert line.endswith(f"--out {out} --resume")
+    on_disk = sorted(out.glob("runs/*.json"))
+    assert 2 <= len(on_disk) < 30 and all(json.loads(p.read_text())["row"] for p in on_disk)
+    assert json.loads((out / "campaign.json").read_text())["state"] == "failed"
 
 
 # -- D18: the pool dies with the campaign ------------------------------------------------------

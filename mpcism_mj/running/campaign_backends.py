@@ -17,7 +17,8 @@ which one ran it (every run is deterministic for its overrides and seed).
   The workers need the package installed in the same version and, with ``--keep-traces``, a
   file system shared with the client (the run files are written by the client). Start them
   with ``--nthreads 1``: MuJoCo's warning callback is per process, so two runs must not
-  share a process.
+  share a process. A cluster left without workers for ``--scheduler-timeout`` seconds ends
+  the campaign (``Backend.lost``), finished runs kept.
 """
 
 from __future__ import annotations
@@ -28,7 +29,8 @@ import math
 import multiprocessing
 import os
 import socket
-from dataclasses import dataclass
+import time
+from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import urlsplit
 
@@ -37,16 +39,48 @@ from mpcism_mj.running.campaign_worker import init_worker
 
 EXTRA = "pip install 'mpcism-mj[campaign]'"
 SCHEMES = ("tcp",)  # the Dask protocols --scheduler takes
+HEALTH_S = 1.0  # how often the campaign asks a Dask scheduler how many workers it has [s]
 
 
 @dataclass
 class Backend:
-    """An executor, its number of parallel slots and how to release it."""
+    """An executor, its number of parallel slots and how to release it.
+
+    ``patience`` [s]: how long a Dask cluster may have no workers before ``lost`` says so.
+    """
 
     name: str
     executor: cf.Executor
     slots: int
     client: Any = None
+    patience: float = math.inf
+    _without_workers_since: float | None = field(default=None, repr=False)
+    _asked: float = field(default=-math.inf, repr=False)
+
+    def lost(self) -> str | None:
+        """Why the runs cannot go on (a Dask cluster without workers for ``patience`` s, or
+        a closed client), else None. Local pools report a dead worker through their futures
+        (``BrokenProcessPool``) instead."""
+        if self.client is None:
+            return None
+        now = time.monotonic()
+        if now - self._asked < HEALTH_S:
+            return None
+        self._asked = now
+        if self.client.status in ("closing", "closed", "failed"):
+            return "the connection to the Dask scheduler was lost"
+        try:
+            workers = len(self.client.nthreads(callback_timeout=HEALTH_S))
+        except Exception:  # a scheduler that does not answer has no workers for us
+            workers = 0
+        if workers:
+            self._without_workers_since = None
+            return None
+        if self._without_workers_since is None:
+            self._without_workers_since = now
+        if now - self._without_workers_since >= self.patience:
+            return f"the Dask cluster has had no workers for {self.patience:g} s"
+        return None
 
     def stop_now(self) -> None:
         """Cancel what has not started and end the workers without waiting (a second
@@ -188,7 +222,8 @@ def dask(address: str, timeout: float) -> Backend:
         client.close()
         raise ConfigError(f"--scheduler {address}: the cluster has no workers")
     executor = client.get_executor(pure=False)
-    return Backend(f"Dask cluster {address} ({slots} threads)", executor, slots, client)
+    name = f"Dask cluster {address} ({slots} threads)"
+    return Backend(name, executor, slots, client, patience=timeout)
 
 
 __all__ = [

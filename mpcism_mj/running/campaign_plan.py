@@ -24,6 +24,7 @@ refused before anything is made.
 from __future__ import annotations
 
 import copy
+import dataclasses
 import itertools
 import math
 import os
@@ -31,13 +32,15 @@ import re
 import shlex
 import tomllib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from mpcism_mj import config as config_mod
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.resources import controller_path, shipped_names
+from mpcism_mj.resources import controller_path, model_path, shipped_names
+from mpcism_mj.running import provenance
 
 _KEY = re.compile(r"^([A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*)((?:\[\d+\])*)$")
 _DIST = re.compile(r"^\s*(uniform|normal|choice)\s*\((.*)\)\s*$", re.DOTALL)
@@ -331,19 +334,24 @@ def config_name(text: str) -> str:
 
 @dataclass(frozen=True)
 class PlannedRun:
-    """One run of the plan: ``overrides`` (``--set`` texts, ``sim.seed`` not included) and the
-    value of each varied key."""
+    """One run of the plan: ``overrides`` (``--set`` texts, ``sim.seed`` not included), the
+    value of each varied key and, once its configuration is loaded (``resolve``), the
+    ``config_hash`` of that configuration and the ``model_sha256`` of its MJCF file."""
 
     index: int
     seed: int
     values: dict[str, Any]
     overrides: tuple[str, ...]
+    config_hash: str | None = None
+    model_sha256: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
-        return {
-            "run": self.index, "seed": self.seed, "values": self.values,
-            "overrides": list(self.overrides),
-        }  # fmt: skip
+        out = {"run": self.index, "seed": self.seed, "values": self.values}
+        out["overrides"] = list(self.overrides)
+        if self.config_hash is not None:
+            out["config_hash"] = self.config_hash
+            out["model_sha256"] = self.model_sha256
+        return out
 
     def all_overrides(self) -> list[str]:
         return [f"{SEED_KEY}={self.seed}", *self.overrides]
@@ -443,16 +451,22 @@ def check_arguments(spec: Spec, base: Base) -> None:
             raise ConfigError(message if message.startswith(arg) else f"{arg}: {message}") from None
 
 
-def check_runs(base: Base, runs: list[PlannedRun]) -> list[config_mod.Config]:
-    """Load every run's configuration (``ConfigError`` naming the run and its values)."""
-    configs = []
-    for run in runs:
-        try:
-            configs.append(base.load(list(run.all_overrides())))
-        except ConfigError as exc:
-            values = ", ".join(f"{k}={toml_value(v)}" for k, v in run.values.items())
-            raise ConfigError(f"run {run.index} ({values}): {exc}") from None
-    return configs
+def resolve(base: Base, run: PlannedRun) -> tuple[PlannedRun, config_mod.Config]:
+    """Load ``run``'s configuration as ``mpcism-mj run`` would (``ConfigError`` naming the run
+    and its values); return the run with its ``config_hash`` and ``model_sha256``, and the
+    configuration."""
+    try:
+        cfg = base.load(run.all_overrides())
+        model = model_path(cfg.plant.model, relative_to=cfg.source.parent if cfg.source else None)
+    except ConfigError as exc:
+        values = ", ".join(f"{k}={toml_value(v)}" for k, v in run.values.items())
+        raise ConfigError(f"run {run.index} ({values}): {exc}") from None
+    hashed = dataclasses.replace(
+        run,
+        config_hash=provenance.config_hash(cfg.to_dict()),
+        model_sha256=provenance.file_hash(Path(model)),
+    )
+    return hashed, cfg
 
 
 def reproduce_command(config: str, run: PlannedRun) -> str:
@@ -473,11 +487,11 @@ __all__ = [
     "Spec",
     "available_memory",
     "check_arguments",
-    "check_runs",
     "check_size",
     "make_plan",
     "planned_run",
     "reproduce_command",
+    "resolve",
     "seeds",
     "toml_value",
 ]

@@ -29,7 +29,7 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.running.campaign_plan import Base, PlannedRun, Spec, planned_run, seeds
+from mpcism_mj.running.campaign_plan import Base, PlannedRun, Spec, planned_run, resolve, seeds
 
 SIGMA0 = 0.3  # initial CMA-ES step, in box widths
 STALL_GENERATIONS = 10  # restart when the worst case found has not improved for this many
@@ -117,7 +117,10 @@ def search(
             for z in candidates[:take]:
                 index = len(runs) + len(batch)
                 values = {d.key.text: d.from_unit(z[j]) for j, d in enumerate(spec.dists)}
-                batch.append(planned_run(spec, base, index, run_seeds[index], values))
+                candidate = planned_run(spec, base, index, run_seeds[index], values)
+                with contextlib.suppress(ConfigError):  # else its worker reports it in its row
+                    candidate = resolve(base, candidate)[0]  # with its config hash
+                batch.append(candidate)
             rows = evaluate(batch)
             fs = []
             before = best

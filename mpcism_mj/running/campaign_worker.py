@@ -98,13 +98,17 @@ def run_one(
     varied keys and the values this run uses, copied into the row.
     """
     from mpcism_mj import api  # here, so that a fresh worker pays the import once, on first use
+    from mpcism_mj.running import provenance
 
     start = time.perf_counter()
     row: dict[str, Any] = {"run": index, "seed": seed, "status": "ok", **(values or {})}
     try:
+        cfg = api.load_config(config_name, [f"sim.seed={seed}", *overrides])
+        # the configuration this worker ran, also when its build or simulation fails
+        row["provenance.config_hash"] = provenance.config_hash(cfg.to_dict())
         with warnings.catch_warnings():  # MPC fallbacks warn; the metrics count them
             warnings.simplefilter("ignore")
-            _, result, metrics = api.run(config_name, [f"sim.seed={seed}", *overrides])
+            _, result, metrics = api.run(cfg)
         row.update(flatten(metrics))
         if keep_trace:
             _write_trace(out_dir, index, result.trace)

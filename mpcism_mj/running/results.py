@@ -37,21 +37,25 @@ def default_folder(name: str) -> Path:
     return Path("runs") / f"{name}-{stamp}-{os.getpid()}"
 
 
-def check_target(out: Path) -> None:
+def check_target(out: Path, *, may_exist: bool = False) -> None:
     """Refuse, before the run, a target that cannot become the run folder: one that exists
     and is not an empty folder, one under a file, one in a place that cannot be written,
-    a name too long. Creates nothing that stays."""
+    a name too long. Creates nothing that stays.
+
+    ``may_exist``: an existing folder, empty or not, is a good target if it can be written
+    in (a campaign's ``--resume`` continues the folder it made).
+    """
     out = Path(os.path.abspath(out))
     for part in out.parts:
         if len(os.fsencode(part)) > 255:
             raise ConfigError(f"--out: the name '{part[:40]}...' is longer than 255 bytes")
     try:
-        taken = out.exists() and (not out.is_dir() or any(out.iterdir()))
+        taken = out.exists() and (not out.is_dir() or (not may_exist and any(out.iterdir())))
     except OSError as exc:
         raise ConfigError(f"--out {out}: {exc.strerror}") from None
     if taken:
         raise ConfigError(f"--out {out}: exists and is not an empty folder")
-    ancestor = out.parent
+    ancestor = out if may_exist and out.is_dir() else out.parent
     while not ancestor.exists():
         ancestor = ancestor.parent
     if not ancestor.is_dir():
