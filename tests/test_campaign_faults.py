@@ -686,25 +686,28 @@ def test_a_dask_cluster_without_workers_ends_the_campaign(tmp_path, capsys):
             with distributed.Client(address, set_as_default=False) as client:
                 client.wait_for_workers(1, timeout=60)
 
+            killed = []
+
             def kill_worker() -> None:
-                deadline = time.monotonic() + 60
+                deadline = time.monotonic() + 120
                 while len(list((out / "runs").glob("*.json"))) < 2:
                     if time.monotonic() > deadline:
                         return
                     time.sleep(0.01)
                 worker.kill()  # SIGKILL: the scheduler sees its connection drop
+                killed.append(time.monotonic())
 
             killer = threading.Thread(target=kill_worker, daemon=True)
             killer.start()
             argv = ["cart_ism_mpc", "--runs", "30", "--set", "sim.duration=1.0", *X0]
             argv += ["--scheduler", address, "--scheduler-timeout", "2", "--out", str(out)]
-            start = time.perf_counter()
             line = one_line(capsys, argv, 1)
+            ended = time.monotonic()
             killer.join()
         finally:
             worker.kill()
             worker.wait(timeout=30)
-    assert time.perf_counter() - start < 60.0
+    assert ended - killed[0] < 20.0  # the 2 s of patience, not for ever
     assert "the Dask cluster has had no workers for 2 s" in line
     assert line.endswith(f"--out {out} --resume")
     on_disk = sorted(out.glob("runs/*.json"))
