@@ -17,8 +17,12 @@ would save at most 4 ms a run for a reach into the controller's internals.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import os
+import select
 import signal
+import threading
 import time
 import warnings
 from pathlib import Path
@@ -28,6 +32,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 MAX_MESSAGE = 300  # characters of an error message kept in the status
+WATCH_S = 1.0  # how often a pool worker without pidfd looks for its campaign process [s]
 
 
 def flatten(metrics: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -51,20 +56,30 @@ def one_line(exc: BaseException) -> str:
 
 
 def write_atomic(path: Path, data: bytes | str) -> None:
-    """Write ``path`` whole or not at all: a temporary file beside it, then ``os.replace``."""
+    """Write ``path`` whole or not at all: a temporary file beside it, then ``os.replace``.
+
+    On any failure (a full disk: ``OSError`` ENOSPC; a signal) the temporary file is removed
+    and the error raised, with ``filename`` set to ``path`` when the OS did not name it.
+    """
     tmp = path.parent / f".{path.name}.tmp-{os.getpid()}"
-    with tmp.open("wb") as fh:
-        fh.write(data.encode() if isinstance(data, str) else data)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(data.encode() if isinstance(data, str) else data)
+        os.replace(tmp, path)
+    except BaseException as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        if isinstance(exc, OSError) and exc.filename is None:
+            exc.filename = str(path)
+        raise
 
 
 def _write_trace(out_dir: str, index: int, trace: dict[str, np.ndarray]) -> None:
     folder = Path(out_dir) / "traces"
     folder.mkdir(parents=True, exist_ok=True)
-    tmp = folder / f".{index}.npz.tmp-{os.getpid()}"
-    with tmp.open("wb") as fh:
-        np.savez_compressed(fh, **trace)
-    os.replace(tmp, folder / f"{index}.npz")
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **trace)
+    write_atomic(folder / f"{index}.npz", buffer.getvalue())
 
 
 def run_one(
@@ -83,13 +98,17 @@ def run_one(
     varied keys and the values this run uses, copied into the row.
     """
     from mpcism_mj import api  # here, so that a fresh worker pays the import once, on first use
+    from mpcism_mj.running import provenance
 
     start = time.perf_counter()
     row: dict[str, Any] = {"run": index, "seed": seed, "status": "ok", **(values or {})}
     try:
+        cfg = api.load_config(config_name, [f"sim.seed={seed}", *overrides])
+        # the configuration this worker ran, also when its build or simulation fails
+        row["provenance.config_hash"] = provenance.config_hash(cfg.to_dict())
         with warnings.catch_warnings():  # MPC fallbacks warn; the metrics count them
             warnings.simplefilter("ignore")
-            _, result, metrics = api.run(config_name, [f"sim.seed={seed}", *overrides])
+            _, result, metrics = api.run(cfg)
         row.update(flatten(metrics))
         if keep_trace:
             _write_trace(out_dir, index, result.trace)
@@ -99,12 +118,48 @@ def run_one(
     return row
 
 
-def init_worker() -> None:
+def init_worker(campaign_pid: int | None = None) -> None:
     """A pool process: Ctrl-C goes to the campaign (which stops the pool), not to the runs;
-    one BLAS thread (small matrices, SPEC 6); the package imported once, here."""
+    one BLAS thread (small matrices, SPEC 6); the package imported once, here; and it ends
+    itself when the campaign process ``campaign_pid`` is gone (``die_with``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     threadpool_limits(limits=1, user_api="blas")
+    if campaign_pid is not None:
+        die_with(campaign_pid)
     import mpcism_mj.api  # noqa: F401
 
 
-__all__ = ["flatten", "init_worker", "run_one", "write_atomic"]
+def die_with(pid: int) -> threading.Thread:
+    """A daemon thread that ends this process (``os._exit``) once process ``pid`` has exited.
+
+    A campaign killed by SIGKILL cannot stop its pool, and a pool worker's parent is the
+    fork server, not the campaign, so ``PR_SET_PDEATHSIG`` would not fire: the worker
+    watches the campaign itself, through a pidfd where Linux has one (readable when the
+    process exits, no pid reuse), else by polling ``os.kill(pid, 0)`` every ``WATCH_S``.
+    The fork server then exits by itself once no worker and no campaign hold its pipe.
+    """
+    try:
+        fd: int | None = os.pidfd_open(pid)
+    except (AttributeError, OSError):  # no pidfd here, or the campaign already gone
+        fd = None
+
+    def watch() -> None:
+        if fd is not None:
+            select.select([fd], [], [])
+        else:
+            while True:
+                try:
+                    os.kill(pid, 0)
+                except ProcessLookupError:
+                    break
+                except PermissionError:  # alive, another user's (pid reused): keep watching
+                    pass
+                time.sleep(WATCH_S)
+        os._exit(1)
+
+    thread = threading.Thread(target=watch, name="campaign-watch", daemon=True)
+    thread.start()
+    return thread
+
+
+__all__ = ["die_with", "flatten", "init_worker", "run_one", "write_atomic"]
