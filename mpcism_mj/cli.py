@@ -13,20 +13,18 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import shlex
 import signal
 import sys
 import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
-from mpcism_mj import config as config_mod
-from mpcism_mj import reproduce
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.resources import shipped_names
-from mpcism_mj.running import metrics as metrics_mod
-from mpcism_mj.running import results
-from mpcism_mj.running.build import build
-from mpcism_mj.running.loop import simulate
+
+# The numerical modules (NumPy, SciPy, CasADi, MuJoCo, Pinocchio: seconds to load) are
+# imported inside ``main``'s handlers, where a Ctrl-C while they load is caught like one
+# during the run: one line and status 130, never a traceback.
 
 
 class _Parser(argparse.ArgumentParser):
@@ -72,6 +70,8 @@ class _Version(argparse.Action):
 
 
 def _parser() -> argparse.ArgumentParser:
+    from mpcism_mj.resources import shipped_names
+
     parser = _Parser(prog="mpcism-mj", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -101,15 +101,23 @@ def _parser() -> argparse.ArgumentParser:
     return parser
 
 
+def command_line(*words: str, overrides: list[str] = ()) -> str:
+    """The command a user can paste into a shell to do it again: every word quoted
+    (``shlex``), so a value with spaces, quotes or ``$(...)`` is passed as it was given and
+    never run by the shell."""
+    sets = [word for text in overrides for word in ("--set", text)]
+    return shlex.join(["mpcism-mj", *words, *sets])
+
+
 def _compare(args: argparse.Namespace) -> int:
     from mpcism_mj import compare
+    from mpcism_mj.running import results
 
     out = args.out or results.default_folder(f"compare-{Path(args.config).stem}")
     results.check_target(out)
     with _run_warnings():
         rows = compare.run_variants(args.config, args.overrides)
-    sets = "".join(f" --set {o}" for o in args.overrides)
-    command = f"mpcism-mj compare {args.config}{sets}"
+    command = command_line("compare", args.config, overrides=args.overrides)
     compare.write(rows, out, command)
     print(compare.table(rows))
     print(f"comparison folder: {out}")
@@ -121,6 +129,9 @@ def _compare(args: argparse.Namespace) -> int:
 
 
 def _reproduce(args: argparse.Namespace) -> int:
+    from mpcism_mj import reproduce
+    from mpcism_mj.running import results
+
     out = args.out or results.default_folder(args.target)
     results.check_target(out)
     with _run_warnings():
@@ -137,6 +148,12 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
+    from mpcism_mj import config as config_mod
+    from mpcism_mj.running import metrics as metrics_mod
+    from mpcism_mj.running import results
+    from mpcism_mj.running.build import build
+    from mpcism_mj.running.loop import simulate
+
     cfg = config_mod.load(args.config, args.overrides)
     out = args.out or results.default_folder(cfg.name)
     results.check_target(out)

@@ -14,3 +14,11 @@ class SolverError(RuntimeError):
 
     A run never lets this escape: the controller falls back and counts it.
     """
+
+
+class ControllerError(TypeError):
+    """A user's controller object breaks the loop's contract (``mpcism_mj.Controller``): not
+    a ``Controller``, no ``m``, a command of the wrong shape or type.
+
+    The message is one line and names the controller's class and what it got wrong.
+    """

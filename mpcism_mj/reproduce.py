@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import json
 import math
+import shlex
 from pathlib import Path
 from typing import Any
 
@@ -170,7 +171,9 @@ def table1(
         f: min_x_rms(d.A_c, d.B_c, stacks["on"].x0, f, cfg.sim.duration, 0.01) for f in forces
     }
     duration = cfg.sim.duration
-    title = f"{CONFIG}, {duration:g} s" + (f", --set {' '.join(overrides)}" if overrides else "")
+    # the flags as a shell would take them back (quoted: a pasted $(...) is not run)
+    sets = shlex.join([word for text in overrides for word in ("--set", text)])
+    title = f"{CONFIG}, {duration:g} s" + (f", {sets}" if overrides else "")
     text = format_table(rows, bounds, title)
     payload = {
         "config": CONFIG,

@@ -1,0 +1,177 @@
+"""Faults of the command line, the library API, the loop, the video and the ISM checks
+(issue 14, D12-D24): each is one line naming what is wrong (exit 2 from the CLI, a package
+exception from the API), nothing written, no traceback, no stray output."""
+
+from __future__ import annotations
+
+import os
+import re
+import shlex
+import shutil
+import signal
+import subprocess
+import sys
+import threading
+from pathlib import Path
+
+import pytest
+
+from mpcism_mj.cli import command_line, main
+from tests.conftest import CART
+
+CONTROLLERS = Path(__file__).resolve().parent.parent / "controllers"
+SHORT = ["--set", "sim.duration=0.1"]
+
+
+def _one_line_exit_2(capsys, argv: list[str], message: str) -> str:
+    rc = main(argv)
+    err = capsys.readouterr().err
+    assert rc == 2, err
+    assert err.startswith("mpcism-mj: error: ") and message in err, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    return err
+
+
+def _python(*args: str, env: dict | None = None, cwd: Path | None = None, **kw):
+    return subprocess.run(
+        [sys.executable, *args], capture_output=True, text=True, check=False, cwd=cwd,
+        env={**os.environ, **(env or {})}, timeout=300, **kw,
+    )  # fmt: skip
+
+
+# D12: a command written for a user to paste is quoted -----------------------------------------
+
+HOSTILE = "$(touch PWNED)"
+
+
+def _pasted(command: str, cwd: Path) -> list[str]:
+    """What a shell passes to ``mpcism-mj`` when ``command`` is pasted (a function in its
+    place prints the words it gets)."""
+    shell = f'mpcism-mj() {{ printf "%s\\n" "$@"; }}\n{command}\n'
+    proc = subprocess.run(["bash", "-c", shell], cwd=cwd, capture_output=True, text=True,
+                          check=True)  # fmt: skip
+    return proc.stdout.splitlines()
+
+
+def test_the_compare_command_line_is_quoted_word_by_word(tmp_path):
+    words = ["compare", f"a b;{HOSTILE}.toml", "--set", f"plant.model='{HOSTILE}'",
+             "--set", "sim.x0=[1, 2]"]  # fmt: skip
+    command = command_line(*words[:2], overrides=[words[3], words[5]])
+    assert _pasted(command, tmp_path) == words
+    assert shlex.split(command) == ["mpcism-mj", *words]
+    assert not (tmp_path / "PWNED").exists()
+    # words with nothing to quote stay as they are (the README's commands read the same)
+    assert command_line("compare", "cart_multirate", overrides=["sim.duration=1.0"]) == (
+        "mpcism-mj compare cart_multirate --set sim.duration=1.0"
+    )
+
+
+@pytest.mark.slow  # five short runs and a figure: about 6 s
+def test_comparison_md_runs_no_embedded_command_when_pasted(tmp_path, capsys):
+    folder = tmp_path / "where $(touch PWNED) is"
+    folder.mkdir()
+    model = folder / f"{HOSTILE}.xml"
+    shutil.copy(CART, model)
+    config = folder / "a b.toml"
+    shutil.copy(CONTROLLERS / "cart_multirate.toml", config)
+    out = tmp_path / "cmp"
+    overrides = [f"plant.model='{model}'", "sim.duration=0.1"]
+    argv = ["compare", str(config), "--out", str(out)]
+    assert main([*argv, *(w for o in overrides for w in ("--set", o))]) == 0
+    capsys.readouterr()
+    text = (out / "comparison.md").read_text()
+    command = text.split("```\n")[1].strip()
+    assert _pasted(command, tmp_path) == [
+        "compare", str(config), "--set", overrides[0], "--set", overrides[1]
+    ]  # fmt: skip
+    assert not list(tmp_path.rglob("PWNED"))
+
+
+def test_the_reproduce_title_quotes_its_overrides(monkeypatch, tmp_path):
+    from mpcism_mj import reproduce
+
+    titles = []
+    monkeypatch.setattr(reproduce, "format_table", lambda rows, bounds, title: titles.append(title))
+    monkeypatch.setattr(reproduce.results, "atomic_folder", _refuse)
+    with pytest.raises(_Stop):
+        reproduce.table1(tmp_path / "t1", ["sim.duration=0.2", "sim.x0=[-1.0, 0.5]"])
+    flags = "--set sim.duration=0.2 --set 'sim.x0=[-1.0, 0.5]'"
+    assert titles == [f"cart_event_triggered, 0.2 s, {flags}"]
+
+
+class _Stop(Exception):
+    pass
+
+
+def _refuse(out):
+    raise _Stop
+
+
+# D23: Ctrl-C while the numerical modules load ----------------------------------------------
+
+
+class _InterruptImport:
+    """A meta-path finder that raises KeyboardInterrupt on importing ``name``, as a Ctrl-C
+    in the seconds SciPy, CasADi and MuJoCo take to load would."""
+
+    def __init__(self, name: str) -> None:
+        self.name = name
+
+    def find_spec(self, fullname, path=None, target=None):
+        if fullname == self.name:
+            raise KeyboardInterrupt
+        return None
+
+
+def test_ctrl_c_while_main_imports_is_one_line_and_130(tmp_path, capsys, monkeypatch):
+    monkeypatch.delitem(sys.modules, "mpcism_mj.running.build")
+    monkeypatch.setattr(sys, "meta_path", [_InterruptImport("mpcism_mj.running.build"),
+                                           *sys.meta_path])  # fmt: skip
+    out = tmp_path / "r"
+    assert main(["run", "cart_ism_mpc", "--quiet", "--out", str(out), *SHORT]) == 130
+    err = capsys.readouterr().err
+    assert err == "mpcism-mj: interrupted; nothing was written for the unfinished run\n"
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_importing_the_cli_loads_no_numerical_library():
+    probe = "import sys, mpcism_mj.cli; print(sorted({m.split('.')[0] for m in sys.modules}))"
+    loaded = _python("-c", probe).stdout
+    for heavy in ("numpy", "scipy", "casadi", "mujoco", "pinocchio", "matplotlib"):
+        assert f"'{heavy}'" not in loaded, loaded
+
+
+def _console_script() -> str:
+    script = Path(sys.executable).with_name("mpcism-mj")
+    return str(script if script.is_file() else shutil.which("mpcism-mj"))
+
+
+@pytest.mark.parametrize("entry", ["module", "console_script"])
+def test_ctrl_c_during_the_imports_of_a_real_process(tmp_path, entry):
+    """SIGINT once NumPy has loaded (``-X importtime`` reports each import as it ends), while
+    SciPy, CasADi, MuJoCo and Pinocchio are still loading."""
+    head = ["-m", "mpcism_mj"] if entry == "module" else [_console_script()]
+    out = tmp_path / "r"
+    proc = subprocess.Popen(
+        [sys.executable, "-X", "importtime", *head, "run", "cart_ism_mpc", "--quiet", "--out",
+         str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
+    )  # fmt: skip
+    lines: list[str] = []
+    sent = threading.Event()
+
+    def read() -> None:
+        for line in proc.stderr:
+            lines.append(line.rstrip("\n"))
+            if not sent.is_set() and re.search(r"\|\s+numpy$", line.rstrip()):
+                proc.send_signal(signal.SIGINT)
+                sent.set()
+
+    reader = threading.Thread(target=read, daemon=True)
+    reader.start()
+    proc.wait(timeout=120)
+    reader.join(timeout=10)
+    said = [line for line in lines if not line.startswith("import time:")]
+    assert sent.is_set()
+    assert said == ["mpcism-mj: interrupted; nothing was written for the unfinished run"], said
+    assert proc.returncode == 130
+    assert not out.exists()
