@@ -107,6 +107,54 @@ def _refuse(out):
     raise _Stop
 
 
+# D13: an unusable MUJOCO_GL ----------------------------------------------------------------
+
+
+def test_a_gl_backend_mujoco_refuses_at_import_leaves_mujoco_usable(tmp_path, monkeypatch):
+    """mpcism_mj._mujoco against a stand-in ``mujoco`` that fails as MuJoCo 4 does when
+    MUJOCO_GL names no backend it knows: the import succeeds with GL disabled, the variable
+    is the user's again afterwards and GL_ERROR says why."""
+    fake = tmp_path / "mujoco"
+    fake.mkdir()
+    (fake / "__init__.py").write_text(
+        "import os\n"
+        "seen = os.environ['MUJOCO_GL']\n"
+        "if seen not in ('', 'disable', 'egl'):\n"
+        "    raise RuntimeError(f'invalid value for environment variable MUJOCO_GL: {seen}')\n"
+    )
+    source = Path(__file__).resolve().parent.parent / "mpcism_mj" / "_mujoco.py"
+    monkeypatch.syspath_prepend(str(tmp_path))
+    for value, error in (("foo", "invalid value for environment variable MUJOCO_GL: foo"),
+                         ("egl", None)):  # fmt: skip
+        monkeypatch.delitem(sys.modules, "mujoco")
+        monkeypatch.setenv("MUJOCO_GL", value)
+        import runpy
+
+        guarded = runpy.run_path(str(source))
+        assert guarded["mujoco"].__file__ == str(fake / "__init__.py")
+        assert guarded["mujoco"].seen == ("disable" if error else value)
+        assert guarded["GL_ERROR"] == error
+        assert os.environ["MUJOCO_GL"] == value
+
+
+@pytest.mark.slow  # two fresh interpreters: about 10 s on a loaded 2-core machine
+def test_an_invalid_mujoco_gl_breaks_neither_help_nor_run(tmp_path):
+    env = {"MUJOCO_GL": "foo"}
+    helped = _python("-m", "mpcism_mj", "--help", env=env)
+    assert helped.returncode == 0 and helped.stdout.startswith("usage: mpcism-mj")
+    assert helped.stderr == ""
+    out = tmp_path / "r"
+    ran = _python("-m", "mpcism_mj", "run", "cart_ism_mpc", "--quiet", "--out", str(out), *SHORT,
+                  "--set", "video.kind='filmstrip'", env=env)  # fmt: skip
+    assert ran.returncode == 0, ran.stderr
+    lines = [line for line in ran.stderr.splitlines() if not line.startswith("warning: ")]
+    assert lines == [
+        "video: MUJOCO_GL='foo' is unusable (invalid value for environment variable MUJOCO_GL: "
+        "foo); no video written (MUJOCO_GL=egl or osmesa renders offscreen)"
+    ]
+    assert (out / "metrics.json").is_file() and not (out / "filmstrip.png").exists()
+
+
 # D23: Ctrl-C while the numerical modules load ----------------------------------------------
 
 

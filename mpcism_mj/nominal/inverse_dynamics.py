@@ -24,10 +24,10 @@ from __future__ import annotations
 import itertools
 from dataclasses import dataclass, field
 
-import mujoco
 import numpy as np
 import pinocchio as pin
 
+from mpcism_mj._mujoco import mujoco
 from mpcism_mj.nominal.pinocchio_model import NominalModel
 
 

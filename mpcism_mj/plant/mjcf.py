@@ -13,9 +13,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import mujoco
 import numpy as np
 
+from mpcism_mj._mujoco import mujoco
 from mpcism_mj.errors import ConfigError
 
 _JOINT_TYPES = {

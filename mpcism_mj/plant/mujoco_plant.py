@@ -16,9 +16,9 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
-import mujoco
 import numpy as np
 
+from mpcism_mj._mujoco import mujoco
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.plant.disturbances import Disturbance, DisturbanceSet, overridden
 from mpcism_mj.plant.mjcf import actuation_matrix, load_mujoco

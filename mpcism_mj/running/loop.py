@@ -16,11 +16,11 @@ import time
 from dataclasses import dataclass, field
 from typing import Any
 
-import mujoco
 import numpy as np
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
+from mpcism_mj._mujoco import mujoco
 from mpcism_mj.plant.mujoco_plant import BAD_STATE_WARNINGS
 from mpcism_mj.running.stack import Stack
 

@@ -10,8 +10,9 @@ rendered as it is (a payload has no geometry of its own).
 
 ``video.kind``: 'mp4', 'filmstrip', 'none', or 'auto' (default): for a run with an inner loop
 (a manipulator) an MP4 if imageio-ffmpeg is installed, else a filmstrip; nothing otherwise.
-Without an OpenGL context (no display, ``MUJOCO_GL`` unset or unusable) one line on stderr
-says so and nothing is written (``None``): the rest of the run folder does not depend on it.
+Without an OpenGL context (no display, ``MUJOCO_GL`` unset or unusable, or a value MuJoCo
+refuses at import: ``mpcism_mj._mujoco``) one line on stderr says so and nothing is written
+(``None``): the rest of the run folder does not depend on it.
 Offscreen rendering on a headless machine: ``MUJOCO_GL=egl`` (GPU or Mesa) or ``osmesa``.
 
 The rendering runs in a child process (``python -m mpcism_mj.running.video``), given the
@@ -31,9 +32,9 @@ import sys
 import tempfile
 from pathlib import Path
 
-import mujoco
 import numpy as np
 
+from mpcism_mj._mujoco import GL_ERROR, mujoco
 from mpcism_mj.running.loop import Result
 from mpcism_mj.running.stack import Stack
 
@@ -69,6 +70,12 @@ def write(folder: Path, stack: Stack, result: Result) -> Path | None:
     due (``video.kind``), the trace is empty, or no OpenGL context can be made."""
     kind = _kind(stack)
     if kind == "none" or result.samples < 1:
+        return None
+    if GL_ERROR is not None:  # MuJoCo refused MUJOCO_GL at import (mpcism_mj._mujoco)
+        _say(
+            f"MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r} is unusable ({GL_ERROR}); no video "
+            f"written (MUJOCO_GL=egl or osmesa renders offscreen)"
+        )
         return None
     if kind == "mp4" and not _has_ffmpeg():
         _say("video.kind = 'mp4' needs imageio and imageio-ffmpeg; writing a filmstrip instead")
