@@ -43,6 +43,7 @@ REFERENCE_KINDS = ("none", "setpoint", "step", "sinusoid", "min_jerk")
 INNER_LOOP_KINDS = ("none", "inverse_dynamics")
 OUTER_LAWS = ("scheme", "pd")
 VIDEO_KINDS = ("auto", "mp4", "filmstrip", "none")
+MAX_FPS = 240.0  # [1/s] video.fps: beyond a display's rate a replay only costs render time
 # --- end manipulator --------------------------------------------------------------------------
 
 
@@ -321,9 +322,10 @@ class InnerLoopConfig:
 class VideoConfig:
     """The run's video from MuJoCo's offscreen renderer (``mpcism_mj.running.video``).
 
-    ``kind``: 'mp4' (imageio-ffmpeg), 'filmstrip' (one PNG of frames side by side), 'none',
-    or 'auto' (mp4 if imageio-ffmpeg is installed, else a filmstrip, for a run with an inner
-    loop; none otherwise). ``fps`` frames per second of the replay; ``width``, ``height`` [px].
+        ``kind``: 'mp4' (imageio-ffmpeg), 'filmstrip' (one PNG of frames side by side), 'none',
+        or 'auto' (mp4 if imageio-ffmpeg is installed, else a filmstrip, for a run with an inner
+        loop; none otherwise). ``fps`` frames per second of the replay, in (0, ``MAX_FPS``];
+    ``width``, ``height`` [px].
     """
 
     kind: str = "auto"
@@ -333,7 +335,10 @@ class VideoConfig:
 
     def __post_init__(self) -> None:
         _one_of("video.kind", self.kind, VIDEO_KINDS)
-        _positive("video.fps", self.fps)
+        if not 0 < self.fps <= MAX_FPS:
+            raise ConfigError(
+                f"video.fps must be in (0, {MAX_FPS:g}] frames per second, got {self.fps}"
+            )
         for key in ("width", "height"):
             if not 16 <= getattr(self, key) <= 4096:
                 raise ConfigError(f"video.{key} must be in [16, 4096], got {getattr(self, key)}")

@@ -34,9 +34,15 @@ def _one_line_exit_2(capsys, argv: list[str], message: str) -> str:
 
 def _python(*args: str, env: dict | None = None, cwd: Path | None = None, **kw):
     return subprocess.run(
-        [sys.executable, *args], capture_output=True, text=True, check=False, cwd=cwd,
-        env={**os.environ, **(env or {})}, timeout=300, **kw,
-    )  # fmt: skip
+        [sys.executable, *args],
+        capture_output=True,
+        text=True,
+        check=False,
+        cwd=cwd,
+        env={**os.environ, **(env or {})},
+        timeout=300,
+        **kw,
+    )
 
 
 # D12: a command written for a user to paste is quoted -----------------------------------------
@@ -48,14 +54,21 @@ def _pasted(command: str, cwd: Path) -> list[str]:
     """What a shell passes to ``mpcism-mj`` when ``command`` is pasted (a function in its
     place prints the words it gets)."""
     shell = f'mpcism-mj() {{ printf "%s\\n" "$@"; }}\n{command}\n'
-    proc = subprocess.run(["bash", "-c", shell], cwd=cwd, capture_output=True, text=True,
-                          check=True)  # fmt: skip
+    proc = subprocess.run(
+        ["bash", "-c", shell], cwd=cwd, capture_output=True, text=True, check=True
+    )
     return proc.stdout.splitlines()
 
 
 def test_the_compare_command_line_is_quoted_word_by_word(tmp_path):
-    words = ["compare", f"a b;{HOSTILE}.toml", "--set", f"plant.model='{HOSTILE}'",
-             "--set", "sim.x0=[1, 2]"]  # fmt: skip
+    words = [
+        "compare",
+        f"a b;{HOSTILE}.toml",
+        "--set",
+        f"plant.model='{HOSTILE}'",
+        "--set",
+        "sim.x0=[1, 2]",
+    ]
     command = command_line(*words[:2], overrides=[words[3], words[5]])
     assert _pasted(command, tmp_path) == words
     assert shlex.split(command) == ["mpcism-mj", *words]
@@ -82,8 +95,13 @@ def test_comparison_md_runs_no_embedded_command_when_pasted(tmp_path, capsys):
     text = (out / "comparison.md").read_text()
     command = text.split("```\n")[1].strip()
     assert _pasted(command, tmp_path) == [
-        "compare", str(config), "--set", overrides[0], "--set", overrides[1]
-    ]  # fmt: skip
+        "compare",
+        str(config),
+        "--set",
+        overrides[0],
+        "--set",
+        overrides[1],
+    ]
     assert not list(tmp_path.rglob("PWNED"))
 
 
@@ -124,8 +142,10 @@ def test_a_gl_backend_mujoco_refuses_at_import_leaves_mujoco_usable(tmp_path, mo
     )
     source = Path(__file__).resolve().parent.parent / "mpcism_mj" / "_mujoco.py"
     monkeypatch.syspath_prepend(str(tmp_path))
-    for value, error in (("foo", "invalid value for environment variable MUJOCO_GL: foo"),
-                         ("egl", None)):  # fmt: skip
+    for value, error in (
+        ("foo", "invalid value for environment variable MUJOCO_GL: foo"),
+        ("egl", None),
+    ):
         monkeypatch.delitem(sys.modules, "mujoco")
         monkeypatch.setenv("MUJOCO_GL", value)
         import runpy
@@ -144,8 +164,19 @@ def test_an_invalid_mujoco_gl_breaks_neither_help_nor_run(tmp_path):
     assert helped.returncode == 0 and helped.stdout.startswith("usage: mpcism-mj")
     assert helped.stderr == ""
     out = tmp_path / "r"
-    ran = _python("-m", "mpcism_mj", "run", "cart_ism_mpc", "--quiet", "--out", str(out), *SHORT,
-                  "--set", "video.kind='filmstrip'", env=env)  # fmt: skip
+    ran = _python(
+        "-m",
+        "mpcism_mj",
+        "run",
+        "cart_ism_mpc",
+        "--quiet",
+        "--out",
+        str(out),
+        *SHORT,
+        "--set",
+        "video.kind='filmstrip'",
+        env=env,
+    )
     assert ran.returncode == 0, ran.stderr
     lines = [line for line in ran.stderr.splitlines() if not line.startswith("warning: ")]
     assert lines == [
@@ -173,8 +204,9 @@ class _InterruptImport:
 
 def test_ctrl_c_while_main_imports_is_one_line_and_130(tmp_path, capsys, monkeypatch):
     monkeypatch.delitem(sys.modules, "mpcism_mj.running.build")
-    monkeypatch.setattr(sys, "meta_path", [_InterruptImport("mpcism_mj.running.build"),
-                                           *sys.meta_path])  # fmt: skip
+    monkeypatch.setattr(
+        sys, "meta_path", [_InterruptImport("mpcism_mj.running.build"), *sys.meta_path]
+    )
     out = tmp_path / "r"
     assert main(["run", "cart_ism_mpc", "--quiet", "--out", str(out), *SHORT]) == 130
     err = capsys.readouterr().err
@@ -201,9 +233,22 @@ def test_ctrl_c_during_the_imports_of_a_real_process(tmp_path, entry):
     head = ["-m", "mpcism_mj"] if entry == "module" else [_console_script()]
     out = tmp_path / "r"
     proc = subprocess.Popen(
-        [sys.executable, "-X", "importtime", *head, "run", "cart_ism_mpc", "--quiet", "--out",
-         str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=tmp_path,
-    )  # fmt: skip
+        [
+            sys.executable,
+            "-X",
+            "importtime",
+            *head,
+            "run",
+            "cart_ism_mpc",
+            "--quiet",
+            "--out",
+            str(out),
+        ],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+        cwd=tmp_path,
+    )
     lines: list[str] = []
     sent = threading.Event()
 
@@ -223,3 +268,62 @@ def test_ctrl_c_during_the_imports_of_a_real_process(tmp_path, entry):
     assert said == ["mpcism-mj: interrupted; nothing was written for the unfinished run"], said
     assert proc.returncode == 130
     assert not out.exists()
+
+
+# D14: video.fps is bounded and the frames are streamed ---------------------------------------
+
+
+@pytest.mark.parametrize("fps", ["0", "241", "1e9"])
+def test_video_fps_out_of_range_is_one_line_exit_2(tmp_path, capsys, fps):
+    out = tmp_path / "r"
+    _one_line_exit_2(
+        capsys,
+        ["run", "arm_tracking", "--quiet", "--out", str(out), "--set", f"video.fps={fps}"],
+        f"video.fps must be in (0, 240] frames per second, got {float(fps)}",
+    )
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_video_frames_go_to_the_encoder_one_by_one(tmp_path, monkeypatch):
+    """Each frame is appended to imageio-ffmpeg's writer before the next is rendered, so
+    the frames of a run are never all in memory at once."""
+    from types import SimpleNamespace
+
+    import imageio.v2
+    import numpy as np
+
+    from mpcism_mj.config import VideoConfig
+    from mpcism_mj.running import video
+
+    events: list[str] = []
+
+    class Renderer:
+        def __init__(self, stack, width, height):
+            pass
+
+        def frame(self, result, t):
+            events.append("render")
+            return np.zeros((4, 4, 3), dtype=np.uint8)
+
+        def close(self):
+            events.append("close")
+
+    class Writer:
+        def __init__(self, path, **kwargs):
+            self.path = path
+
+        def __enter__(self):
+            return self
+
+        def __exit__(self, *exc):
+            Path(self.path).write_bytes(b"mp4")
+
+        def append_data(self, frame):
+            events.append("append")
+
+    monkeypatch.setattr(video, "FrameRenderer", Renderer)
+    monkeypatch.setattr(imageio.v2, "get_writer", Writer)
+    stack = SimpleNamespace(config=SimpleNamespace(video=VideoConfig(fps=240.0), name="arm"))
+    path = video.render(tmp_path, stack, SimpleNamespace(sim_s=0.5), "mp4")
+    assert path == tmp_path / "video.mp4" and path.read_bytes() == b"mp4"
+    assert events == ["render", "append"] * 121 + ["close"]  # t = 0, 1/240, ..., 0.5 s

@@ -1,7 +1,8 @@
 """The run as a video: MuJoCo's offscreen renderer replaying the trace, with the reference.
 
 ``write(folder, stack, result)`` replays the trace's joint positions at ``video.fps`` frames
-per second (30 by default; frame k shows the sample nearest to t = k / fps) through
+per second (30 by default, at most ``config.MAX_FPS``; frame k shows the sample nearest to
+t = k / fps), each frame streamed to the encoder as it is rendered, through
 ``mujoco.Renderer`` and writes ``video.mp4`` (imageio with imageio-ffmpeg, H.264) or
 ``filmstrip.png`` (eight frames side by side, with their times). The reference is drawn as a
 ghost: the same model posed at q_ref(t), added to the scene translucent
@@ -30,6 +31,7 @@ import os
 import subprocess
 import sys
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 
 import numpy as np
@@ -118,12 +120,13 @@ def render(folder: Path, stack: Stack, result: Result, kind: str) -> Path:
     times = _frame_times(result, cfg.fps if kind == "mp4" else None)
     renderer = FrameRenderer(stack, cfg.width, cfg.height)
     try:
-        frames = [renderer.frame(result, t) for t in times]
+        # one frame at a time into the encoder: a long run at a high fps is many frames
+        frames = (renderer.frame(result, t) for t in times)
+        if kind == "mp4":
+            return _write_mp4(folder / "video.mp4", frames, cfg.fps)
+        return _write_filmstrip(folder / "filmstrip.png", list(frames), times, stack.config.name)
     finally:
         renderer.close()
-    if kind == "mp4":
-        return _write_mp4(folder / "video.mp4", frames, cfg.fps)
-    return _write_filmstrip(folder / "filmstrip.png", frames, times, stack.config.name)
 
 
 def _child(given: Path, folder: Path, kind: str) -> int:
@@ -233,7 +236,8 @@ def _camera(model: mujoco.MjModel, data: mujoco.MjData) -> mujoco.MjvCamera:
     return camera
 
 
-def _write_mp4(path: Path, frames: list[np.ndarray], fps: float) -> Path:
+def _write_mp4(path: Path, frames: Iterable[np.ndarray], fps: float) -> Path:
+    """H.264 through imageio-ffmpeg's writer, each frame appended as it comes (none kept)."""
     import imageio.v2 as imageio
 
     with imageio.get_writer(
