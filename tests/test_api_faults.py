@@ -327,3 +327,78 @@ def test_video_frames_go_to_the_encoder_one_by_one(tmp_path, monkeypatch):
     path = video.render(tmp_path, stack, SimpleNamespace(sim_s=0.5), "mp4")
     assert path == tmp_path / "video.mp4" and path.read_bytes() == b"mp4"
     assert events == ["render", "append"] * 121 + ["close"]  # t = 0, 1/240, ..., 0.5 s
+
+
+# D15: G B invertible by its condition, not by a determinant that scales with m -------------
+
+
+def _chain(m: int, gain: float):
+    """m decoupled double integrators, x = [q, v] (2m,), B = [0; gain I] (2m, m)."""
+    import numpy as np
+
+    A = np.block([[np.zeros((m, m)), np.eye(m)], [np.zeros((m, 2 * m))]])
+    return A, np.vstack([np.zeros((m, m)), gain * np.eye(m)])
+
+
+def test_a_well_conditioned_g_b_of_seven_inputs_is_accepted_however_small():
+    import numpy as np
+
+    from mpcism_mj.control.ism import ContinuousISM, sliding_rows
+
+    A, B = _chain(7, 1e-3)
+    rotation = np.linalg.qr(np.random.default_rng(0).normal(size=(7, 7)))[0]
+    for G in ((), np.hstack([np.zeros((7, 7)), np.eye(7)]), rotation @ B.T):
+        rows = sliding_rows(G, B)  # G B = 1e-6 I, 1e-3 I, 1e-6 x a rotation: cond 1
+        assert np.linalg.cond(rows @ B) == pytest.approx(1.0)
+    ism = ContinuousISM(A, B, rotation @ B.T, np.full(7, 0.5), 1e-3)
+    x = np.random.default_rng(1).normal(size=14)
+    ism.reset(np.zeros(14))
+    ism.update(x, np.zeros(7))
+    # u_ISM = -U_max sgn((G B)^-1 Sigma), Sigma = G x - phi(0) = G x (13)
+    expected = -0.5 * np.sign(np.linalg.solve(rotation @ B.T @ B, rotation @ B.T @ x))
+    np.testing.assert_array_equal(ism.u_ism, expected)
+
+
+def test_a_singular_g_b_message_never_suggests_the_g_that_failed():
+    import numpy as np
+
+    from mpcism_mj.control.ism import sliding_rows
+    from mpcism_mj.errors import ConfigError
+
+    # B of full rank whose columns differ by 1e7 in scale: B'B has cond 1e14, so the
+    # default G = B' is singular; the pseudo-inverse (G B = I) is suggested, and works.
+    B = np.array([[0.0, 0.0], [0.0, 0.0], [1.0, 0.0], [0.0, 1e-7]])
+    with pytest.raises(ConfigError) as refused:
+        sliding_rows((), B)
+    message = str(refused.value)
+    assert message.startswith("ism.G: G B = [[1, 0], [0, 1e-14]] is not invertible; choose G")
+    assert "G = (B'B)^-1 B', the pseudo-inverse of B (G B = I" in message
+    assert "leave ism.G empty" not in message and "\n" not in message
+    sliding_rows(np.linalg.pinv(B), B)
+    # A G of its own that fails gets the default, which works here.
+    _, B = _chain(7, 1e-3)
+    G = np.hstack([np.zeros((7, 7)), np.eye(7)])
+    G[6] = G[5]
+    with pytest.raises(ConfigError, match=r"e\.g\. G = B' \(leave ism\.G empty\)$"):
+        sliding_rows(G, B)
+    # Inputs along the same direction: no G can help, and the message says so.
+    B = np.array([[0.0, 0.0], [1.0, 2.0]])
+    with pytest.raises(ConfigError, match=r"and no G makes it so: B has rank 1 for 2 inputs"):
+        sliding_rows((), B)
+
+
+def test_a_g_scaled_by_a_power_of_two_runs_the_same_trajectory():
+    """G = 2^-20 B' on the two carts (det G B = 2^-40 m1^-2 m2^-2: the determinant test
+    refused it) is the same sliding surface: bit for bit the same run, Sigma scaled."""
+    import numpy as np
+
+    import mpcism_mj
+
+    base = mpcism_mj.load_config("two_carts_ism_mpc", ["sim.duration=0.1"])
+    _, default, _ = mpcism_mj.run(base)
+    B = mpcism_mj.build(base).nominal.B0
+    G = (2.0**-20 * B.T).tolist()
+    _, scaled, _ = mpcism_mj.run(base, [f"ism.G={G}"])
+    for key in ("x", "u", "u_ism", "u_mpc"):
+        np.testing.assert_array_equal(scaled.trace[key], default.trace[key], err_msg=key)
+    np.testing.assert_array_equal(scaled.trace["sigma"], 2.0**-20 * default.trace["sigma"])

@@ -24,6 +24,7 @@ import math
 
 import numpy as np
 
+from mpcism_mj.control.ism import invertibility_problem
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
 
@@ -71,13 +72,9 @@ class DiscreteISM:
                 f"got {got}"
             )
         CB = C @ B_d
-        scale = max(1e-12, float(np.linalg.norm(C) * np.linalg.norm(B_d)))
-        if abs(np.linalg.det(CB)) < 1e-9 * scale**m or np.linalg.cond(CB) > 1e12:
-            text = f"{CB[0, 0]:.3g}" if m == 1 else f"{CB.round(6).tolist()}"
-            raise ConfigError(
-                f"discrete_ism.C: C B_d = {text} is singular; choose C with C B_d invertible "
-                f"(the default C = B' always works)"
-            )
+        problem = invertibility_problem(C, B_d, "C", "B_d", "is singular", "discrete_ism.C")
+        if problem:
+            raise ConfigError(f"discrete_ism.C: {problem}")
         self.map = nominal_map
         self.m = m
         self._single = m == 1

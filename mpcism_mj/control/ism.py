@@ -22,6 +22,12 @@ import numpy as np
 
 from mpcism_mj.errors import ConfigError
 
+# G B is refused as singular when its smallest singular value is below this fraction of its
+# largest (cond(G B) > 1e12) or of ||G|| ||B|| (G nearly orthogonal to B's columns; for one
+# input the only test). Both ratios are scale-free, so a well-conditioned G B is accepted
+# however small its entries (7 inputs at G B = 1e-3 I; a determinant test scaled with m).
+SINGULAR_RATIO = 1e-12
+
 
 def sliding_rows(G: np.ndarray | tuple, B: np.ndarray, key: str = "ism.G") -> np.ndarray:
     """G (m, n) from a config value: empty -> B' (does not amplify unmatched terms); one flat
@@ -37,15 +43,55 @@ def sliding_rows(G: np.ndarray | tuple, B: np.ndarray, key: str = "ism.G") -> np
         raise ConfigError(
             f"{key} must be {m} row(s) of {n} entries (one per state), got shape {list(G.shape)}"
         )
-    GB = G @ B
-    scale = max(1.0, float(np.linalg.norm(G)) * float(np.linalg.norm(B)))
-    singular = abs(np.linalg.det(GB)) < 1e-9 * scale**m or np.linalg.cond(GB) > 1e12
-    if singular:
-        text = f"{GB[0, 0]:.3g}" if m == 1 else f"{GB.round(6).tolist()}"
-        raise ConfigError(
-            f"{key}: G B = {text} is not invertible; choose G with G B invertible (e.g. G = B')"
-        )
+    problem = invertibility_problem(G, B, "G", "B", "is not invertible", "ism.G")
+    if problem:
+        raise ConfigError(f"{key}: {problem}")
     return G
+
+
+def is_singular(G: np.ndarray, B: np.ndarray) -> bool:
+    """Whether G B (m, m) is numerically singular (``SINGULAR_RATIO``); no division, so no
+    RuntimeWarning for G B = 0 or a NaN."""
+    s = np.linalg.svd(G @ B, compute_uv=False)
+    scale = float(np.linalg.norm(G, 2) * np.linalg.norm(B, 2))
+    return not (s[-1] > SINGULAR_RATIO * s[0] and s[-1] > SINGULAR_RATIO * scale)
+
+
+def invertibility_problem(
+    G: np.ndarray, B: np.ndarray, g: str, b: str, singular: str, key: str
+) -> str | None:
+    """None when G (m, n) B (n, m) is invertible, else what is wrong and a G that works.
+
+    ``g``, ``b``: the names in the message ('G', 'B' or 'C', 'B_d'); ``singular`` the verb
+    phrase ('is not invertible'); ``key``: the config key whose empty value is the nominal
+    input matrix's transpose (the default). The suggestion is never the G that failed: that
+    default only when B' B passes, else the pseudo-inverse (B'B)^-1 B' (G B = I); when B
+    itself has rank < m no G can work, and the message says that instead.
+    """
+    if not is_singular(G, B):
+        return None
+    m = B.shape[1]
+    GB = G @ B
+    text = f"{GB[0, 0]:.3g}" if m == 1 else _matrix_text(GB)
+    head = f"{g} {b} = {text} {singular}"
+    rank = int(np.sum(np.linalg.svd(B, compute_uv=False) > SINGULAR_RATIO * np.abs(B).max()))
+    if not np.any(B) or rank < m:
+        return (
+            f"{head}, and no {g} makes it so: {b} has rank {rank} for {m} inputs (inputs that "
+            f"act along the same direction)"
+        )
+    if not is_singular(B.T, B):
+        return f"{head}; choose {g} with {g} {b} invertible, e.g. {g} = B' (leave {key} empty)"
+    return (
+        f"{head}; choose {g} with {g} {b} invertible, e.g. {g} = ({b}'{b})^-1 {b}', the "
+        f"pseudo-inverse of {b} ({g} {b} = I; {g} = {b}' is singular too, its columns are "
+        f"scaled too differently)"
+    )
+
+
+def _matrix_text(M: np.ndarray) -> str:
+    """A matrix on one line, three significant digits per entry."""
+    return "[" + ", ".join("[" + ", ".join(f"{v:.3g}" for v in row) + "]" for row in M) + "]"
 
 
 class ContinuousISM:
