@@ -4,33 +4,41 @@
     stack, result, metrics = mpcism_mj.run("cart_ism_mpc", ["sim.seed=3"])
     result.to_dataframe()                      # named columns with units
 
-``run`` takes a shipped controller name, a path to a TOML file, a dict of tables (as the
-TOML file would hold) or a ``Config``. ``build`` and ``simulate`` are the two halves of a
-run; ``build`` takes a user's ``Controller`` and ``Disturbance`` objects
-(``docs/api.md``, ``examples/``).
+``run`` and ``build`` take a shipped controller name, a path to a TOML file, a dict of
+tables (as the TOML file would hold) or a ``Config``. ``build`` and ``simulate`` are the two
+halves of a run; ``build`` takes a user's ``Controller`` and ``Disturbance`` objects
+(``docs/api.md``, ``examples/``). Bad input is a one-line ``ConfigError`` (a key, a value, a
+file) or ``ControllerError`` (a controller object), never an error from deep inside.
 """
 
 from __future__ import annotations
 
-from pathlib import Path
+import os
 from typing import Any
 
 from mpcism_mj import config as config_mod
 from mpcism_mj.control.base import Controller
+from mpcism_mj.errors import ConfigError
 from mpcism_mj.plant.disturbances import Disturbance
+from mpcism_mj.running import build as build_mod
 from mpcism_mj.running import metrics as metrics_mod
-from mpcism_mj.running.build import build
 from mpcism_mj.running.loop import Result, simulate
 from mpcism_mj.running.stack import Stack
 
+ConfigSource = str | os.PathLike | dict[str, Any] | config_mod.Config
+
 
 def load_config(
-    config: str | Path | dict[str, Any] | config_mod.Config,
-    overrides: list[str] | None = None,
-    scheme: str | None = None,
+    config: ConfigSource, overrides: list[str] | None = None, scheme: str | None = None
 ) -> config_mod.Config:
     """A validated ``Config`` from a name, a path, a dict of tables or a ``Config``;
     ``overrides`` are ``KEY=VALUE`` strings as for ``--set``."""
+    overrides = config_mod.check_overrides(overrides)
+    if not isinstance(config, str | os.PathLike | dict | config_mod.Config):
+        raise ConfigError(
+            f"config must be a controller name, a path, a dict of tables or a mpcism_mj.Config "
+            f"(mpcism_mj.load_config), got a {type(config).__name__}"
+        )
     if isinstance(config, config_mod.Config):
         if not overrides and scheme is None:
             return config
@@ -43,12 +51,25 @@ def load_config(
     if scheme is not None:
         raw = {k: v for k, v in raw.items() if config_mod.SCHEME_SECTIONS.get(k, scheme) == scheme}
         raw["scheme"] = scheme
-    raw = config_mod.apply_overrides(raw, list(overrides or []))
+    raw = config_mod.apply_overrides(raw, overrides)
     return config_mod.from_dict(raw, name=name, source=source)
 
 
+def build(
+    config: ConfigSource,
+    controller: Controller | None = None,
+    extra_disturbances: list[Disturbance] | None = None,
+) -> Stack:
+    """A ready-to-run ``Stack`` from what ``run`` takes (a name, a path, a dict of tables or a
+    ``Config``): the plant, the controller (``controller``: a user's, instead of the file's
+    scheme), the schedule and the bounds, all checked before anything runs."""
+    return build_mod.build(
+        load_config(config), controller=controller, extra_disturbances=extra_disturbances
+    )
+
+
 def run(
-    config: str | Path | dict[str, Any] | config_mod.Config,
+    config: ConfigSource,
     overrides: list[str] | None = None,
     progress: bool = False,
     scheme: str | None = None,

@@ -544,9 +544,22 @@ def _describe(tp: Any) -> str:
 def _number(key: str, value: Any) -> float:
     if not isinstance(value, int | float) or isinstance(value, bool):
         raise ConfigError(f"{key} must be a number, got {value!r}")
-    if not math.isfinite(value):
+    return _finite(key, value)
+
+
+def _finite(key: str, value: int | float) -> float:
+    """``value`` as a finite float, or a ConfigError (an int beyond a float's range too)."""
+    try:
+        number = float(value)
+    except OverflowError:  # an int of more than 308 digits (TOML and Python allow them)
+        digits = int(value.bit_length() * math.log10(2))
+        raise ConfigError(
+            f"{key} must be a finite number, got an integer too large for a float (about "
+            f"10^{digits})"
+        ) from None
+    if not math.isfinite(number):
         raise ConfigError(f"{key} must be a finite number, got {value!r}")
-    return float(value)
+    return number
 
 
 def _coerce(key: str, value: Any, tp: Any) -> Any:
@@ -583,9 +596,7 @@ def _coerce(key: str, value: Any, tp: Any) -> Any:
     }[tp]
     if not ok:
         raise ConfigError(f"{key} must be {_describe(tp)}, got {value!r}")
-    if tp is float and not math.isfinite(value):
-        raise ConfigError(f"{key} must be a finite number, got {value!r}")
-    return float(value) if tp is float else value
+    return _finite(key, value) if tp is float else value
 
 
 def _build_section(section: str, cls: type, table: Any) -> Any:
@@ -651,10 +662,33 @@ def parse_override(text: str) -> tuple[list[str], Any]:
     return key.split("."), parsed
 
 
+def check_overrides(overrides: Any) -> list[str]:
+    """``overrides`` as a list of ``KEY=VALUE`` strings (None: none), or a ConfigError
+    saying what it is instead (a lone string, a number in the list)."""
+    if overrides is None:
+        return []
+    if isinstance(overrides, str | bytes):
+        raise ConfigError(
+            f"overrides must be a list of 'KEY=VALUE' strings, got the {type(overrides).__name__} "
+            f"{overrides!r:.60}; put it in a list"
+        )
+    if not isinstance(overrides, list | tuple):
+        raise ConfigError(
+            f"overrides must be a list of 'KEY=VALUE' strings, got a {type(overrides).__name__}"
+        )
+    for j, text in enumerate(overrides):
+        if not isinstance(text, str):
+            raise ConfigError(
+                f"overrides[{j}] must be a 'KEY=VALUE' string, got {text!r:.60} "
+                f"({type(text).__name__})"
+            )
+    return list(overrides)
+
+
 def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]:
     """Return a copy of ``raw`` with each ``KEY=VALUE`` override set (sections created)."""
     out = {k: dict(v) if isinstance(v, dict) else v for k, v in raw.items()}
-    for text in overrides:
+    for text in check_overrides(overrides):
         parts, value = parse_override(text)
         table = out
         for part in parts[:-1]:

@@ -14,8 +14,11 @@ import sys
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
+import tomli_w
 
+import mpcism_mj
 from mpcism_mj.cli import command_line, main
 from tests.conftest import CART
 
@@ -290,7 +293,6 @@ def test_video_frames_go_to_the_encoder_one_by_one(tmp_path, monkeypatch):
     from types import SimpleNamespace
 
     import imageio.v2
-    import numpy as np
 
     from mpcism_mj.config import VideoConfig
     from mpcism_mj.running import video
@@ -334,14 +336,12 @@ def test_video_frames_go_to_the_encoder_one_by_one(tmp_path, monkeypatch):
 
 def _chain(m: int, gain: float):
     """m decoupled double integrators, x = [q, v] (2m,), B = [0; gain I] (2m, m)."""
-    import numpy as np
 
     A = np.block([[np.zeros((m, m)), np.eye(m)], [np.zeros((m, 2 * m))]])
     return A, np.vstack([np.zeros((m, m)), gain * np.eye(m)])
 
 
 def test_a_well_conditioned_g_b_of_seven_inputs_is_accepted_however_small():
-    import numpy as np
 
     from mpcism_mj.control.ism import ContinuousISM, sliding_rows
 
@@ -360,7 +360,6 @@ def test_a_well_conditioned_g_b_of_seven_inputs_is_accepted_however_small():
 
 
 def test_a_singular_g_b_message_never_suggests_the_g_that_failed():
-    import numpy as np
 
     from mpcism_mj.control.ism import sliding_rows
     from mpcism_mj.errors import ConfigError
@@ -390,9 +389,6 @@ def test_a_singular_g_b_message_never_suggests_the_g_that_failed():
 def test_a_g_scaled_by_a_power_of_two_runs_the_same_trajectory():
     """G = 2^-20 B' on the two carts (det G B = 2^-40 m1^-2 m2^-2: the determinant test
     refused it) is the same sliding surface: bit for bit the same run, Sigma scaled."""
-    import numpy as np
-
-    import mpcism_mj
 
     base = mpcism_mj.load_config("two_carts_ism_mpc", ["sim.duration=0.1"])
     _, default, _ = mpcism_mj.run(base)
@@ -402,3 +398,160 @@ def test_a_g_scaled_by_a_power_of_two_runs_the_same_trajectory():
     for key in ("x", "u", "u_ism", "u_mpc"):
         np.testing.assert_array_equal(scaled.trace[key], default.trace[key], err_msg=key)
     np.testing.assert_array_equal(scaled.trace["sigma"], 2.0**-20 * default.trace["sigma"])
+
+
+# D21: the API's errors are the package's, one line, naming what is wrong -------------------
+
+
+def _refused(call, error, message: str) -> None:
+    with pytest.raises(error) as caught:
+        call()
+    assert type(caught.value) is error
+    assert str(caught.value) == message
+
+
+def _returns(value, m: int = 1):
+    """A Controller whose step returns ``value``."""
+
+    class Returns(mpcism_mj.Controller):
+        def __init__(self):
+            self.m = m
+
+        def step(self, i, x):
+            return value
+
+    return Returns()
+
+
+@pytest.mark.parametrize(
+    ("value", "got"),
+    [
+        (None, "None"),
+        ("1.0", "'1.0'"),
+        (1.0, "a scalar (float)"),
+        ([[0.5]], "shape (1, 1) (list)"),
+        ((0.1, 0.2, 0.3), "shape (3,) (tuple)"),
+        ([None], "an array of object (list)"),
+        ([0.1, [0.2]], "a list that is not an array"),
+    ],
+)
+def test_a_controller_returning_a_wrong_command_is_one_line(value, got):
+
+    _refused(
+        lambda: mpcism_mj.run("cart_ism_mpc", ["sim.duration=0.01"], controller=_returns(value)),
+        mpcism_mj.ControllerError,
+        f"controller: Returns.step(i, x) returned {got}; it must return u of shape (1,), one "
+        f"number per input [N, N m]",
+    )
+
+
+def test_a_simple_controller_law_returning_none_is_one_line():
+
+    class Forgets(mpcism_mj.SimpleController):
+        def law(self, t, x):
+            pass  # forgot the return
+
+    _refused(
+        lambda: mpcism_mj.run("cart_ism_mpc", ["sim.duration=0.01"], controller=Forgets(1)),
+        mpcism_mj.ControllerError,
+        "controller: Forgets.law(t, x) returned None; it must return u of shape (1,), one "
+        "number per input [N, N m]",
+    )
+
+
+def test_controller_objects_that_are_not_controllers_are_one_line():
+
+    class NoSuper(mpcism_mj.SimpleController):
+        def __init__(self, gain):
+            self.gain = gain  # no super().__init__(m)
+
+        def law(self, t, x):
+            return np.array([-self.gain * x[0]])
+
+    class NoM(mpcism_mj.Controller):
+        def step(self, i, x):
+            return np.zeros(1)
+
+    def law(t, x):
+        return np.zeros(1)
+
+    bad_m = NoM()
+    bad_m.m = "1"
+    cases = [
+        (
+            NoSuper(1.0),
+            "controller: NoSuper.__init__ must call super().__init__(m) (SimpleController sets "
+            "its number of inputs m there)",
+        ),
+        (NoM(), "controller: NoM has no m (its number of inputs); set self.m in its __init__"),
+        (
+            law,
+            "controller: got the function law; a controller is a mpcism_mj.Controller (for a "
+            "law u = f(t, x), subclass mpcism_mj.SimpleController and return it from law)",
+        ),
+        (NoM, "controller: got the class NoM; pass an instance, NoM(...)"),
+        ("pd", "controller: got a str; expected a mpcism_mj.Controller"),
+        (bad_m, "controller: NoM.m must be a whole number >= 1, got '1'"),
+    ]
+    config = mpcism_mj.load_config("cart_ism_mpc", ["sim.duration=0.01"])
+    for controller, message in cases:
+        _refused(
+            lambda c=controller: mpcism_mj.build(config, controller=c),
+            mpcism_mj.ControllerError,
+            message,
+        )
+
+
+def test_build_takes_what_run_takes(tmp_path):
+
+    table = {"plant": {"model": "cart_spring_damper"}, "sim": {"duration": 0.05}}
+    path = tmp_path / "short.toml"
+    path.write_text(tomli_w.dumps(table))
+    traces = [mpcism_mj.simulate(mpcism_mj.build(source)).trace["x"] for source in (table, path)]
+    _, result, _ = mpcism_mj.run(table)
+    for trace in traces:
+        np.testing.assert_array_equal(trace, result.trace["x"])
+    _refused(
+        lambda: mpcism_mj.build(3),
+        mpcism_mj.ConfigError,
+        "config must be a controller name, a path, a dict of tables or a mpcism_mj.Config "
+        "(mpcism_mj.load_config), got a int",
+    )
+
+
+@pytest.mark.parametrize(
+    ("overrides", "message"),
+    [
+        ([1], "overrides[0] must be a 'KEY=VALUE' string, got 1 (int)"),
+        (["sim.seed=1", None], "overrides[1] must be a 'KEY=VALUE' string, got None (NoneType)"),
+        (
+            "sim.seed=1",
+            "overrides must be a list of 'KEY=VALUE' strings, got the str 'sim.seed=1'; put it "
+            "in a list",
+        ),
+        ({"sim.seed": 1}, "overrides must be a list of 'KEY=VALUE' strings, got a dict"),
+    ],
+)
+def test_overrides_that_are_not_strings_are_one_line(overrides, message):
+
+    for config in ("cart_ism_mpc", {"sim": {"duration": 0.1}}):
+        _refused(lambda c=config: mpcism_mj.run(c, overrides), mpcism_mj.ConfigError, message)
+
+
+def test_an_integer_too_large_for_a_float_is_one_line(tmp_path, capsys):
+
+    message = "sim.duration must be a finite number, got an integer too large for a float"
+    _refused(
+        lambda: mpcism_mj.run({"sim": {"duration": 10**400}}),
+        mpcism_mj.ConfigError,
+        f"{message} (about 10^400)",
+    )
+    _refused(
+        lambda: mpcism_mj.load_config("cart_ism_mpc", [f"sim.x0=[{10**309}, 0.0]"]),
+        mpcism_mj.ConfigError,
+        "sim.x0[0] must be a finite number, got an integer too large for a float (about 10^309)",
+    )
+    out = tmp_path / "r"
+    argv = ["run", "cart_ism_mpc", "--quiet", "--out", str(out)]
+    _one_line_exit_2(capsys, [*argv, "--set", f"sim.duration={10**400}"], message)
+    assert list(tmp_path.iterdir()) == []

@@ -8,7 +8,8 @@ never ``getattr``). The loop (``mpcism_mj.running.loop``) calls, in order:
   adds the fields it records itself (``u_mpc``, ``u_ism``, ``sigma``, ``update``, ...).
 * ``step(i, x) -> u`` at every physics sample i = 0..n_steps with the measured x (n,):
   returns the command u (m,) [N, N m] held over the next physics step. The plant
-  saturates it at the true input bounds; the loop records it in ``u_cmd``.
+  saturates it at the true input bounds; the loop records it in ``u_cmd``. Its shape and
+  type are checked once, at i = 0 (``check_command``: a ``ControllerError`` naming it).
 * ``finish(samples)`` after the loop (``samples`` rows were simulated): move bulk records
   into the trace.
 * ``counters()``: JSON-able counts of the run (MPC solves, fallbacks, monitors, ...);
@@ -26,15 +27,15 @@ from typing import Any
 
 import numpy as np
 
-from mpcism_mj.errors import SolverError
+from mpcism_mj.errors import ControllerError, SolverError
 from mpcism_mj.nominal.linear import zoh
 
 
 class Controller(ABC):
     """The loop's controller protocol (see the module docstring)."""
 
-    #: inputs (m): set by the subclass
-    m: int = 1
+    #: inputs (m): set by the subclass (``build`` refuses a controller without it)
+    m: int
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start a run from x0 (n,); keep ``trace`` to record into."""
@@ -75,8 +76,72 @@ class SimpleController(Controller):
         """The input (m,) [N, N m] at time t [s] for the state x (n,)."""
 
     def step(self, i: int, x: np.ndarray) -> np.ndarray:
-        self._u[:] = self.law(i * self.dt, x)
+        u = self.law(i * self.dt, x)
+        if i == 0:  # once, at the first sample: the law's output
+            check_command(u, self.m, f"{type(self).__name__}.law(t, x)")
+        self._u[:] = u
         return self._u
+
+
+def command_problem(u: Any, m: int) -> str | None:
+    """What is wrong with a command u for m inputs (None: it is an (m,) array of numbers)."""
+    if u is None or isinstance(u, str | bytes):
+        return repr(u) if u is None or len(u) < 40 else f"a {type(u).__name__}"
+    try:
+        array = np.asarray(u)
+    except (TypeError, ValueError):  # a ragged list, an object NumPy cannot take
+        return f"a {type(u).__name__} that is not an array"
+    if array.dtype.kind not in "biuf":
+        return f"an array of {array.dtype} ({type(u).__name__})"
+    if array.shape != (m,):
+        what = "a scalar" if array.ndim == 0 else f"shape {array.shape}"
+        return f"{what} ({type(u).__name__})"
+    return None
+
+
+def check_command(u: Any, m: int, source: str) -> None:
+    """Raise a one-line ``ControllerError`` unless u is a command (m,) of numbers; ``source``
+    names what returned it (``PD.step(i, x)``)."""
+    problem = command_problem(u, m)
+    if problem is not None:
+        raise ControllerError(
+            f"controller: {source} returned {problem}; it must return u of shape ({m},), one "
+            f"number per input [N, N m]"
+        )
+
+
+def check_controller(controller: Any, source: str) -> int:
+    """The number of inputs m of a controller object, or a one-line ``ControllerError``
+    saying what it is instead (a function, a class, an object without ``m``, a
+    ``SimpleController`` whose ``__init__`` did not call ``super().__init__(m)``).
+    ``source``: how the message names where it came from (``controller``, ``scheme 'lqr'``).
+    """
+    if not isinstance(controller, Controller):
+        if isinstance(controller, type):
+            what = f"the class {controller.__name__}; pass an instance, {controller.__name__}(...)"
+        elif callable(controller):
+            name = getattr(controller, "__name__", type(controller).__name__)
+            what = (
+                f"the function {name}; a controller is a mpcism_mj.Controller (for a law "
+                f"u = f(t, x), subclass mpcism_mj.SimpleController and return it from law)"
+            )
+        else:
+            what = f"a {type(controller).__name__}; expected a mpcism_mj.Controller"
+        raise ControllerError(f"{source}: got {what}")
+    name = type(controller).__name__
+    if isinstance(controller, SimpleController) and not hasattr(controller, "_u"):
+        raise ControllerError(
+            f"{source}: {name}.__init__ must call super().__init__(m) (SimpleController sets "
+            f"its number of inputs m there)"
+        )
+    m = getattr(controller, "m", None)
+    if m is None:
+        raise ControllerError(
+            f"{source}: {name} has no m (its number of inputs); set self.m in its __init__"
+        )
+    if isinstance(m, bool) or not isinstance(m, int | np.integer) or m < 1:
+        raise ControllerError(f"{source}: {name}.m must be a whole number >= 1, got {m!r}")
+    return int(m)
 
 
 class MPCSupervisor:

@@ -20,7 +20,7 @@ from threadpoolctl import threadpool_limits
 
 from mpcism_mj.config import Config
 from mpcism_mj.control import inner_loop
-from mpcism_mj.control.base import Controller, SimpleController
+from mpcism_mj.control.base import Controller, SimpleController, check_controller
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal import NominalModel
@@ -138,6 +138,8 @@ def build(
 
 
 def _build(config: Config, controller: Controller | None, extra: list[Disturbance] | None) -> Stack:
+    if controller is not None:  # a user's object: what it is, before any work
+        check_controller(controller, "controller")
     relative = config.source.parent if config.source else None
     path = model_path(config.plant.model, relative_to=relative)
     mj = load_mujoco(path)
@@ -199,9 +201,10 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
                 f"'{config.scheme}' needs a linear one"
             )
         controller = SCHEMES.get(config.scheme)(config, parts)
+        check_controller(controller, f"scheme '{config.scheme}'")
     if isinstance(controller, SimpleController):  # a user's law needs the clock
         controller.dt = schedule.dt
-    if getattr(controller, "m", m) != m:
+    if controller.m != m:
         raise ConfigError(f"controller: it has {controller.m} inputs, {path.name} has {m}")
     if inner is not None:  # manipulator: v from the controller, torques to the plant
         controller = inner.wrap(controller)

@@ -21,6 +21,7 @@ from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from mpcism_mj._mujoco import mujoco
+from mpcism_mj.control.base import check_command
 from mpcism_mj.plant.mujoco_plant import BAD_STATE_WARNINGS
 from mpcism_mj.running.stack import Stack
 
@@ -116,12 +117,15 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
     chunk = max(1, n_steps // 100)
     seen = 0  # MuJoCo messages already looked at
     read, control, actuate = plant.read, ctrl.step, plant.step  # bound once: the hot path
+    name = type(ctrl).__name__
     start = time.perf_counter()
     try:  # a signal or an error inside the loop: the bar is cleared before anything is said
         for i in range(rows):
             x = tx[i]  # the trace's row: the plant is read straight into it
             read(x)
             u = control(i, x)
+            if i == 0:  # the command's shape and type, once
+                check_command(u, m, f"{name}.step(i, x)")
             tu[i] = u
             if i < n_steps:
                 actuate(u)
