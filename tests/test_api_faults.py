@@ -555,3 +555,54 @@ def test_an_integer_too_large_for_a_float_is_one_line(tmp_path, capsys):
     argv = ["run", "cart_ism_mpc", "--quiet", "--out", str(out)]
     _one_line_exit_2(capsys, [*argv, "--set", f"sim.duration={10**400}"], message)
     assert list(tmp_path.iterdir()) == []
+
+
+# D22: the controller cannot rewrite the trace it is given ----------------------------------
+
+
+def test_a_controller_writing_into_x_leaves_the_trace_as_measured():
+
+    class PD(mpcism_mj.SimpleController):
+        def law(self, t, x):
+            return np.array([-3.0 * x[0] - 2.0 * x[1]])
+
+    class Vandal(PD):
+        """The same PD, trying to overwrite the x0 and the states it is given."""
+
+        refused = 0
+
+        def reset(self, x0, trace):
+            super().reset(x0, trace)
+            try:
+                x0[0] = 99.0
+            except ValueError:
+                self.refused += 1
+
+        def law(self, t, x):
+            u = super().law(t, x)
+            try:
+                x[:] = 0.0
+            except ValueError:
+                self.refused += 1
+            return u
+
+    overrides = ["sim.duration=0.05"]
+    stack, result, _ = mpcism_mj.run("cart_ism_mpc", overrides, controller=Vandal(1))
+    assert stack.controller.refused == len(result.trace["t"]) + 1 == 102
+    assert result.trace["x"][0].tolist() == [-2.2, 1.7] and stack.x0.tolist() == [-2.2, 1.7]
+    _, clean, _ = mpcism_mj.run("cart_ism_mpc", overrides, controller=PD(1))
+    for key in ("x", "u", "u_cmd"):
+        np.testing.assert_array_equal(result.trace[key], clean.trace[key], err_msg=key)
+
+
+@pytest.mark.parametrize("name", ["cart_ism_mpc", "two_carts_ism_mpc"])
+def test_the_plants_recorder_writes_what_read_writes(name):
+
+    plant = mpcism_mj.build(mpcism_mj.load_config(name, ["sim.duration=0.01"])).plant
+    plant.reset(np.arange(plant.n, dtype=float) + 0.5)
+    rows = np.zeros((3, plant.n))
+    plant.recorder(rows)(2)
+    expected = np.zeros(plant.n)
+    plant.read(expected)
+    np.testing.assert_array_equal(rows[2], expected)
+    assert expected.any() and not rows[:2].any()

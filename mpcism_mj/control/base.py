@@ -6,8 +6,9 @@ never ``getattr``). The loop (``mpcism_mj.running.loop``) calls, in order:
 * ``reset(x0, trace)`` once: x0 (n,) the initial state; ``trace`` the run's preallocated
   per-sample arrays (``t`` (rows,), ``x`` (rows, n), ``u_cmd`` (rows, m)). A controller
   adds the fields it records itself (``u_mpc``, ``u_ism``, ``sigma``, ``update``, ...).
-* ``step(i, x) -> u`` at every physics sample i = 0..n_steps with the measured x (n,):
-  returns the command u (m,) [N, N m] held over the next physics step. The plant
+* ``step(i, x) -> u`` at every physics sample i = 0..n_steps with the measured x (n,), a
+  read-only view of the trace's row i (a controller cannot rewrite the history it is
+  given): returns the command u (m,) [N, N m] held over the next physics step. The plant
   saturates it at the true input bounds; the loop records it in ``u_cmd``. Its shape and
   type are checked once, at i = 0 (``check_command``: a ``ControllerError`` naming it).
 * ``finish(samples)`` after the loop (``samples`` rows were simulated): move bulk records

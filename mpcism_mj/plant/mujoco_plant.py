@@ -14,6 +14,7 @@ scalar.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -84,6 +85,29 @@ class Plant:
             return
         out[: self.nq] = self._qpos
         out[self.nq :] = self._qvel
+
+    def recorder(self, x: np.ndarray) -> Callable[[int], None]:
+        """The loop's ``read``: a function that writes the measured state into row i of x
+        (rows, n) (C-contiguous), without making a view of the row for the one-joint plant
+        (the loop's hot path: the controller gets its own read-only view of the row)."""
+        qpos, qvel, nq = self._qpos, self._qvel, self.nq
+        if self._one_joint:
+            flat = x.reshape(-1)
+            if not np.shares_memory(flat, x):
+                raise ValueError("recorder: x must be C-contiguous")
+
+            def record(i: int) -> None:
+                flat[2 * i] = qpos[0]
+                flat[2 * i + 1] = qvel[0]
+
+            return record
+
+        def record_row(i: int) -> None:
+            row = x[i]
+            row[:nq] = qpos
+            row[nq:] = qvel
+
+        return record_row
 
     def step(self, u: np.ndarray) -> None:
         """Apply u (m,) [N, N m] for one physics step with the scenario's disturbances."""

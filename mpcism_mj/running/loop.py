@@ -109,21 +109,27 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
         "u_cmd": np.zeros((rows, m)),
     }
     tx, tu = trace["x"], trace["u_cmd"]
+    # The controller reads x through a second, read-only view of the trace: a controller
+    # that writes into its x (or x0) gets NumPy's "read-only" error instead of rewriting
+    # the recorded history.
+    seen_x = tx.view()
+    seen_x.flags.writeable = False
+    x0 = stack.x0.view()
+    x0.flags.writeable = False
     plant.reset(stack.x0)
-    ctrl.reset(stack.x0, trace)
+    ctrl.reset(x0, trace)
     status, samples = "ok", rows
     show = progress == "always" or (progress and sys.stderr.isatty())
     bar = tqdm(total=n_steps, unit="step", delay=1.0, disable=not show, leave=False)
     chunk = max(1, n_steps // 100)
     seen = 0  # MuJoCo messages already looked at
-    read, control, actuate = plant.read, ctrl.step, plant.step  # bound once: the hot path
+    read, control, actuate = plant.recorder(tx), ctrl.step, plant.step  # the hot path
     name = type(ctrl).__name__
     start = time.perf_counter()
     try:  # a signal or an error inside the loop: the bar is cleared before anything is said
         for i in range(rows):
-            x = tx[i]  # the trace's row: the plant is read straight into it
-            read(x)
-            u = control(i, x)
+            read(i)  # the plant is read straight into the trace's row i
+            u = control(i, seen_x[i])
             if i == 0:  # the command's shape and type, once
                 check_command(u, m, f"{name}.step(i, x)")
             tu[i] = u
