@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from pathlib import Path
 
 import numpy as np
@@ -606,3 +607,35 @@ def test_the_plants_recorder_writes_what_read_writes(name):
     plant.read(expected)
     np.testing.assert_array_equal(rows[2], expected)
     assert expected.any() and not rows[:2].any()
+
+
+# D24: a run whose trace cannot fit in memory is refused at build ---------------------------
+
+
+def test_a_trace_larger_than_the_memory_is_refused_naming_sim_duration(
+    tmp_path, capsys, monkeypatch
+):
+    from mpcism_mj.running import build
+
+    monkeypatch.setattr(build, "memory_bytes", lambda: 200_000_000)  # a machine of 0.2 GB
+    out = tmp_path / "r"
+    start = time.perf_counter()
+    # 2000 s at 0.5 ms: 4000001 samples x (1 + 4 n + 8 m = 17 columns) x 8 bytes = 0.544 GB,
+    # under MAX_SAMPLES (2e7), over half of the memory
+    argv = ["run", "cart_ism_mpc", "--quiet", "--out", str(out), "--set", "sim.duration=2000"]
+    _one_line_exit_2(
+        capsys,
+        argv,
+        "sim.duration = 2000 s is 4e+06 physics samples, a trace of about 0.544 GB, more than "
+        "the 0.1 GB a run may take here (50% of 0.2 GB of memory); shorten the run",
+    )
+    assert time.perf_counter() - start < 5.0 and list(tmp_path.iterdir()) == []
+    # every state and input counts: two carts (n 4, m 2) take more per sample than one
+    assert build.trace_bytes(10, 4, 2) == 10 * 33 * 8 > build.trace_bytes(10, 2, 1)
+
+
+def test_the_machines_memory_is_read():
+    from mpcism_mj.running.build import memory_bytes
+
+    memory = memory_bytes()
+    assert memory is None or memory > 100_000_000

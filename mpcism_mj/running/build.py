@@ -13,6 +13,7 @@ threads make a 2x2 ``expm`` cost 8 ms instead of 15 us (SPEC 6).
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 
 import numpy as np
@@ -35,6 +36,30 @@ from mpcism_mj.schemes.common import Parts
 
 # Beyond this many trace samples (about 1 GB of trace for the cart) a run is refused.
 MAX_SAMPLES = 20_000_000
+# A run's trace may take at most this share of the machine's memory: writing the run folder
+# and computing the metrics make copies of whole fields.
+MEMORY_SHARE = 0.5
+
+
+def memory_bytes() -> int | None:
+    """The memory this process can have [bytes]: the physical memory, or the cgroup's
+    limit when lower (a container); None when the system does not say."""
+    try:
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):  # no sysconf (Windows) or no such name
+        return None
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+    except OSError:
+        return total
+    return min(total, int(limit)) if limit.isdigit() else total
+
+
+def trace_bytes(rows: int, n: int, m: int) -> int:
+    """A generous estimate of a run's trace [bytes]: rows x columns x 8, with the loop's t,
+    x, u_cmd, the controllers' fields (x_nom, u_mpc, u_ism, sigma, residuals, ...), the
+    applied u, w_m and a reference: about 1 + 4 n + 8 m float columns."""
+    return rows * (1 + 4 * n + 8 * m) * 8
 
 
 def state_bounds(config: Config, info: ModelInfo) -> np.ndarray:
@@ -155,6 +180,7 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
             f"sim.duration = {config.sim.duration:g} s is {schedule.n_steps + 1:.3g} physics "
             f"samples, more than the {MAX_SAMPLES:.3g} a run keeps in memory; shorten the run"
         )
+    _check_memory(config.sim.duration, schedule.n_steps + 1, n, m)
     if config.sim.x0 and len(config.sim.x0) != n:
         raise ConfigError(f"sim.x0 must have {n} entries (one per state), got {len(config.sim.x0)}")
     x0 = np.array(config.sim.x0, dtype=float) if config.sim.x0 else np.zeros(n)
@@ -215,6 +241,18 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     )  # fmt: skip
 
 
+def _check_memory(duration: float, rows: int, n: int, m: int) -> None:
+    """Refuse a run whose trace cannot fit in memory, before anything is allocated."""
+    memory = memory_bytes()
+    need = trace_bytes(rows, n, m)
+    if memory is not None and need > MEMORY_SHARE * memory:
+        raise ConfigError(
+            f"sim.duration = {duration:g} s is {rows:.3g} physics samples, a trace of about "
+            f"{need / 1e9:.3g} GB, more than the {MEMORY_SHARE * memory / 1e9:.3g} GB a run may "
+            f"take here ({MEMORY_SHARE:.0%} of {memory / 1e9:.3g} GB of memory); shorten the run"
+        )
+
+
 def _check_x0(config: Config, x0: np.ndarray, x_bounds: np.ndarray, info: ModelInfo) -> None:
     outside = (x0 < x_bounds[:, 0]) | (x0 > x_bounds[:, 1])
     if outside.any() and not config.sim.allow_infeasible_x0:
@@ -235,4 +273,4 @@ def _plant_changes(config: Config, mj, info: ModelInfo) -> None:
     add_payload(mj, config.plant.payload_mass, info.path)  # manipulator (issue 9); 0: nothing
 
 
-__all__ = ["MAX_SAMPLES", "Path", "build", "input_bounds", "state_bounds"]
+__all__ = ["MAX_SAMPLES", "Path", "build", "input_bounds", "memory_bytes", "state_bounds"]
