@@ -22,3 +22,11 @@ class ControllerError(TypeError):
 
     The message is one line and names the controller's class and what it got wrong.
     """
+
+
+def how_many(size: int, per: str, noun: str = "entry", plural: str = "entries") -> str:
+    """How many values a per-channel setting takes, for a message: ``1 entry`` when there
+    is one channel (not "1 or 1 entries"), else ``1 or 3 entries (one per joint)``."""
+    if size == 1:
+        return f"1 {noun}"
+    return f"1 or {size} {plural} (one per {per})"

@@ -140,7 +140,7 @@ def test_monitor_flags_an_mpc_tightened_for_too_small_a_gamma():
         (["--set", "allocation.table=[[0.5, 1.0]]"],
          "allocation.table[0]: the first threshold must be 0, got 0.5"),
         (["--set", "allocation.table=[[0.0, 1.0, 2.0]]"],
-         "allocation.table[0] must give 1 or 1 U_ism values, got 2"),
+         "allocation.table[0] must give 1 U_ism value, got 2"),
         (["--set", "discrete_ism.estimate=1"], "discrete_ism.estimate must be true or false"),
         (["--set", "ism.Umax=2.5", "--set", "allocation.table=[]"],
          "ism.Umax must be < constraints.u_max"),

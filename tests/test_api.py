@@ -160,7 +160,7 @@ def test_custom_controller_has_no_mpc_metrics(pd_class):
 
 
 def test_controller_with_wrong_number_of_inputs_is_refused(pd_class):
-    with pytest.raises(mpcism_mj.ConfigError, match=r"1 inputs, two_carts\.xml has 2"):
+    with pytest.raises(mpcism_mj.ConfigError, match=r"it has 1 input, two_carts\.xml has 2"):
         mpcism_mj.run("two_carts_ism_mpc", ["sim.duration=0.2"], controller=pd_class())
 
     class TwoInputs(mpcism_mj.SimpleController):

@@ -12,7 +12,6 @@ import signal
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -615,11 +614,11 @@ def test_the_plants_recorder_writes_what_read_writes(name):
 def test_a_trace_larger_than_the_memory_is_refused_naming_sim_duration(
     tmp_path, capsys, monkeypatch
 ):
-    from mpcism_mj.running import build
+    from mpcism_mj.running import build, loop
 
     monkeypatch.setattr(build, "memory_bytes", lambda: 200_000_000)  # a machine of 0.2 GB
+    monkeypatch.setattr(loop, "simulate", _never)  # refused at build: nothing is simulated
     out = tmp_path / "r"
-    start = time.perf_counter()
     # 2000 s at 0.5 ms: 4000001 samples x (1 + 4 n + 8 m = 17 columns) x 8 bytes = 0.544 GB,
     # under MAX_SAMPLES (2e7), over half of the memory
     argv = ["run", "cart_ism_mpc", "--quiet", "--out", str(out), "--set", "sim.duration=2000"]
@@ -629,9 +628,13 @@ def test_a_trace_larger_than_the_memory_is_refused_naming_sim_duration(
         "sim.duration = 2000 s is 4e+06 physics samples, a trace of about 0.544 GB, more than "
         "the 0.1 GB a run may take here (50% of 0.2 GB of memory); shorten the run",
     )
-    assert time.perf_counter() - start < 5.0 and list(tmp_path.iterdir()) == []
+    assert list(tmp_path.iterdir()) == []
     # every state and input counts: two carts (n 4, m 2) take more per sample than one
     assert build.trace_bytes(10, 4, 2) == 10 * 33 * 8 > build.trace_bytes(10, 2, 1)
+
+
+def _never(*args, **kwargs):
+    raise AssertionError("simulated a run that should have been refused")
 
 
 def test_the_machines_memory_is_read():
@@ -639,3 +642,93 @@ def test_the_machines_memory_is_read():
 
     memory = memory_bytes()
     assert memory is None or memory > 100_000_000
+
+
+# D23: messages that say the right thing ----------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("name", "override", "message"),
+    [
+        ("cart_ism_mpc", "ism.Umax=[0.5, 0.5]", "ism.Umax must have 1 entry, got 2"),
+        (
+            "cart_ism_mpc",
+            "disturbance.damping=[0.1, 0.2]",
+            "disturbance.damping must have 1 entry, got 2",
+        ),
+        (
+            "two_carts_ism_mpc",
+            "ism.Umax=[0.5, 0.5, 0.5]",
+            "ism.Umax must have 1 or 2 entries (one per input), got 3",
+        ),
+        (
+            "cart_multirate",
+            "allocation.table=[[0.0, 1.0, 2.0]]",
+            "allocation.table[0] must give 1 U_ism value, got 2",
+        ),
+    ],
+)
+def test_a_per_channel_message_for_one_channel_says_1_entry(
+    tmp_path, capsys, name, override, message
+):
+    argv = ["run", name, "--quiet", "--out", str(tmp_path / "r"), "--set", override]
+    err = _one_line_exit_2(capsys, argv, message)
+    assert "1 or 1" not in err
+
+
+@pytest.fixture(scope="module")
+def lopsided(tmp_path_factory) -> Path:
+    """The cart with the asymmetric actuator range [-1, 3] N."""
+    path = tmp_path_factory.mktemp("model") / "lopsided.xml"
+    path.write_text(CART.read_text().replace('ctrlrange="-2 2"', 'ctrlrange="-1 3"'))
+    return path
+
+
+@pytest.mark.parametrize(
+    ("name", "overrides", "message"),
+    [
+        # u_min = -u_max = -2 is the side beyond the range's -1
+        (
+            "cart_ism_mpc",
+            ["constraints.u_max=2.0"],
+            "constraints.u_min (not given: -constraints.u_max): [-2, 2] is looser than the MJCF's "
+            "actuator_ctrlrange [-1, 3] of 'force'; the file may tighten the model's limits, never "
+            "loosen them; give constraints.u_min for it",
+        ),
+        (
+            "cart_ism_mpc",
+            ["constraints.u_max=4.0", "constraints.u_min=-1.0"],
+            "constraints.u_max: [-1, 4] is looser than the MJCF's actuator_ctrlrange [-1, 3]",
+        ),
+        (
+            "cart_ism_mpc",
+            ["constraints.u_max=3.0", "constraints.u_min=0.5"],
+            "constraints.u_min must be < 0, got 0.5",
+        ),
+        # U_max = 1 takes all of the lower side's 1 N, not of u_max's 3 N
+        (
+            "cart_ism_mpc",
+            ["constraints.u_max=3.0", "constraints.u_min=-1.0", "ism.Umax=1.0"],
+            "ism.Umax must be < -constraints.u_min (1), got 1: the MPC would have no input left",
+        ),
+        (
+            "cart_multirate",
+            ["constraints.u_max=3.0", "constraints.u_min=-1.0", "allocation.table=[[0.0, 1.5]]"],
+            "allocation.table[0]: U_ism must be in [0, -constraints.u_min) = [0, 1.0), got 1.5",
+        ),
+    ],
+)
+def test_an_asymmetric_ctrlrange_names_the_side_at_fault(
+    tmp_path, capsys, lopsided, name, overrides, message
+):
+    argv = [
+        "run",
+        name,
+        "--quiet",
+        "--out",
+        str(tmp_path / "r"),
+        "--set",
+        f"plant.model='{lopsided}'",
+    ]
+    _one_line_exit_2(capsys, [*argv, *(w for o in overrides for w in ("--set", o))], message)
+    assert list(tmp_path.iterdir()) == []

@@ -45,7 +45,7 @@ from mpcism_mj.config import Config
 from mpcism_mj.control.base import Controller
 from mpcism_mj.control.mpc import residual_bound
 from mpcism_mj.control.reference import Reference
-from mpcism_mj.errors import ConfigError
+from mpcism_mj.errors import ConfigError, how_many
 from mpcism_mj.nominal.inverse_dynamics import (
     DoubleIntegrator,
     InverseDynamics,
@@ -68,7 +68,7 @@ def _per_joint(key: str, values: tuple[float, ...], nq: int) -> np.ndarray:
     if len(values) == 1:
         return np.full(nq, float(values[0]))
     if len(values) != nq:
-        raise ConfigError(f"{key} must have 1 or {nq} entries (one per joint), got {len(values)}")
+        raise ConfigError(f"{key} must have {how_many(nq, 'joint')}, got {len(values)}")
     return np.array(values, dtype=float)
 
 
@@ -175,7 +175,7 @@ def check_reference(
 def _ism_umax(config: Config, m: int) -> np.ndarray:
     values = config.ism.Umax
     if len(values) not in (1, m):
-        raise ConfigError(f"ism.Umax must have 1 or {m} entries (one per input), got {len(values)}")
+        raise ConfigError(f"ism.Umax must have {how_many(m, 'input')}, got {len(values)}")
     return np.full(m, values[0]) if len(values) == 1 else np.array(values, dtype=float)
 
 

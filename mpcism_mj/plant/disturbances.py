@@ -32,7 +32,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mpcism_mj.errors import ConfigError
+from mpcism_mj.errors import ConfigError, how_many
 from mpcism_mj.registry import DISTURBANCES
 
 if TYPE_CHECKING:
@@ -162,9 +162,7 @@ def _per_channel(key: str, values: tuple[float, ...], size: int, what: str) -> n
     if len(values) == 1:
         return np.full(size, values[0])
     if len(values) != size:
-        raise ConfigError(
-            f"{key} must have 1 or {size} entries (one per {what}), got {len(values)}"
-        )
+        raise ConfigError(f"{key} must have {how_many(size, what)}, got {len(values)}")
     return np.array(values, dtype=float)
 
 

@@ -115,14 +115,21 @@ def input_bounds(config: Config, info: ModelInfo) -> np.ndarray:
         hi = _per_channel("constraints.u_max", c.u_max, m, "input")
         lo = -hi if not c.u_min else _per_channel("constraints.u_min", c.u_min, m, "input")
         for j in range(m):
-            key = "constraints.u_max" if m == 1 else f"constraints.u_max[{j}]"
-            if not hi[j] > 0 or not lo[j] < 0:
-                raise ConfigError(f"{key} must be > 0 (and u_min < 0), got [{lo[j]:g}, {hi[j]:g}]")
+            index = "" if m == 1 else f"[{j}]"
+            # the side at fault: u_min is -u_max when the file does not give it
+            key_hi = f"constraints.u_max{index}"
+            key_lo = f"constraints.u_min{index}" + ("" if c.u_min else f" (not given: -{key_hi})")
+            if not hi[j] > 0:
+                raise ConfigError(f"{key_hi} must be > 0, got {hi[j]:g}")
+            if not lo[j] < 0:
+                raise ConfigError(f"{key_lo} must be < 0, got {lo[j]:g}")
             if hi[j] > model[j, 1] or lo[j] < model[j, 0]:
+                key = key_hi if hi[j] > model[j, 1] else key_lo
+                hint = "" if key != key_lo or c.u_min else "; give constraints.u_min for it"
                 raise ConfigError(
                     f"{key}: [{lo[j]:g}, {hi[j]:g}] is looser than the MJCF's actuator_ctrlrange "
                     f"[{model[j, 0]:g}, {model[j, 1]:g}] of '{info.input_names[j]}'; the file "
-                    f"may tighten the model's limits, never loosen them"
+                    f"may tighten the model's limits, never loosen them{hint}"
                 )
         bounds = np.column_stack([lo, hi])
     if not np.all(np.isfinite(bounds)):
@@ -231,7 +238,8 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     if isinstance(controller, SimpleController):  # a user's law needs the clock
         controller.dt = schedule.dt
     if controller.m != m:
-        raise ConfigError(f"controller: it has {controller.m} inputs, {path.name} has {m}")
+        inputs = f"{controller.m} input" + ("s" if controller.m != 1 else "")
+        raise ConfigError(f"controller: it has {inputs}, {path.name} has {m}")
     if inner is not None:  # manipulator: v from the controller, torques to the plant
         controller = inner.wrap(controller)
     return Stack(

@@ -23,7 +23,7 @@ from mpcism_mj.control.guarantees import (
 from mpcism_mj.control.ism import ContinuousISM, sliding_rows
 from mpcism_mj.control.mpc import LinearMPC, design_mpc, residual_bound
 from mpcism_mj.control.reference import Reference
-from mpcism_mj.errors import ConfigError
+from mpcism_mj.errors import ConfigError, how_many
 from mpcism_mj.nominal import NominalModel
 from mpcism_mj.plant.disturbances import Bounds
 from mpcism_mj.plant.mjcf import ModelInfo
@@ -60,7 +60,7 @@ def ism_umax(config: Config, m: int) -> np.ndarray:
     """``ism.Umax`` per input (m,), or a ConfigError naming the key."""
     values = config.ism.Umax
     if len(values) not in (1, m):
-        raise ConfigError(f"ism.Umax must have 1 or {m} entries (one per input), got {len(values)}")
+        raise ConfigError(f"ism.Umax must have {how_many(m, 'input')}, got {len(values)}")
     return np.full(m, values[0]) if len(values) == 1 else np.array(values, dtype=float)
 
 
@@ -69,10 +69,14 @@ def mpc_input_bounds(u_bounds: np.ndarray, U: np.ndarray, key: str) -> np.ndarra
     lo, hi = u_bounds[:, 0] + U, u_bounds[:, 1] - U
     if np.any(lo >= 0) or np.any(hi <= 0):
         j = int(np.flatnonzero((lo >= 0) | (hi <= 0))[0])
-        bound = min(-u_bounds[j, 0], u_bounds[j, 1])
+        # the side that runs out: the lower one of an asymmetric box is u_min's
+        if hi[j] <= 0:
+            side, bound = "constraints.u_max", u_bounds[j, 1]
+        else:
+            side, bound = "-constraints.u_min", -u_bounds[j, 0]
         raise ConfigError(
-            f"{key} must be < constraints.u_max ({bound:g}), got {U[j]:g}: the MPC would have no "
-            f"input left (18)"
+            f"{key} must be < {side} ({bound:g}), got {U[j]:g}: the MPC would have no input "
+            f"left (18)"
         )
     return np.column_stack([lo, hi])
 

@@ -31,7 +31,7 @@ from mpcism_mj.control.base import (
 from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
 from mpcism_mj.control.monitor import TOLERANCE, PeriodMonitor, ratio
 from mpcism_mj.control.mpc import LinearMPC, MPCDesign, design_mpc
-from mpcism_mj.errors import ConfigError
+from mpcism_mj.errors import ConfigError, how_many
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.running.rates import Schedule
 from mpcism_mj.schemes.common import (
@@ -247,7 +247,7 @@ def _level_design(config: Config, parts: Parts, U_ism: np.ndarray, gamma: float,
 
 
 def _levels(
-    config: Config, m: int, u_bar: np.ndarray
+    config: Config, m: int, u_bounds: np.ndarray
 ) -> tuple[list[tuple[float, np.ndarray]], str]:
     """(threshold, U_ism (m,)) rows and the key that sets them."""
     if not config.ism.enabled:
@@ -259,15 +259,20 @@ def _levels(
             U = np.array(row[1:], dtype=float)
             if U.size not in (1, m):
                 raise ConfigError(
-                    f"allocation.table[{j}] must give 1 or {m} U_ism values, got {U.size}"
+                    f"allocation.table[{j}] must give "
+                    f"{how_many(m, 'input', 'U_ism value', 'U_ism values')}, got {U.size}"
                 )
-            too_big = np.broadcast_to(U, (m,)) >= u_bar
+            # U_ism takes from both sides of the input box: the nearer one limits it
+            room = np.minimum(-u_bounds[:, 0], u_bounds[:, 1])
+            too_big = np.broadcast_to(U, (m,)) >= room
             if too_big.any():
                 k = int(np.flatnonzero(too_big)[0])
                 got = float(np.broadcast_to(U, (m,))[k])
+                upper = u_bounds[k, 1] <= -u_bounds[k, 0]
+                side = "constraints.u_max" if upper else "-constraints.u_min"
                 raise ConfigError(
-                    f"allocation.table[{j}]: U_ism must be in [0, constraints.u_max) = "
-                    f"[0, {float(u_bar[k])}), got {got}: the MPC would have no input left"
+                    f"allocation.table[{j}]: U_ism must be in [0, {side}) = "
+                    f"[0, {float(room[k])}), got {got}: the MPC would have no input left"
                 )
             # ism.Umax caps every level, so the common key keeps its meaning (largest bound)
             rows.append((float(row[0]), np.minimum(np.broadcast_to(U, (m,)), cap)))
@@ -310,7 +315,7 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
         W, delta_m, bounds.unmatched, cfg.estimate, schedule.dt, parts.x_max, parts.u_bar,
         ism=ism_on, jumps=jumps, jump=jump,
     )  # fmt: skip
-    rows, key = _levels(config, m, parts.u_bar)
+    rows, key = _levels(config, m, parts.u_bounds)
     levels = []
     for j, (threshold, U_ism) in enumerate(rows):
         # the discrete ISM's bound is a Euclidean one: a box takes it for every component
