@@ -12,6 +12,7 @@ import signal
 import subprocess
 import sys
 import threading
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -732,3 +733,67 @@ def test_an_asymmetric_ctrlrange_names_the_side_at_fault(
     ]
     _one_line_exit_2(capsys, [*argv, *(w for o in overrides for w in ("--set", o))], message)
     assert list(tmp_path.iterdir()) == []
+
+
+NUMPY_WARNING = r"(overflow|invalid value|divide by zero) encountered"
+
+
+@pytest.mark.parametrize(
+    ("name", "override", "message"),
+    [
+        (
+            "cart_ism_mpc",
+            "disturbance.matched_amplitude=1e308",
+            "scheme 'ism_mpc': the design's arithmetic failed (overflow encountered in dot); the "
+            "largest value given is disturbance.matched_amplitude = 1e+308, too large for a float",
+        ),
+        (
+            "cart_multirate",
+            "discrete_ism.matched_bound=1e308",
+            "scheme 'multirate': the design's arithmetic failed (overflow encountered in "
+            "multiply); the largest value given is discrete_ism.matched_bound = 1e+308, too large "
+            "for a float",
+        ),
+        (
+            "cart_ism_mpc",
+            "disturbance.unmatched_bound=1e308",
+            "disturbance.unmatched_bound = 1e+308 is too large: the range of its uniform draw "
+            "(twice the bound) overflows a float",
+        ),
+    ],
+)
+def test_a_bound_beyond_a_float_is_one_line_without_numpy_warnings(
+    tmp_path, capsys, name, override, message
+):
+    argv = ["run", name, "--quiet", "--out", str(tmp_path / "r"), "--set", override]
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=NUMPY_WARNING)  # would print before the line
+        _one_line_exit_2(capsys, argv, message)
+
+
+def test_a_zero_row_of_the_terminal_constraints_is_skipped_not_divided_by():
+    from mpcism_mj.control.mpc import ellipsoid_level
+
+    P = np.diag([2.0, 8.0])
+    H = np.array([[0.0, 0.0], [1.0, 0.0], [0.0, 1.0]])  # a K row of zeros, then the box
+    h = np.array([1.0, 3.0, 2.0])
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message=NUMPY_WARNING)
+        level = ellipsoid_level(P, H, h)
+    assert level == min(3.0**2 * 2.0, 2.0**2 * 8.0)  # h_i^2 / (a_i' P^-1 a_i)
+
+
+def test_a_near_zero_gain_actuator_and_a_diverging_run_raise_no_numpy_warning(tmp_path):
+    """A gear of 1e-300 makes the LQR gain exactly 0 (the ellipsoid level divided by it); a
+    start at 1e300 diverges at once (its metrics' squares overflow): neither warns."""
+    model = tmp_path / "weak.xml"
+    model.write_text(CART.read_text().replace('gear="1"', 'gear="1e-300"'))
+    runs = [
+        ([f"plant.model='{model}'"], "ok"),
+        (["sim.x0=[1e300, 0.0]", "sim.allow_infeasible_x0=true"], "diverged before t = 0.0005 s"),
+    ]
+    for overrides, status in runs:
+        with warnings.catch_warnings():
+            warnings.filterwarnings("error", message=NUMPY_WARNING)
+            _, _, metrics = mpcism_mj.run("cart_ism_mpc", ["sim.duration=0.1", *overrides])
+        assert metrics["status"].startswith(status)

@@ -138,9 +138,13 @@ def maximal_admissible_set(
 
 
 def ellipsoid_level(P: np.ndarray, H: np.ndarray, h: np.ndarray) -> float:
-    """Largest rho with {x' P x <= rho} inside {H x <= h}: min_i h_i^2 / (a_i' P^-1 a_i)."""
+    """Largest rho with {x' P x <= rho} inside {H x <= h}: min_i h_i^2 / (a_i' P^-1 a_i).
+
+    A zero row a_i (a K row of an input the law does not use) constrains nothing (0 <= h_i):
+    it is skipped, not divided by."""
     Pinv = np.linalg.inv(P)
-    return float(min(b**2 / (a @ Pinv @ a) for a, b in zip(H, h, strict=True)))
+    levels = [b**2 / q for a, b in zip(H, h, strict=True) if (q := a @ Pinv @ a) > 0]
+    return float(min(levels, default=np.inf))
 
 
 def design_mpc(

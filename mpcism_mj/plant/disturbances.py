@@ -179,7 +179,14 @@ class UnmatchedNoise(Disturbance):
         self.bound = b = _per_channel(self._key, self._given, plant.nq, "position")
         high = float(b[0]) if np.all(b == b[0]) else b  # a scalar draws as before arrays did
         # Position increments dt * w_u, one row per physics step.
-        self.steps = plant.dt * plant.rng.uniform(-high, high, size=(plant.n_steps + 1, plant.nq))
+        try:
+            draws = plant.rng.uniform(-high, high, size=(plant.n_steps + 1, plant.nq))
+        except OverflowError:  # the range 2 x bound is beyond a float
+            raise ConfigError(
+                f"{self._key} = {float(np.max(b)):g} is too large: the range of its uniform draw "
+                f"(twice the bound) overflows a float"
+            ) from None
+        self.steps = plant.dt * draws
         self._scalar = self.steps[:, 0].tolist() if plant.nq == 1 else None
         # More positions: the rows in floats, added entry by entry (a third less than the row
         # view and the in-place array add it replaces; the same additions).

@@ -13,7 +13,9 @@ threads make a 2x2 ``expm`` cost 8 ms instead of 15 us (SPEC 6).
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -36,6 +38,9 @@ from mpcism_mj.schemes.common import Parts
 
 # Beyond this many trace samples (about 1 GB of trace for the cart) a run is refused.
 MAX_SAMPLES = 20_000_000
+# A value beyond this is one whose square overflows a float (sqrt of 1.8e308 is 1.3e154):
+# the design's arithmetic cannot hold it.
+HUGE = 1e150
 # A run's trace may take at most this share of the machine's memory: writing the run folder
 # and computing the metrics make copies of whole fields.
 MEMORY_SHARE = 0.5
@@ -216,9 +221,10 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     # integrators qddot = v, the v box and eta's bounds; the stack keeps the true torque limits.
     inner = None
     if config.inner_loop.kind == "inverse_dynamics":
-        inner = inner_loop.design(
-            config, path, info, nominal, x_bounds, u_bounds, reference, design_w, schedule
-        )
+        with _design_arithmetic(config):
+            inner = inner_loop.design(
+                config, path, info, nominal, x_bounds, u_bounds, reference, design_w, schedule
+            )
         design_nominal, design_u, design_w = inner.model, inner.v_bounds, inner.bounds
     # --- end manipulator inner loop
     parts = Parts(
@@ -233,7 +239,8 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
                 f"plant.model: {path.name} has a nonlinear nominal model; the QP MPC of scheme "
                 f"'{config.scheme}' needs a linear one"
             )
-        controller = SCHEMES.get(config.scheme)(config, parts)
+        with _design_arithmetic(config):
+            controller = SCHEMES.get(config.scheme)(config, parts)
         check_controller(controller, f"scheme '{config.scheme}'")
     if isinstance(controller, SimpleController):  # a user's law needs the clock
         controller.dt = schedule.dt
@@ -247,6 +254,45 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
         x_bounds=x_bounds, u_bounds=u_bounds, info=info, reference=reference, nominal=nominal,
         model_path=path,
     )  # fmt: skip
+
+
+@contextlib.contextmanager
+def _design_arithmetic(config: Config) -> Iterator[None]:
+    """The design's floating point (gamma, radii, DARE, terminal set): an overflow, a
+    division by zero or an invalid operation is a one-line ConfigError naming the largest
+    value given (a bound beyond a float's range), raised where it happens, instead of
+    NumPy's RuntimeWarnings printed before an error about an infinite radius."""
+    try:
+        with np.errstate(over="raise", divide="raise", invalid="raise"):
+            yield
+    except FloatingPointError as exc:
+        key, value = _largest_value(config.to_dict())
+        cause = (
+            f"the largest value given is {key} = {value:g}, too large for a float"
+            if abs(value) > HUGE
+            else "the model or the values given make it degenerate (a zero gain or bound?)"
+        )
+        raise ConfigError(
+            f"scheme '{config.scheme}': the design's arithmetic failed ({exc}); {cause}"
+        ) from None
+
+
+def _largest_value(tables: dict, prefix: str = "") -> tuple[str, float]:
+    """(dotted key, value) of the float of largest magnitude in the config's tables."""
+    best = ("", 0.0)
+    for name, value in tables.items():
+        key = f"{prefix}{name}"
+        if isinstance(value, dict):
+            found = _largest_value(value, f"{key}.")
+        elif isinstance(value, list):
+            flat = np.ravel(np.array(value, dtype=object)) if value else []
+            floats = [float(v) for v in flat if isinstance(v, float)]
+            found = (key, max(floats, key=abs)) if floats else best
+        else:
+            found = (key, value) if isinstance(value, float) else best
+        if abs(found[1]) > abs(best[1]):
+            best = found
+    return best
 
 
 def _check_memory(duration: float, rows: int, n: int, m: int) -> None:

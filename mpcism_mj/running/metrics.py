@@ -51,6 +51,13 @@ def compute(stack: Stack, result: Result) -> dict[str, Any]:
     ``status`` is the run's ('ok', 'diverged ...') unless a true constraint was violated:
     then 'constraint_violated' (a diverged run stays 'diverged ...').
     """
+    # A diverged run's last states can be huge: their squares overflow to inf, which is what
+    # its RMS and deviations are (said by the status), not a RuntimeWarning to print.
+    with np.errstate(over="ignore"):
+        return _compute(stack, result)
+
+
+def _compute(stack: Stack, result: Result) -> dict[str, Any]:
     tr = result.trace
     x_all, u = tr["x"], tr["u"]
     x = x_all[1:]
