@@ -4,6 +4,7 @@ exception from the API), nothing written, no traceback, no stray output."""
 
 from __future__ import annotations
 
+import json
 import os
 import re
 import shlex
@@ -797,3 +798,46 @@ def test_a_near_zero_gain_actuator_and_a_diverging_run_raise_no_numpy_warning(tm
             warnings.filterwarnings("error", message=NUMPY_WARNING)
             _, _, metrics = mpcism_mj.run("cart_ism_mpc", ["sim.duration=0.1", *overrides])
         assert metrics["status"].startswith(status)
+
+
+# OSQP prints nothing at a solve ------------------------------------------------------------
+
+
+def test_osqp_solves_print_nothing_from_c(capfd, design):
+    """OSQP's polish step writes "Polishing not needed ..." to C's stdout at every solve
+    whatever its verbose option says; the solve holds file descriptor 1 back meanwhile
+    (capfd sees that descriptor, as a terminal would)."""
+    from mpcism_mj.control.mpc import LinearMPC
+
+    mpc = LinearMPC(design, "osqp")
+    capfd.readouterr()
+    for x in ([-2.2, 1.7], [0.3, -0.2], [-2.8, 0.5], [0.0, 0.0]):
+        mpc.solve(np.array(x))
+    print("after the solves")
+    out = capfd.readouterr().out
+    assert out == "after the solves\n", out
+
+
+@pytest.mark.slow  # a fresh interpreter: about 6 s on a loaded 2-core machine
+def test_a_run_with_osqp_prints_only_its_table(tmp_path):
+    out = tmp_path / "r"
+    proc = _python(
+        "-m",
+        "mpcism_mj",
+        "run",
+        "cart_ism_mpc",
+        "--quiet",
+        "--out",
+        str(out),
+        "--set",
+        "sim.duration=0.6",
+        "--set",
+        "mpc.solver='osqp'",
+        cwd=tmp_path,
+    )
+    assert proc.returncode == 0, proc.stderr
+    assert "Polishing" not in proc.stdout + proc.stderr
+    lines = proc.stdout.splitlines()
+    assert lines[0] == "cart_ism_mpc: 0.6 s simulated, scheme ism_mpc"
+    assert lines[-1] == f"run folder: {out}"
+    assert json.loads((out / "metrics.json").read_text())["n_mpc_solves"] == 4

@@ -22,6 +22,7 @@ inputs of the same build (do-mpc's time-varying parameters): no rebuild per step
 from __future__ import annotations
 
 import contextlib
+import ctypes
 import os
 import sys
 import time
@@ -285,6 +286,11 @@ class MPCSolution:
     predicted: np.ndarray  # (N + 1, n) nominal prediction x_0..x_N
 
 
+# Backends that print from C at every solve whatever their options say: OSQP's polish step
+# writes "Polishing not needed - no active set detected at optimal point" with verbose off.
+_PRINTS_AT_SOLVE = ("osqp",)
+
+
 def _solver_options(name: str) -> dict:
     quiet = {
         "qrqp": {"print_iter": False, "print_header": False, "print_info": False},
@@ -355,6 +361,7 @@ class LinearMPC:
         self._U, self._states = np.zeros(N * m), np.zeros(N * n)
         self._excess, self._cost = np.zeros(1), np.zeros(1)
         self._buffer, self._evaluate = self._function.buffer()
+        self._quiet = _quiet_c_stdout if self.solver_name in _PRINTS_AT_SOLVE else None
         args = [self._x0, self._A0, self._B0, self._warm]
         if reference:
             args += [self.x_ref, self.u_ref]
@@ -536,12 +543,14 @@ class LinearMPC:
                     )
         self._set_first_step(d.period if first_period is None else first_period)
         self._x0[:] = x0
-        start = time.perf_counter()
-        try:
-            self._evaluate()
-        except RuntimeError as exc:  # some backends (qpOASES) raise instead of flagging
-            raise SolverError(f"{self.solver_name}: {str(exc).splitlines()[-1]}") from None
-        solve_us = (time.perf_counter() - start) * 1e6
+        quiet = self._quiet() if self._quiet is not None else contextlib.nullcontext()
+        with quiet:  # its stdout held back around the timed solve, not in it
+            start = time.perf_counter()
+            try:
+                self._evaluate()
+            except RuntimeError as exc:  # some backends (qpOASES) raise instead of flagging
+                raise SolverError(f"{self.solver_name}: {str(exc).splitlines()[-1]}") from None
+            solve_us = (time.perf_counter() - start) * 1e6
         stats = self._buffer.stats()
         U = self._U.copy()
         # U'U < inf means every entry is finite; only when it is not (a NaN or an inf, or an
@@ -565,18 +574,37 @@ class LinearMPC:
 
 @contextlib.contextmanager
 def _quiet_c_stdout() -> Iterator[None]:
-    """Silence what solver libraries print from C (qpOASES' banner, OSQP's setup) at build."""
+    """Silence what solver libraries print from C (qpOASES' banner, OSQP's setup at build and
+    its polish line at every solve): file descriptor 1 goes to /dev/null meanwhile, and C's
+    own stdout buffer is flushed there before it comes back (or the text would follow)."""
+    fd = 1  # C's stdout, whatever sys.stdout is now (pytest's capture, a notebook's stream)
     try:
-        fd = sys.stdout.fileno()
-    except (AttributeError, OSError, ValueError):  # no real stdout (e.g. captured): nothing to do
+        saved = os.dup(fd)
+    except OSError:  # no file descriptor 1 at all: nothing can be printed there
         yield
         return
-    sys.stdout.flush()
-    saved = os.dup(fd)
+    with contextlib.suppress(AttributeError, OSError, ValueError):
+        sys.stdout.flush()  # Python's own text first, where it belongs
     with open(os.devnull, "w") as devnull:
         os.dup2(devnull.fileno(), fd)
         try:
             yield
         finally:
+            _flush_c_stdout()
             os.dup2(saved, fd)
             os.close(saved)
+
+
+def _flush_c_stdout() -> None:
+    """fflush(NULL): what C code wrote to stdout and the C library still holds."""
+    global _LIBC
+    if _LIBC is None:
+        try:
+            _LIBC = ctypes.CDLL(None)
+        except (OSError, TypeError):  # no C library to ask this way (Windows)
+            _LIBC = False
+    if _LIBC:
+        _LIBC.fflush(None)
+
+
+_LIBC: ctypes.CDLL | bool | None = None
