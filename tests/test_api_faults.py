@@ -447,6 +447,15 @@ def test_a_controller_returning_a_wrong_command_is_one_line(value, got):
     )
 
 
+def test_a_wrong_command_behind_the_arms_inner_loop_is_one_line():
+    _refused(
+        lambda: mpcism_mj.run("arm_tracking", ["sim.duration=0.01"], controller=_returns(None, 2)),
+        mpcism_mj.ControllerError,
+        "controller: Returns.step(i, x) returned None; it must return v of shape (2,), one "
+        "number per input [rad/s^2]",
+    )
+
+
 def test_a_simple_controller_law_returning_none_is_one_line():
 
     class Forgets(mpcism_mj.SimpleController):

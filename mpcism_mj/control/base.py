@@ -100,14 +100,14 @@ def command_problem(u: Any, m: int) -> str | None:
     return None
 
 
-def check_command(u: Any, m: int, source: str) -> None:
+def check_command(u: Any, m: int, source: str, name: str = "u", units: str = "[N, N m]") -> None:
     """Raise a one-line ``ControllerError`` unless u is a command (m,) of numbers; ``source``
-    names what returned it (``PD.step(i, x)``)."""
+    names what returned it (``PD.step(i, x)``), ``name`` and ``units`` what it stands for."""
     problem = command_problem(u, m)
     if problem is not None:
         raise ControllerError(
-            f"controller: {source} returned {problem}; it must return u of shape ({m},), one "
-            f"number per input [N, N m]"
+            f"controller: {source} returned {problem}; it must return {name} of shape ({m},), "
+            f"one number per input {units}"
         )
 
 

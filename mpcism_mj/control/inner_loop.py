@@ -42,7 +42,7 @@ import numpy as np
 import scipy.optimize
 
 from mpcism_mj.config import Config
-from mpcism_mj.control.base import Controller
+from mpcism_mj.control.base import Controller, check_command
 from mpcism_mj.control.mpc import residual_bound
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.errors import ConfigError, how_many
@@ -480,6 +480,8 @@ class InverseDynamicsLoop(Controller):
     def step(self, i: int, x: np.ndarray) -> np.ndarray:
         """v from the inner controller at step i, then the torques (m,) for the measured x (n,)."""
         v = self.inner.step(i, x)
+        if i == 0:  # the inner controller's command, once (the loop checks the torques)
+            check_command(v, self.m, f"{type(self.inner).__name__}.step(i, x)", "v", "[rad/s^2]")
         self._tv[i] = v
         return self.law.command(x, v)
 
