@@ -13,6 +13,9 @@ threads make a 2x2 ``expm`` cost 8 ms instead of 15 us (SPEC 6).
 
 from __future__ import annotations
 
+import contextlib
+import os
+from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +23,7 @@ from threadpoolctl import threadpool_limits
 
 from mpcism_mj.config import Config
 from mpcism_mj.control import inner_loop
-from mpcism_mj.control.base import Controller, SimpleController
+from mpcism_mj.control.base import Controller, SimpleController, check_controller
 from mpcism_mj.control.belief import belief, design_bounds
 from mpcism_mj.control.reference import Reference, check_reference
 from mpcism_mj.errors import ConfigError
@@ -36,6 +39,33 @@ from mpcism_mj.schemes.common import Parts
 
 # Beyond this many trace samples (about 1 GB of trace for the cart) a run is refused.
 MAX_SAMPLES = 20_000_000
+# A value beyond this is one whose square overflows a float (sqrt of 1.8e308 is 1.3e154):
+# the design's arithmetic cannot hold it.
+HUGE = 1e150
+# A run's trace may take at most this share of the machine's memory: writing the run folder
+# and computing the metrics make copies of whole fields.
+MEMORY_SHARE = 0.5
+
+
+def memory_bytes() -> int | None:
+    """The memory this process can have [bytes]: the physical memory, or the cgroup's
+    limit when lower (a container); None when the system does not say."""
+    try:
+        total = os.sysconf("SC_PHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+    except (AttributeError, OSError, ValueError):  # no sysconf (Windows) or no such name
+        return None
+    try:
+        limit = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+    except OSError:
+        return total
+    return min(total, int(limit)) if limit.isdigit() else total
+
+
+def trace_bytes(rows: int, n: int, m: int) -> int:
+    """A generous estimate of a run's trace [bytes]: rows x columns x 8, with the loop's t,
+    x, u_cmd, the controllers' fields (x_nom, u_mpc, u_ism, sigma, residuals, ...), the
+    applied u, w_m and a reference: about 1 + 4 n + 8 m float columns."""
+    return rows * (1 + 4 * n + 8 * m) * 8
 
 
 def state_bounds(config: Config, info: ModelInfo) -> np.ndarray:
@@ -91,14 +121,21 @@ def input_bounds(config: Config, info: ModelInfo) -> np.ndarray:
         hi = _per_channel("constraints.u_max", c.u_max, m, "input")
         lo = -hi if not c.u_min else _per_channel("constraints.u_min", c.u_min, m, "input")
         for j in range(m):
-            key = "constraints.u_max" if m == 1 else f"constraints.u_max[{j}]"
-            if not hi[j] > 0 or not lo[j] < 0:
-                raise ConfigError(f"{key} must be > 0 (and u_min < 0), got [{lo[j]:g}, {hi[j]:g}]")
+            index = "" if m == 1 else f"[{j}]"
+            # the side at fault: u_min is -u_max when the file does not give it
+            key_hi = f"constraints.u_max{index}"
+            key_lo = f"constraints.u_min{index}" + ("" if c.u_min else f" (not given: -{key_hi})")
+            if not hi[j] > 0:
+                raise ConfigError(f"{key_hi} must be > 0, got {hi[j]:g}")
+            if not lo[j] < 0:
+                raise ConfigError(f"{key_lo} must be < 0, got {lo[j]:g}")
             if hi[j] > model[j, 1] or lo[j] < model[j, 0]:
+                key = key_hi if hi[j] > model[j, 1] else key_lo
+                hint = "" if key != key_lo or c.u_min else "; give constraints.u_min for it"
                 raise ConfigError(
                     f"{key}: [{lo[j]:g}, {hi[j]:g}] is looser than the MJCF's actuator_ctrlrange "
                     f"[{model[j, 0]:g}, {model[j, 1]:g}] of '{info.input_names[j]}'; the file "
-                    f"may tighten the model's limits, never loosen them"
+                    f"may tighten the model's limits, never loosen them{hint}"
                 )
         bounds = np.column_stack([lo, hi])
     if not np.all(np.isfinite(bounds)):
@@ -139,6 +176,8 @@ def build(
 
 
 def _build(config: Config, controller: Controller | None, extra: list[Disturbance] | None) -> Stack:
+    if controller is not None:  # a user's object: what it is, before any work
+        check_controller(controller, "controller")
     relative = config.source.parent if config.source else None
     path = model_path(config.plant.model, relative_to=relative)
     mj = load_mujoco(path)
@@ -154,6 +193,7 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
             f"sim.duration = {config.sim.duration:g} s is {schedule.n_steps + 1:.3g} physics "
             f"samples, more than the {MAX_SAMPLES:.3g} a run keeps in memory; shorten the run"
         )
+    _check_memory(config.sim.duration, schedule.n_steps + 1, n, m)
     if config.sim.x0 and len(config.sim.x0) != n:
         raise ConfigError(f"sim.x0 must have {n} entries (one per state), got {len(config.sim.x0)}")
     x0 = np.array(config.sim.x0, dtype=float) if config.sim.x0 else np.zeros(n)
@@ -184,24 +224,26 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     assumed = belief(config.assume, info)
     inner_loop_on = config.inner_loop.kind == "inverse_dynamics"
     designed = controller is None or inner_loop_on  # a user's own law needs no design
-    design_w = design_bounds(assumed, info, x_bounds, inner_loop_on) if designed else None
+    with _design_arithmetic(config):
+        design_w = design_bounds(assumed, info, x_bounds, inner_loop_on) if designed else None
     design_nominal, design_u = nominal, u_bounds
     # --- manipulator inner loop (issue 9, docs/manipulator.md): the scheme sees the double
     # integrators qddot = v, the v box and eta's bounds; the stack keeps the true torque limits.
     inner = None
     if config.inner_loop.kind == "inverse_dynamics":
-        inner = inner_loop.design(
-            config,
-            path,
-            info,
-            nominal,
-            x_bounds,
-            u_bounds,
-            reference,
-            design_w,
-            schedule,
-            assumed,
-        )
+        with _design_arithmetic(config):
+            inner = inner_loop.design(
+                config,
+                path,
+                info,
+                nominal,
+                x_bounds,
+                u_bounds,
+                reference,
+                design_w,
+                schedule,
+                assumed,
+            )
         design_nominal, design_u, design_w = inner.model, inner.v_bounds, inner.bounds
     # --- end manipulator inner loop
     parts = Parts(
@@ -216,11 +258,14 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
                 f"plant.model: {path.name} has a nonlinear nominal model; the QP MPC of scheme "
                 f"'{config.scheme}' needs a linear one"
             )
-        controller = SCHEMES.get(config.scheme)(config, parts)
+        with _design_arithmetic(config):
+            controller = SCHEMES.get(config.scheme)(config, parts)
+        check_controller(controller, f"scheme '{config.scheme}'")
     if isinstance(controller, SimpleController):  # a user's law needs the clock
         controller.dt = schedule.dt
-    if getattr(controller, "m", m) != m:
-        raise ConfigError(f"controller: it has {controller.m} inputs, {path.name} has {m}")
+    if controller.m != m:
+        inputs = f"{controller.m} input" + ("s" if controller.m != 1 else "")
+        raise ConfigError(f"controller: it has {inputs}, {path.name} has {m}")
     if inner is not None:  # manipulator: v from the controller, torques to the plant
         controller = inner.wrap(controller)
     return Stack(
@@ -228,6 +273,62 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
         x_bounds=x_bounds, u_bounds=u_bounds, info=info, reference=reference, nominal=nominal,
         model_path=path, belief=assumed, design_bounds=design_w, inner=inner,
     )  # fmt: skip
+
+
+# The sections that make the plant: the design never reads them (control/belief.py).
+TRUTH_SECTIONS = ("plant", "disturbance", "sensing", "actuation")
+
+
+@contextlib.contextmanager
+def _design_arithmetic(config: Config) -> Iterator[None]:
+    """The design's floating point (gamma, radii, DARE, terminal set): an overflow, a
+    division by zero or an invalid operation is a one-line ConfigError naming the largest
+    value given (a bound beyond a float's range), raised where it happens, instead of
+    NumPy's RuntimeWarnings printed before an error about an infinite radius."""
+    try:
+        with np.errstate(over="raise", divide="raise", invalid="raise"):
+            yield
+    except FloatingPointError as exc:
+        design = {k: v for k, v in config.to_dict().items() if k not in TRUTH_SECTIONS}
+        key, value = _largest_value(design)
+        cause = (
+            f"the largest value given is {key} = {value:g}, too large for a float"
+            if abs(value) > HUGE
+            else "the model or the values given make it degenerate (a zero gain or bound?)"
+        )
+        raise ConfigError(
+            f"scheme '{config.scheme}': the design's arithmetic failed ({exc}); {cause}"
+        ) from None
+
+
+def _largest_value(tables: dict, prefix: str = "") -> tuple[str, float]:
+    """(dotted key, value) of the float of largest magnitude in the config's tables."""
+    best = ("", 0.0)
+    for name, value in tables.items():
+        key = f"{prefix}{name}"
+        if isinstance(value, dict):
+            found = _largest_value(value, f"{key}.")
+        elif isinstance(value, list):
+            flat = np.ravel(np.array(value, dtype=object)) if value else []
+            floats = [float(v) for v in flat if isinstance(v, float)]
+            found = (key, max(floats, key=abs)) if floats else best
+        else:
+            found = (key, value) if isinstance(value, float) else best
+        if abs(found[1]) > abs(best[1]):
+            best = found
+    return best
+
+
+def _check_memory(duration: float, rows: int, n: int, m: int) -> None:
+    """Refuse a run whose trace cannot fit in memory, before anything is allocated."""
+    memory = memory_bytes()
+    need = trace_bytes(rows, n, m)
+    if memory is not None and need > MEMORY_SHARE * memory:
+        raise ConfigError(
+            f"sim.duration = {duration:g} s is {rows:.3g} physics samples, a trace of about "
+            f"{need / 1e9:.3g} GB, more than the {MEMORY_SHARE * memory / 1e9:.3g} GB a run may "
+            f"take here ({MEMORY_SHARE:.0%} of {memory / 1e9:.3g} GB of memory); shorten the run"
+        )
 
 
 def _check_x0(config: Config, x0: np.ndarray, x_bounds: np.ndarray, info: ModelInfo) -> None:
@@ -250,4 +351,4 @@ def _plant_changes(config: Config, mj, info: ModelInfo) -> None:
     add_payload(mj, config.plant.payload_mass, info.path)  # manipulator (issue 9); 0: nothing
 
 
-__all__ = ["MAX_SAMPLES", "Path", "build", "input_bounds", "state_bounds"]
+__all__ = ["MAX_SAMPLES", "Path", "build", "input_bounds", "memory_bytes", "state_bounds"]

@@ -1,7 +1,8 @@
 """The run as a video: MuJoCo's offscreen renderer replaying the trace, with the reference.
 
 ``write(folder, stack, result)`` replays the trace's joint positions at ``video.fps`` frames
-per second (30 by default; frame k shows the sample nearest to t = k / fps) through
+per second (30 by default, at most ``config.MAX_FPS``; frame k shows the sample nearest to
+t = k / fps), each frame streamed to the encoder as it is rendered, through
 ``mujoco.Renderer`` and writes ``video.mp4`` (imageio with imageio-ffmpeg, H.264) or
 ``filmstrip.png`` (eight frames side by side, with their times). The reference is drawn as a
 ghost: the same model posed at q_ref(t), added to the scene translucent
@@ -10,8 +11,9 @@ rendered as it is (a payload has no geometry of its own).
 
 ``video.kind``: 'mp4', 'filmstrip', 'none', or 'auto' (default): for a run with an inner loop
 (a manipulator) an MP4 if imageio-ffmpeg is installed, else a filmstrip; nothing otherwise.
-Without an OpenGL context (no display, ``MUJOCO_GL`` unset or unusable) one line on stderr
-says so and nothing is written (``None``): the rest of the run folder does not depend on it.
+Without an OpenGL context (no display, ``MUJOCO_GL`` unset or unusable, or a value MuJoCo
+refuses at import: ``mpcism_mj._mujoco``) one line on stderr says so and nothing is written
+(``None``): the rest of the run folder does not depend on it.
 Offscreen rendering on a headless machine: ``MUJOCO_GL=egl`` (GPU or Mesa) or ``osmesa``.
 
 The rendering runs in a child process (``python -m mpcism_mj.running.video``), given the
@@ -29,11 +31,12 @@ import os
 import subprocess
 import sys
 import tempfile
+from collections.abc import Iterable
 from pathlib import Path
 
-import mujoco
 import numpy as np
 
+from mpcism_mj._mujoco import GL_ERROR, mujoco
 from mpcism_mj.running.loop import Result
 from mpcism_mj.running.stack import Stack
 
@@ -69,6 +72,12 @@ def write(folder: Path, stack: Stack, result: Result) -> Path | None:
     due (``video.kind``), the trace is empty, or no OpenGL context can be made."""
     kind = _kind(stack)
     if kind == "none" or result.samples < 1:
+        return None
+    if GL_ERROR is not None:  # MuJoCo refused MUJOCO_GL at import (mpcism_mj._mujoco)
+        _say(
+            f"MUJOCO_GL={os.environ.get('MUJOCO_GL', '')!r} is unusable ({GL_ERROR}); no video "
+            f"written (MUJOCO_GL=egl or osmesa renders offscreen)"
+        )
         return None
     if kind == "mp4" and not _has_ffmpeg():
         _say("video.kind = 'mp4' needs imageio and imageio-ffmpeg; writing a filmstrip instead")
@@ -111,12 +120,13 @@ def render(folder: Path, stack: Stack, result: Result, kind: str) -> Path:
     times = _frame_times(result, cfg.fps if kind == "mp4" else None)
     renderer = FrameRenderer(stack, cfg.width, cfg.height)
     try:
-        frames = [renderer.frame(result, t) for t in times]
+        # one frame at a time into the encoder: a long run at a high fps is many frames
+        frames = (renderer.frame(result, t) for t in times)
+        if kind == "mp4":
+            return _write_mp4(folder / "video.mp4", frames, cfg.fps)
+        return _write_filmstrip(folder / "filmstrip.png", list(frames), times, stack.config.name)
     finally:
         renderer.close()
-    if kind == "mp4":
-        return _write_mp4(folder / "video.mp4", frames, cfg.fps)
-    return _write_filmstrip(folder / "filmstrip.png", frames, times, stack.config.name)
 
 
 def _child(given: Path, folder: Path, kind: str) -> int:
@@ -226,7 +236,8 @@ def _camera(model: mujoco.MjModel, data: mujoco.MjData) -> mujoco.MjvCamera:
     return camera
 
 
-def _write_mp4(path: Path, frames: list[np.ndarray], fps: float) -> Path:
+def _write_mp4(path: Path, frames: Iterable[np.ndarray], fps: float) -> Path:
+    """H.264 through imageio-ffmpeg's writer, each frame appended as it comes (none kept)."""
     import imageio.v2 as imageio
 
     with imageio.get_writer(
