@@ -29,6 +29,7 @@ SCHEME_SECTIONS = {
     "allocation": "multirate",
     "trigger": "event_triggered",
     "network": "event_triggered",
+    "tube": "tube_mpc",
 }
 ISM_VARIANTS = ("sign", "boundary", "filtered")
 TERMINAL_SETS = ("polytope", "ellipsoid", "none")
@@ -536,6 +537,30 @@ class NetworkConfig:
 
 
 @dataclass(frozen=True)
+class TubeConfig:
+    """Scheme 'tube_mpc' (``mpcism_mj.control.tube``, docs/tube.md): the error's invariant set.
+
+    ``epsilon`` > 0: the accuracy of the outer approximation of the minimal RPI set in the
+    infinity norm [state units] (Rakovic et al. 2005); ``s_max``: the most terms of its
+    Minkowski sum tried. ``Q`` (n, n), ``R`` (m, m): the weights of the tube's LQR gain K in
+    u = v - K (x - z); empty: mpc.Q, mpc.R (K is then the nominal's terminal law).
+    """
+
+    epsilon: float = 1e-4
+    s_max: int = 1000
+    Q: tuple[tuple[float, ...], ...] = ()
+    R: tuple[tuple[float, ...], ...] = ()
+
+    def __post_init__(self) -> None:
+        _positive("tube.epsilon", self.epsilon)
+        if self.s_max < 1:
+            raise ConfigError(f"tube.s_max must be >= 1, got {self.s_max}")
+        for key, matrix in (("tube.Q", self.Q), ("tube.R", self.R)):
+            if matrix and any(len(row) != len(matrix) for row in matrix):
+                raise ConfigError(f"{key} must be a square matrix (list of rows), got {matrix}")
+
+
+@dataclass(frozen=True)
 class Config:
     """A whole controller file, validated. ``name`` is the file's stem, ``source`` its path."""
 
@@ -553,6 +578,7 @@ class Config:
     allocation: AllocationConfig = field(default_factory=AllocationConfig)
     trigger: TriggerConfig = field(default_factory=TriggerConfig)
     network: NetworkConfig = field(default_factory=NetworkConfig)
+    tube: TubeConfig = field(default_factory=TubeConfig)
     inner_loop: InnerLoopConfig = field(default_factory=InnerLoopConfig)  # manipulator
     video: VideoConfig = field(default_factory=VideoConfig)  # manipulator
     name: str = field(default="config", compare=False)

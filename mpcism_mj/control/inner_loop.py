@@ -501,21 +501,22 @@ class InverseDynamicsLoop(Controller):
     def _torque_fields(self, samples: int) -> None:
         """The scheme's input fields in motor units, so that u = u_mpc + u_ism as for any
         plant: u_mpc = M_hat v_MPC + n_hat (the MPC's part with the nominal bias forces),
-        u_ism = M_hat v_ISM, u_ism_bound = |M_hat| U_ism (multirate); the scheme's own values
-        [rad/s^2] move to v_mpc, v_ism, v_ism_bound."""
+        u_ism = M_hat v_ISM, u_ism_bound = |M_hat| U_ism (multirate), u_tube = M_hat v_tube (the
+        tube's feedback); the scheme's own values [rad/s^2] move to v_mpc, v_ism, v_ism_bound,
+        v_tube."""
         tr, law = self.trace, self.law
         x = tr["x"][:samples]
-        for key in ("u_mpc", "u_ism", "u_ism_bound"):
+        for key in ("u_mpc", "u_ism", "u_ism_bound", "u_tube"):
             if key in tr:
                 tr["v" + key[1:]] = tr[key].copy()
         if "u_mpc" in tr:
             tr["u_mpc"][:samples] = law.commands(x, tr["v_mpc"][:samples])
-        for key in ("u_ism", "u_ism_bound"):
+        for key in ("u_ism", "u_ism_bound", "u_tube"):
             if key in tr:
                 values = tr["v" + key[1:]]
                 for i in range(samples):
                     M = law.mass_matrix(x[i, : self.nq])
-                    tr[key][i] = (M if key == "u_ism" else np.abs(M)) @ values[i]
+                    tr[key][i] = (np.abs(M) if key == "u_ism_bound" else M) @ values[i]
 
     def counters(self) -> dict[str, Any]:
         return {

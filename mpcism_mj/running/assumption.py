@@ -134,6 +134,8 @@ def report(stack: Stack, result: Result, metrics: dict[str, Any]) -> dict[str, A
 def _ism_umax(stack: Stack) -> np.ndarray | None:
     """The continuous ISM's U_max per input (m,) when the scheme has one on, else None."""
     cfg = stack.config
+    if cfg.scheme == "tube_mpc":  # no ISM, whatever [ism] says
+        return None
     if cfg.scheme == "multirate" or not cfg.ism.enabled or cfg.inner_loop.outer == "pd":
         return None  # the bounded discrete ISM has its own residual monitor instead
     if _custom(stack):
