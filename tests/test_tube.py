@@ -457,7 +457,7 @@ def test_with_the_mpcs_own_gain_the_arm_has_no_tube():
     with pytest.raises(
         ConfigError,
         match=r"^constraints.x_max: the tube leaves no feasible region: "
-        r"state 2 .*F takes 1.921",
+        r"'shoulder velocity' .*F takes 1.921",
     ):
         build(load_config("arm_tracking", [*TUBE, "sim.duration=0.2"]))
 
@@ -523,7 +523,7 @@ def test_bad_tube_keys_are_refused_in_one_line(overrides, message):
         (["tube.s_max=5"], "tube.s_max: no s <= 5 meets the accuracy"),
         (
             ["constraints.u_max=0.6"],
-            r"constraints.u_max: the tube's feedback K F takes up to 0\.69\d\d of input 0",
+            r"constraints.u_max: the tube's feedback K F takes up to 0\.69\d\d of 'force'",
         ),
     ],
 )

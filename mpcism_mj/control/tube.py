@@ -181,6 +181,7 @@ def design_tube(
     s_max: int = 1000,
     terminal: str = "polytope",
     intersample: bool = True,
+    names: tuple[str, ...] = (),
 ) -> TubeDesign:
     """The tube's design for the nominal A_c (n, n), B_c (n, m) at period T [s].
 
@@ -188,8 +189,9 @@ def design_tube(
     disturbance box; ``K`` (m, n) the tube's gain (None: the LQR gain of Q, R, which is also
     the nominal's terminal law K_f and P its DARE solution). ``intersample``: build on X less
     W + mu (the true constraints hold between the sampling instants), else on X (at the
-    sampling instants only). ``terminal``: 'polytope' or 'none' (tracking). A ConfigError
-    in one line when F leaves no feasible region.
+    sampling instants only). ``terminal``: 'polytope' or 'none' (tracking). ``names``: the
+    states' names then the inputs', for the messages. A ConfigError in one line when F
+    leaves no feasible region.
     """
     A_d, B_d = zoh(A_c, B_c, period)
     P, K_f = dlqr(A_d, B_d, Q, R)
@@ -197,7 +199,10 @@ def design_tube(
     W = np.asarray(W, dtype=float)
     u_bounds = np.asarray(u_bounds, dtype=float)
     x_bounds = np.asarray(x_bounds, dtype=float)
-    n = A_d.shape[0]
+    n, m = B_d.shape
+    names = tuple(names) or tuple(f"state {j}" for j in range(n)) + tuple(
+        f"input {j}" for j in range(m)
+    )
     rpi = minimal_rpi(A_d - B_d @ K, W, epsilon, s_max)
     F = rpi.box
     KF = rpi.gain_support(K)
@@ -205,9 +210,9 @@ def design_tube(
     if np.any(u_nom[:, 0] >= 0) or np.any(u_nom[:, 1] <= 0):
         j = int(np.flatnonzero((u_nom[:, 0] >= 0) | (u_nom[:, 1] <= 0))[0])
         raise ConfigError(
-            f"constraints.u_max: the tube's feedback K F takes up to {KF[j]:.4g} of input {j} "
-            f"(bound {min(-u_bounds[j, 0], u_bounds[j, 1]):g}): no input is left for the "
-            f"nominal (tube F box {np.round(F, 4).tolist()}); change tube.Q / tube.R"
+            f"constraints.u_max: the tube's feedback K F takes up to {KF[j]:.4g} of "
+            f"'{names[n + j]}' (bound {min(-u_bounds[j, 0], u_bounds[j, 1]):g}): no input is left "
+            f"for the nominal (tube F box {np.round(F, 4).tolist()}); change tube.Q / tube.R"
         )
     x_max = np.max(np.abs(x_bounds), axis=1)
     u_bar = np.max(np.abs(u_bounds), axis=1)
@@ -218,7 +223,7 @@ def design_tube(
     if np.any(lo >= 0) or np.any(hi <= 0):
         j = int(np.flatnonzero((lo >= 0) | (hi <= 0))[0])
         raise ConfigError(
-            f"constraints.x_max: the tube leaves no feasible region: state {j} has the box "
+            f"constraints.x_max: the tube leaves no feasible region: '{names[j]}' has the box "
             f"[{x_bounds[j, 0]:g}, {x_bounds[j, 1]:g}], the error set F takes {F[j]:.4g} and the "
             f"intersample margin {shrink[j]:.4g} of it (tube F box {np.round(F, 4).tolist()}); "
             f"another tube gain (tube.Q, tube.R) changes F"

@@ -192,6 +192,7 @@ def build_tube_mpc(config: Config, parts: Parts) -> TubeController:
         s_max=config.tube.s_max,
         terminal=config.mpc.terminal,
         intersample=config.mpc.intersample,
+        names=parts.info.state_names + parts.info.input_names,
     )
     mpc = LinearMPC(tube.mpc, config.mpc.solver, reference=not parts.reference.is_zero)
     return TubeController(mpc, tube, parts)
