@@ -8,8 +8,9 @@
 3. A 10 s rollout of the full stack against a bare loop of the same number of ``mj_step``
    calls on the same model, interleaved, as a ratio.
 4. The same ratio for every cart controller file (``cart_event_triggered`` with the trigger
-   on and off), all cases interleaved within each repeat (in a rotating order), each
-   rollout followed by its bare loop: the median and the minimum of the per-repeat ratios.
+   on and off; ``cart_tube_mpc``, the tube MPC baseline), all cases interleaved within each
+   repeat (in a rotating order), each rollout followed by its bare loop: the median and the
+   minimum of the per-repeat ratios.
 5. The same for the multi-input plant (``models/two_carts.xml``, 2 inputs, 4 states), in the
    same interleaved repeats as 4; reported, no target.
 6. The whole process of ``mpcism-mj run cart_ism_mpc --quiet --out <tmp>``: the CLI's wall
@@ -61,11 +62,13 @@ CART_CASES = (
     ("cart_multirate_friction", ()),
     ("cart_event_triggered", ()),
     ("cart_event_triggered", ("trigger.enabled=false",)),
+    ("cart_tube_mpc", ()),  # the tube MPC baseline without ISM (SPEC 6: <= 3x, docs/tube.md)
 )
 MULTI_INPUT_CASES = (
     ("two_carts_ism_mpc", ()),
     ("two_carts_multirate", ()),
     ("two_carts_event_triggered", ()),
+    ("two_carts_ism_mpc", ("scheme='tube_mpc'",)),
 )
 ROLLOUT_TARGET = 3.0  # SPEC 6: loop <= 3x the bare mj_step loop
 PROCESS_CONFIG = "cart_ism_mpc"
