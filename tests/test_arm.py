@@ -463,7 +463,7 @@ def test_compare_runs_the_manipulator_stacks(tmp_path):
     text = table(rows)
     assert "| computed-torque PD |" in text and "tracking RMS [mrad]" in text
     paths = write(rows, tmp_path / "cmp", "mpcism-mj compare arm_tracking")
-    data = json.loads(paths[1].read_text())
+    data = json.loads(paths[1].read_text())["variants"]
     assert data["ID + MPC/ISM"]["torque_saturation_steps"] == 0
     assert data["ID + event-triggered MPC/ISM"]["n_up"] < data["ID + MPC/ISM"]["n_up"]
     assert data["computed-torque PD"]["n_mpc_solves"] is None

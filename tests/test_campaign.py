@@ -123,7 +123,7 @@ def test_local_campaign_writes_the_table_summary_and_provenance(local):
     assert {"numpy", "scipy", "mujoco", "pinocchio", "casadi", "python", "platform"} <= set(
         versions
     )
-    assert "git" in meta and "seed_rule" in meta
+    assert "git" in meta["provenance"] and "seed_rule" in meta
     text = (local / "summary.md").read_text()
     assert "8 runs." in text and "| constraint_violated | 0 |" in text
     assert "## The 5 worst runs by min_state_margin" in text and "| p0 | p50 | p90 | p99 |" in text
