@@ -131,9 +131,12 @@ def test_solve_refuses_a_start_outside_the_intersample_box(arm):
             assert _outside(mpc, y)
             y[j] = allowed  # inside the 1e-9 allowance
             assert not _outside(mpc, y)
-    y = x.copy()
-    y[0] = np.nan  # as before: NaN compares false, so the box lets it through to the solver
-    assert not _outside(mpc, y)
+    for j in range(x.size):  # NaN compares false both ways: the box must still refuse it
+        for bad in (np.nan, np.inf, -np.inf):
+            y = x.copy()
+            y[j] = bad
+            with pytest.raises(SolverError, match="x0 is not finite"):
+                mpc.solve(y)
 
 
 def test_inverse_dynamics_in_floats_is_the_numpy_path(arm):

@@ -174,3 +174,23 @@ def test_the_monitor_checks_a_box_bound_per_component():
     assert out["mpc_residual_periods_above"] == 1 and out["mpc_residual_periods"] == 2
     assert out["mpc_residual_worst_ratio"] == pytest.approx(2.0)
     assert out["mpc_residual_max"] == pytest.approx(np.hypot(5e-4, 0.04))
+
+
+@pytest.mark.parametrize(
+    "extra", [[], ["mpc.intersample=false"], ["mpc.design='nominal'"], ["mpc.tighten=false"]]
+)
+def test_a_non_finite_start_is_refused_before_the_solver(extra, capfd):
+    # With the intersample box (the default) NaN passed the x0 check (it compares false) and
+    # without it nothing checked x0: CasADi then refused the ill-posed bounds, after printing
+    # the whole problem to stdout. Now every design refuses it at once, with its reason.
+    from mpcism_mj import build, load_config
+    from mpcism_mj.errors import SolverError
+
+    mpc = build(load_config("cart_ism_mpc", ["sim.duration=0.2", *extra])).controller
+    mpc = mpc.supervisor.mpc
+    capfd.readouterr()
+    for x in ([np.nan, 0.0], [0.0, np.nan], [np.inf, 0.0], [0.0, -np.inf]):
+        with pytest.raises(SolverError, match=r"infeasible \(x0 is not finite"):
+            mpc.solve(np.array(x))
+    assert capfd.readouterr().out == ""  # refused before CasADi saw it
+    mpc.solve(np.array([0.1, -0.1]))  # and a finite start still solves

@@ -22,6 +22,7 @@ inputs of the same build (do-mpc's time-varying parameters): no rebuild per step
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import sys
 import time
@@ -517,15 +518,19 @@ class LinearMPC:
 
     def solve(self, x0: np.ndarray, first_period: float | None = None) -> MPCSolution:
         """Solve the FHOCP from x0 (n,); the first step spans ``first_period`` [s] (default
-        T). Raises SolverError when the solver fails or the problem is infeasible.
+        T). Raises SolverError when the solver fails or the problem is infeasible, and
+        for a non-finite x0 (a NaN start is no feasible start: it would otherwise reach the
+        solver, whose answer to NaN bounds depends on the backend).
         """
         d = self.design
+        x = np.asarray(x0).tolist()
+        if not all(map(math.isfinite, x)):
+            raise SolverError(f"{self.solver_name}: infeasible (x0 is not finite: {x})")
         if self._x0_box is not None:
             # x0 in X' (up to 1e-9), in floats: n comparisons cost less than four array calls
             low, high = self._x0_limits
-            x = np.asarray(x0).tolist()
             for j in range(self.n):
-                if x[j] < low[j] or x[j] > high[j]:
+                if not low[j] <= x[j] <= high[j]:
                     raise SolverError(
                         f"{self.solver_name}: infeasible (x0 outside X less the intersample "
                         f"margin {d.x_margin.max():.3g})"
