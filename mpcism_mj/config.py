@@ -218,8 +218,9 @@ class DisturbanceConfig:
     one per channel. Adversarial kinds, at the declared bounds matched_amplitude and
     unmatched_bound (``docs/guarantees.md``): 'constant_sign' (both constant, sign
     ``sign``), 'aligned' (w_m with the velocity, w_u outward from the origin), 'switching'
-    (bang-bang every ``switch_period`` [s]), 'worst_margin' (both push the state with the
-    smallest constraint margin towards its bound).
+    (bang-bang every ``switch_period`` [s], first with ``sign``), 'worst_margin' (both push
+    the state with the smallest constraint margin towards its bound). A kind that does not
+    read ``sign`` refuses sign = -1 when the disturbances are built.
     """
 
     kind: str = "paper"

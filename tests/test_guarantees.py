@@ -20,6 +20,7 @@ from mpcism_mj import ConfigError, build, load_config, run
 from mpcism_mj.errors import SolverError
 
 KINDS = ("constant_sign", "aligned", "switching", "worst_margin")
+SIGNS = {"constant_sign": (1, -1), "aligned": (1,), "switching": (1, -1), "worst_margin": (1,)}
 FILES = {
     "cart_ism_mpc": "cart", "cart_multirate": "cart", "cart_event_triggered": "cart",
     "two_carts_ism_mpc": "two", "two_carts_multirate": "two", "two_carts_event_triggered": "two",
@@ -117,7 +118,9 @@ def plan(names, starts_per_file: int, duration: float, seed: int = 0):
         if (_scheme(name), kind) in REFUSED:
             continue
         starts = feasible_starts(name, kind, starts_per_file, seed, duration)
-        for sign, x0 in itertools.product((1, -1), starts):
+        # aligned and worst_margin choose their directions from the state: one sign (the
+        # package refuses -1 for them, test_a_sign_is_refused_where_it_has_no_effect)
+        for sign, x0 in itertools.product(SIGNS[kind], starts):
             jobs.append((name, kind, sign, x0, duration))
     return jobs
 
@@ -137,6 +140,17 @@ def test_guarantee_on_a_coarse_grid(name):
 def test_the_multirate_design_refuses_what_it_cannot_guarantee(name, kind):
     with pytest.raises(ConfigError, match="no robust terminal set"):
         build(load_config(name, [f"disturbance.kind='{kind}'", *AMPLITUDE[FILES[name]]]))
+
+
+@pytest.mark.parametrize("kind", ["aligned", "worst_margin", "paper", "friction", "constant"])
+def test_a_sign_is_refused_where_it_has_no_effect(kind):
+    # the state-driven kinds ran twice with both signs, the same run each time
+    with pytest.raises(ConfigError, match=rf"disturbance.sign = -1 has no effect on .*'{kind}'"):
+        build(load_config("cart_ism_mpc", [f"disturbance.kind='{kind}'", "disturbance.sign=-1"]))
+    for signed in ("constant_sign", "switching"):  # where it sets the first direction
+        overrides = [f"disturbance.kind='{signed}'", "disturbance.sign=-1"]
+        stack = build(load_config("cart_ism_mpc", overrides))
+        assert stack.plant.disturbances.items[0].sign == -1.0
 
 
 def test_the_paper_example_is_reported_as_not_dominated():
@@ -160,7 +174,7 @@ def test_guarantee_on_the_full_grid():
 @pytest.mark.slow
 def test_guarantee_on_the_arm_full_grid():
     # 200 feasible starts for the by-construction case (regulation, robust terminal set), 40
-    # for each tracking file, every adversarial kind and both signs, 2 s each.
+    # for each tracking file, every adversarial kind (both signs of the signed ones), 2 s each.
     rows_plan = plan(["arm_regulation"], starts_per_file=200, duration=2.0)
     rows_plan += plan(["arm_tracking", "arm_event_triggered"], starts_per_file=40, duration=2.0,
                       seed=1)  # fmt: skip

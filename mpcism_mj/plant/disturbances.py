@@ -102,6 +102,8 @@ class Disturbance:
 
     name = "custom"
     plant: Plant
+    #: whether the kind reads ``disturbance.sign`` (a kind that does not refuses sign = -1)
+    uses_sign = False
 
     def bind(self, plant: Plant) -> None:
         self.plant = plant
@@ -363,6 +365,7 @@ class ConstantSign(_Adversary):
     """w_m = sign W and w_u = sign w_bar_u, constant (``disturbance.sign`` = +1 or -1)."""
 
     name = "constant_sign"
+    uses_sign = True
 
     def bounds(self) -> Bounds:
         return Bounds(self.W.copy(), self.w_u.copy(), np.zeros_like(self.W), kind="constant")
@@ -389,6 +392,7 @@ class Switching(_Adversary):
     ``disturbance.switch_period`` [s] (starting with ``disturbance.sign``)."""
 
     name = "switching"
+    uses_sign = True
 
     def bounds(self) -> Bounds:
         # constant between reversals, which are switch_period apart
@@ -455,6 +459,12 @@ class DisturbanceSet:
 def from_section(section: Any, extra: list[Disturbance] | None = None) -> DisturbanceSet:
     """The disturbances a ``[disturbance]`` section describes, plus ``extra`` (a user's)."""
     cls = DISTURBANCES.get(section.kind)
+    if getattr(section, "sign", 1.0) != 1.0 and not getattr(cls, "uses_sign", False):
+        signed = [k for k in DISTURBANCES.names() if getattr(DISTURBANCES.get(k), "uses_sign", 0)]
+        raise ConfigError(
+            f"disturbance.sign = {section.sign:g} has no effect on disturbance.kind = "
+            f"'{section.kind}' (its directions are its own); it applies to {signed}"
+        )
     items: list[Disturbance] = [cls(section)]
     if section.kind != "none" and not issubclass(cls, _Adversary):  # adversaries set w_u
         items.append(UnmatchedNoise(section.unmatched_bound))
