@@ -1,9 +1,13 @@
-"""The continuous ISM's two paths for m >= 2 give the same u_ISM and Sigma.
+"""The continuous ISM's float paths and its NumPy path give the same u_ISM and Sigma.
 
-Decoupled channels (G B diagonal) run in Python floats, one channel at a time; any other
-G B runs the general NumPy path. With T an invertible, non-diagonal (m, m), the sliding rows
-T G give Sigma' = T Sigma and the same (G B)^-1 Sigma, hence the same u_ISM: the general
-path on T G is compared with the float path on G over random states.
+Decoupled channels (G B diagonal) run in Python floats, one channel at a time, and so does
+one input; any other G B runs the general NumPy path. Two checks, live on random inputs:
+
+* on the same G, the float path against the NumPy path with the float path's flag off, bit
+  for bit (``test_continuous_ism_float_paths_are_the_numpy_path``);
+* with T an invertible, non-diagonal (m, m), the sliding rows T G give Sigma' = T Sigma and
+  the same (G B)^-1 Sigma, hence the same u_ISM: the general path on T G against the float
+  path on G, to round-off.
 """
 
 import numpy as np
@@ -63,18 +67,36 @@ def test_float_path_matches_the_general_path(m, variant):
     np.testing.assert_allclose(fast.phi_now, phi_back, rtol=0, atol=RTOL * scale)
 
 
-@pytest.mark.parametrize("m", [2, 3])
-def test_update_floats_is_update(m):
-    """The float entry point and the array one are the same law, bit for bit."""
-    rng = np.random.default_rng(m)
+@pytest.mark.parametrize("variant", ["sign", "boundary", "filtered"])
+@pytest.mark.parametrize("m", [1, 2, 3])
+def test_continuous_ism_float_paths_are_the_numpy_path(m, variant):
+    """The same G on both: one instance runs its float path (``update_float`` for one input,
+    ``update_floats`` for decoupled channels), its twin has the flag off and runs the NumPy
+    code. Bit for bit: with G B diagonal the NumPy products only add exact zeros to the float
+    path's one-term products (the module's claim)."""
+    rng = np.random.default_rng(300 + 10 * m + len(variant))
     A, B, G = _decoupled_case(m, rng)
-    a = ContinuousISM(A, B, G, np.full(m, 2.0), PERIOD, "filtered")
-    b = ContinuousISM(A, B, G, np.full(m, 2.0), PERIOD, "filtered")
-    x0 = rng.normal(size=2 * m)
-    a.reset(x0)
-    b.reset(x0)
-    for _ in range(50):
-        x, u_mpc = rng.normal(size=2 * m), rng.normal(size=m)
-        u = a.update_floats(x, u_mpc.tolist())
-        assert u == b.update(x, u_mpc).tolist()
-        assert a.last_sigmas == b.sigma.tolist()
+    Umax = rng.uniform(1.0, 5.0, m)
+    options = dict(period=1e-3, variant=variant, delta=0.05, filter_tau=0.005)
+    fast, general = ContinuousISM(A, B, G, Umax, **options), ContinuousISM(A, B, G, Umax, **options)
+    general._scalar = general._decoupled = False
+    assert fast._scalar or fast.decoupled  # the float path is the one under test
+    x = rng.normal(scale=0.5, size=2 * m)
+    fast.reset(x)
+    general.reset(x)
+    a, b = [], []
+    for k in range(500):
+        x = x + 0.01 * rng.normal(size=2 * m)
+        u_mpc = rng.normal(size=m)
+        if k % 37 == 0:
+            fast.realign(x)
+            general.realign(x)
+        if m == 1:  # the scalar entry point, as the schemes' fast loops call it
+            a.append([fast.update_float(x, float(u_mpc[0])), fast.last_sigma])
+        else:
+            a.append([*fast.update_floats(x, u_mpc.tolist()), *fast.last_sigmas])
+        b.append([*general.update(x, u_mpc), *general.sigma])
+        a[-1] += fast.phi_now.tolist()
+        b[-1] += general.phi_now.tolist()
+    np.testing.assert_array_equal(a, b)
+    assert len({row[0] for row in a}) >= 2  # the law did act, both ways
