@@ -100,16 +100,29 @@ def one_run(args: tuple[str, str, int, list[float], float]) -> dict:
     return {"run": (name, kind, sign, x0), **{k: m.get(k) for k in keys}}
 
 
+# Counts that must be 0 for the guarantee to hold (besides status "ok" and a ratio <= 1).
+BREAKS = (
+    "state_violation_steps",
+    "max_input_violation",
+    "mpc_fallbacks",
+    "mpc_residual_periods_above",
+    "allocation_retries",
+    "torque_saturation_steps",
+)
+
+
+def broken(row: dict) -> list[str]:
+    """What in one run breaks the guarantee (empty: it held)."""
+    out = [f"status {row['status']}"] if row["status"] != "ok" else []
+    out += [f"{key} {row[key]}" for key in BREAKS if row.get(key)]
+    if row["mpc_residual_worst_ratio"] > 1.0:
+        out.append(f"mpc_residual_worst_ratio {row['mpc_residual_worst_ratio']:.3f}")
+    return out
+
+
 def check(rows: list[dict]) -> None:
-    bad = [
-        r for r in rows
-        if r["status"] != "ok" or r["state_violation_steps"] or r["max_input_violation"]
-        or r["mpc_fallbacks"] or r["mpc_residual_periods_above"] or r.get("allocation_retries")
-        or r.get("torque_saturation_steps")
-    ]  # fmt: skip
+    bad = [(r["run"], broken(r)) for r in rows if broken(r)]
     assert not bad, f"{len(bad)} of {len(rows)} runs broke the guarantee, e.g. {bad[:3]}"
-    worst = max(r["mpc_residual_worst_ratio"] for r in rows)
-    assert worst <= 1.0, worst
 
 
 def plan(names, starts_per_file: int, duration: float, seed: int = 0):
