@@ -71,8 +71,9 @@ def test_custom_disturbance_example_ism_rejects_the_pulse(capsys):
     # 1317x over seeds 0..4; without the ISM it is W_m sin(x2)'s drift, before t = 4 s).
     assert on["max_dev_nominal"] < 0.005
     assert off["max_dev_nominal"] > 200 * on["max_dev_nominal"]
-    # With the ISM the pulse leaves x_RMS unchanged (measured 0.700940 both, to 1e-6).
-    assert on["x_rms"] == pytest.approx(out["ism_on_no_pulse"]["x_rms"], abs=1e-4)
+    # With the ISM the pulse leaves x_RMS unchanged (measured 0.7009399 and 0.7009396: 2.8e-7
+    # apart); asserted within 3e-6, ten times that.
+    assert on["x_rms"] == pytest.approx(out["ism_on_no_pulse"]["x_rms"], abs=3e-6)
 
 
 def test_custom_controller_example(capsys):

@@ -16,7 +16,16 @@ def test_paper_run_holds_constraints_and_counts_51_updates():
     assert m["mpc_fallbacks"] == 0
     assert m["n_up"] == 51 == m["n_mpc_solves"]  # t = 0, 0.2, ..., 10 inclusive
     assert len(result.trace["t"]) == 20001
-    assert m["x_rms"] > 0 and m["sigma_rms"] < 1e-2
+    # x_RMS as Sec. 7 defines it, recomputed from the trace (sample 0 excluded)
+    x, x_nom = result.trace["x"], result.trace["x_nom"]
+    assert m["x_rms"] == pytest.approx(np.sqrt(np.mean(np.sum(x[1:] ** 2, axis=1))), rel=1e-12)
+    # The ISM holds the plant on the nominal it enforces (restarted at every MPC instant):
+    # measured x_RMS 0.700930 against the nominal's 0.700833 (0.014 %), |x - x_nom| <= 1.09 mm,
+    # Sigma_RMS 3.4e-4; asserted with a margin of about 2x on each, 7x on x_RMS.
+    x_nom_rms = np.sqrt(np.mean(np.sum(x_nom[1:] ** 2, axis=1)))
+    assert m["x_rms"] == pytest.approx(x_nom_rms, rel=1e-3)
+    assert m["max_dev_nominal"] < 2e-3
+    assert m["sigma_rms"] < 7e-4
 
 
 @pytest.mark.slow  # the seeded regression campaigns (tests/test_regression.py) cover it
@@ -77,4 +86,6 @@ def test_residual_monitor_holds_on_the_paper_run_and_flags_a_slow_ism():
 def test_without_ism_gamma_covers_the_matched_disturbance_and_is_not_loose():
     _, _, m = run("cart_ism_mpc", ["ism.enabled=false"])
     assert m["mpc_residual_periods_above"] == 0
-    assert 0.5 < m["mpc_residual_worst_ratio"] <= 1.0
+    # measured 0.9731 on seeds 0 to 5 (0.9731 to 0.9732): W through B is nearly one direction
+    # over T, so the open-loop bound is attained to 3 %; 0.95 keeps a margin below that
+    assert 0.95 < m["mpc_residual_worst_ratio"] <= 1.0

@@ -100,8 +100,13 @@ def test_c_b_d_singular_is_a_config_error(cart_nominal):
         )  # C orthogonal to B_d
 
 
-def test_same_seed_same_multirate_trace():
+def test_same_seed_same_multirate_trace_and_another_seed_another():
     _, a, _ = run("cart_multirate", ["sim.seed=4"])
     _, b, _ = run("cart_multirate", ["sim.seed=4"])
+    _, c, _ = run("cart_multirate", ["sim.seed=5"])
     for key in ("x", "u", "u_ism", "sigma", "residual", "u_ism_bound"):
         np.testing.assert_array_equal(a.trace[key], b.trace[key])
+    # the other way: the seed does reach the run (the unmatched draws), so a trace that
+    # ignored it would fail here
+    for key in ("x", "u", "u_ism", "sigma", "residual"):
+        assert not np.array_equal(a.trace[key], c.trace[key]), key

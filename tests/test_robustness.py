@@ -5,7 +5,7 @@ import os
 
 import numpy as np
 import pytest
-import scipy.linalg
+from threadpoolctl import threadpool_limits
 
 from mpcism_mj import config as config_mod
 from mpcism_mj import run
@@ -40,17 +40,38 @@ def test_no_tightening_wins_over_an_explicit_gamma_in_every_scheme(scheme_file):
     np.testing.assert_allclose(m["tightening_radii"][1], 0.05)
 
 
-def test_residual_bound_covers_every_corner_of_a_box_of_rates(cart_nominal):
-    # |w_j| <= r_j for two channels at once: the worst constant w is a corner of the box.
+@pytest.fixture
+def one_blas_thread():
+    """Small matrices: BLAS threads only cost (SPEC 6: an expm of a 2 x 2 in 8 ms with them,
+    15 us without), as in a run's build."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
+
+
+@pytest.mark.usefixtures("one_blas_thread")
+def test_residual_bound_covers_every_disturbance_in_a_box_of_rates(cart_nominal):
+    """|w_j| <= r_j on two channels at once, any time variation: the worst effect over T is
+    found by linear programmes over w held on each physics step (tests/worst_case.py), a
+    method other than the bound's sum of column-norm integrals."""
+    from tests.worst_case import effect_matrix, van_loan, worst_norm
+
+    A, T, dt = cart_nominal.A, 0.2, 5e-4
     rates = np.array([1.0, 1.0])
-    bound = residual_bound(cart_nominal.A, rates, 0.2)
-    s = np.linspace(0.0, 0.2, 2001)
-    effects = [scipy.linalg.expm(cart_nominal.A * si) for si in s]
-    for w in ([1, 1], [1, -1], [-1, 1], [-1, -1]):
-        moved = np.trapezoid(np.array([E @ np.array(w, float) for E in effects]), s, axis=0)
-        assert np.linalg.norm(moved) <= bound
-    assert bound < 2.0 * max(np.linalg.norm(np.trapezoid(np.array(effects), s, axis=0) @ w)
-                             for w in (np.array([1.0, 1.0]), np.array([1.0, -1.0])))  # fmt: skip
+    bound = residual_bound(A, rates, T)
+    worst = worst_norm(effect_matrix(A, np.eye(2), dt, round(T / dt)), np.ones(800)).value
+    effects = van_loan(A, np.eye(2), T)[1]  # int_0^T e^{A s} ds: the constant corners' effect
+    corner = max(np.linalg.norm(effects @ w) for w in ([1.0, 1.0], [1.0, -1.0]))
+    assert corner == pytest.approx(worst, rel=1e-6)  # the programme found a constant corner
+    assert worst <= bound
+    # Measured 1.365: the two channels' effects are bounded apart and added, their worst
+    # directions differ. A sum looser than that is a wrong formula, not a safe one.
+    assert bound <= 1.40 * worst
+    for j in range(2):  # one channel: exact up to the rotation of e^{A s} e_j (measured 0.998)
+        one = np.zeros(2)
+        one[j] = 1.0
+        column = effect_matrix(A, np.eye(2)[:, [j]], dt, round(T / dt))
+        alone = worst_norm(column, np.ones(400)).value
+        assert 0.99 * residual_bound(A, one, T) <= alone <= residual_bound(A, one, T)
 
 
 def test_a_diverging_plant_is_reported_and_stops_before_mujocos_reset(tmp_path, capsys):

@@ -119,9 +119,10 @@ def test_the_mpc_tracks_a_setpoint_against_the_spring():
     tr = result.trace
     tail = tr["t"] >= 8.0
     np.testing.assert_array_equal(tr["x_ref"][0], [1.0, 0.0])
-    # measured: |x1 - 1| <= 0.003 after 8 s; the spring needs 0.33 N held, no offset is left
-    assert np.abs(tr["x"][tail, 0] - 1.0).max() < 0.01
-    assert np.median(tr["u_mpc"][tail, 0]) == pytest.approx(0.33, abs=0.02)
+    # measured: |x1 - 1| <= 0.0015 after 8 s; asserted 0.003 (2x). The spring needs k0 x1 =
+    # 0.33 N held: measured median u_MPC 0.3303 N, asserted within 2 mN (7x its offset)
+    assert np.abs(tr["x"][tail, 0] - 1.0).max() < 0.003
+    assert np.median(tr["u_mpc"][tail, 0]) == pytest.approx(0.33, abs=0.002)
 
 
 def test_the_mpc_tracks_a_sinusoid_with_the_constraints_held():
