@@ -3,13 +3,22 @@ the residual-bound formula, the residual monitor, and every documented bad input
 
 import numpy as np
 import pytest
+import scipy.linalg
+from threadpoolctl import threadpool_limits
 
 from mpcism_mj import config, run
 from mpcism_mj.cli import main
-from mpcism_mj.control.mpc import tightening_radii
+from mpcism_mj.nominal.linear import zoh
 from mpcism_mj.running.build import build
 
 THRESHOLD = ["allocation.rule='threshold'"]  # the table's |x| rule (the one before issue 8)
+
+
+@pytest.fixture
+def one_blas_thread():
+    """Small matrices: BLAS threads only cost (SPEC 6), as in a run's build."""
+    with threadpool_limits(limits=1, user_api="blas"):
+        yield
 
 
 @pytest.fixture(scope="module")
@@ -29,14 +38,33 @@ def test_each_level_has_its_input_bound_and_the_radii_of_its_gamma(paper_stack):
     levels = paper_stack.controller.mpc.levels
     residual_gamma = [lv.gamma for lv in levels]
     for lv in levels:
-        assert lv.design.u_bounds[0, 1] == pytest.approx(2.0 - lv.U_ism[0])
-        np.testing.assert_allclose(
-            lv.design.radii, tightening_radii(lv.gamma, lv.design.lipschitz, 3)
-        )
+        d = lv.design
+        assert d.u_bounds[0, 1] == pytest.approx(2.0 - lv.U_ism[0])
+        # (27) from its definition, not through tightening_radii: L the largest singular value
+        # of A_d (from the eigenvalues of A_d' A_d), r_k = gamma sum_{i<k} L^i
+        L = float(np.sqrt(np.linalg.eigvalsh(d.A_d.T @ d.A_d).max()))
+        radii = [lv.gamma * sum(L**i for i in range(k)) for k in range(d.horizon + 1)]
+        np.testing.assert_allclose(d.radii, radii, rtol=1e-12)
+        # and what they are for: a residual |e_i| <= gamma at each of k periods moves the
+        # prediction by |sum_i A_d^i e_i|; its worst case (a direction search) is within r_k
+        for k in range(1, d.horizon + 1):
+            maps = np.hstack([np.linalg.matrix_power(d.A_d, i) for i in range(k)])
+            assert _worst_ball(maps, d.A_d.shape[0], lv.gamma) <= d.radii[k] * (1 + 1e-12)
     # less ISM authority below W = 1 N leaves matched force unrejected: gamma grows
     assert residual_gamma[0] == residual_gamma[1] < residual_gamma[2]
 
 
+def _worst_ball(maps: np.ndarray, n: int, radius: float) -> float:
+    """max |sum_i M_i e_i| over |e_i| <= radius (Euclidean), maps = [M_0, M_1, ...] (n, k n):
+    max over unit d of radius sum_i |M_i' d|, swept over the circle (n = 2)."""
+    theta = np.linspace(0.0, 2 * np.pi, 20001)
+    D = np.column_stack([np.cos(theta), np.sin(theta)])
+    blocks = maps.reshape(n, -1, n).transpose(1, 0, 2)  # (k, n, n)
+    values = sum(np.linalg.norm(D @ M, axis=1) for M in blocks)
+    return radius * float(values.max())
+
+
+@pytest.mark.usefixtures("one_blas_thread")
 def test_residual_bound_formula_on_the_cart(paper_stack):
     from mpcism_mj.control.allocation import derived_delta, residual_design
 
@@ -55,11 +83,38 @@ def test_residual_bound_formula_on_the_cart(paper_stack):
         )  # fmt: skip
 
     rb = design()
-    # U_ism >= W: only the estimate error and the unmatched part remain
-    assert rb.gamma(1.0) == rb.gamma(1.7) == pytest.approx(rb.growth * rb.rho_bar)
-    # each newton below W adds the open-loop effect of a unit force over T
-    assert rb.gamma(0.5) - rb.gamma(1.0) == pytest.approx(0.5 * rb.g_T)
-    assert 19.0 < rb.growth < 21.0  # ~ M: errors along ker C add up over the 20 steps
+    # U_ism >= W: only the estimate error and the unmatched part remain, whatever U_ism
+    assert rb.gamma(1.0) == rb.gamma(1.7)
+    # ... a per-step residual |rho_t| <= rho_bar amplified over the 20 ISM steps of a period:
+    # rho_bar from the formula of docs/multirate.md written out here, the amplification's
+    # worst case by a direction search over e = sum_j (Pi A_d)^j rho_j (growth bounds it)
+    A_d, B_d = zoh(nominal.A, nominal.B0, 0.01)
+    C = np.array([[0.0, 1.0]])
+    P_B = B_d @ C / float((C @ B_d)[0, 0])
+    Pi = np.eye(2) - P_B
+    s = np.linspace(0.0, 0.01, 2001)  # e^{A s} by powers of one step's map: one expm
+    step, column, E = scipy.linalg.expm(nominal.A * s[1]), [], np.eye(2)
+    for _ in s:
+        column.append(np.linalg.norm(E[:, 0]))
+        E = step @ E
+    gamma_u = 0.02 * np.trapezoid(column, s)  # |w_u| <= 0.02 on x1, over one ISM step
+    v = np.abs(nominal.A) @ x_max + np.abs(nominal.B0[:, 0]) * (2.0 + 1.0)
+    e_int = 0.5 * 0.01 * dt * np.linalg.norm(np.abs(nominal.A) @ v)
+    delta_d = np.linalg.norm(B_d) * delta_m + 2 * (gamma_u + e_int)
+    rho_bar = np.linalg.norm(Pi, 2) * (gamma_u + e_int) + np.linalg.norm(P_B, 2) * delta_d
+    assert rb.rho_bar == pytest.approx(rho_bar, rel=1e-6)
+    maps = np.hstack([np.linalg.matrix_power(Pi @ A_d, j) for j in range(20)])
+    worst = _worst_ball(maps, 2, 1.0)
+    assert worst <= rb.growth and rb.gamma(1.0) == pytest.approx(rb.growth * rho_bar, rel=1e-6)
+    assert worst >= 0.99 * rb.growth  # measured 1.000: the errors along ker C add up
+    assert 19.0 < rb.growth < 21.0  # ~ M
+    # each newton below W adds the effect of a unit force over T: its worst case over any
+    # time variation, by linear programmes on the physics steps (tests/worst_case.py)
+    from tests.worst_case import effect_matrix, worst_norm
+
+    unit = worst_norm(effect_matrix(nominal.A, nominal.B0, dt, 400), np.ones(400)).value
+    increment = rb.gamma(0.5) - rb.gamma(1.0)
+    assert 0.5 * unit <= increment <= 0.5 * unit / 0.99  # measured 0.998 of the increment
     # a zero-authority ISM is never credited with more than no ISM at all
     assert rb.gamma(0.0) >= design(ism=False).gamma(0.0)
     # and the full-authority design is far below the no-ISM one (what the ISM buys the MPC)
@@ -77,9 +132,10 @@ def test_allocation_keeps_u_within_u_bar_and_the_mpc_feasible_on_the_paper_scena
     assert m["mpc_fallbacks"] == 0 and m["allocation_retries"] == 0
     assert m["max_state_violation"] == 0.0 and m["max_input_violation"] == 0.0
     assert set(np.unique(bound)) == {0.5, 1.2, 1.5}  # all three levels were used
-    # the residual bound the MPC was tightened with holds, and is not vacuous
+    # the residual bound the MPC was tightened with holds, and is not vacuous: measured 0.789
+    # on seeds 0 to 2 (the clipped level's g_T (W - U_ism), docs/multirate.md); 0.7 below that
     assert m["mpc_residual_periods_above"] == 0
-    assert 0.3 < m["mpc_residual_worst_ratio"] <= 1.0
+    assert 0.7 < m["mpc_residual_worst_ratio"] <= 1.0
     assert m["residual_steps_above"] == 0
 
 

@@ -230,12 +230,37 @@ def test_the_intersample_margin_bounds_the_excursion_under_the_hold(name):
     worst = _gaps(d.A_c, d.B_c, d.period, points[:, :n] * x_max, points[:, n:] * u_bar)
     assert np.all(worst <= mu), (worst, mu)
     assert np.all(worst >= 0.98 * mu), (worst, mu)  # tight: not a loose bound
-    # The design is built on X less gamma + mu; x_0 itself must lie there.
-    assert np.allclose(d.x_margin, d.gamma + mu)
-    lo, hi = d.x_box(0)
-    assert np.allclose(hi, d.x_bounds[:, 1] - d.x_margin)
-    with pytest.raises(SolverError, match="intersample"):
-        stack.controller.supervisor.mpc.solve(hi + 1e-3 * (hi - lo))
+    # The design is built on X less gamma + mu and x_0 itself must lie there. Where the solve
+    # starts refusing x_0 as outside that box is found by bisection along each axis (not read
+    # from the design): it is the true bound less gamma and the simulated excursion, to within
+    # the 2 % the excursion is attained to.
+    mpc = stack.controller.supervisor.mpc
+    for j in range(n):
+        for side in (1.0, -1.0):
+            edge = _refusal_edge(mpc, j, side, x_max[j])
+            room = x_max[j] - d.gamma - worst[j]  # mu >= worst: the box ends at or inside it
+            assert room - worst[j] * (1 / 0.98 - 1) - 1e-8 <= edge <= room + 1e-8, (j, side)
+
+
+def _refusal_edge(mpc, j: int, side: float, x_max: float) -> float:
+    """The largest |x_j| (the other states 0) that ``solve`` does not refuse as outside the
+    intersample box, by bisection on its refusal (other failures do not count)."""
+
+    def refused(t: float) -> bool:
+        x0 = np.zeros(mpc.n)
+        x0[j] = side * t
+        try:
+            mpc.solve(x0)
+        except SolverError as exc:
+            return "intersample" in str(exc)
+        return False
+
+    lo, hi = 0.0, x_max
+    assert not refused(lo) and refused(hi)
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if refused(mid) else (mid, hi)
+    return lo
 
 
 def test_intersample_false_keeps_the_design_at_the_sampling_instants():

@@ -102,12 +102,24 @@ def test_reference_window_with_its_caches_is_the_original(arm):
         r[0, 0] = 1.0
 
 
-def test_first_step_map_is_cached_and_read_only(arm):
+def test_first_step_map_is_cached_read_only_and_the_exact_hold(arm):
     mpc = arm.controller.inner.supervisor.mpc
     A0, B0 = mpc.first_step_map(0.007)
     assert mpc.first_step_map(0.007)[0] is A0
     assert not A0.flags.writeable and not B0.flags.writeable
-    np.testing.assert_array_equal(mpc.first_step_map(mpc.design.period)[0], mpc.design.A_d)
+    # The arm's MPC model is the double integrator per joint, whose hold over t is known in
+    # closed form (A = [[0, I], [0, 0]] is nilpotent): e^{A t} = [[I, t I], [0, I]] and
+    # int_0^t e^{A s} ds B = [[t^2 / 2 I], [t I]]. Checked for the periodic first interval
+    # (the design's own A_d, B_d) and an asynchronous one.
+    eye, zero = np.eye(2), np.zeros((2, 2))
+    d = mpc.design
+    for t, (A0, B0) in (
+        (d.period, (d.A_d, d.B_d)),
+        (d.period, mpc.first_step_map(d.period)),
+        (0.007, mpc.first_step_map(0.007)),
+    ):
+        np.testing.assert_allclose(A0, np.block([[eye, t * eye], [zero, eye]]), rtol=0, atol=1e-15)
+        np.testing.assert_allclose(B0, np.vstack([t * t / 2 * eye, t * eye]), rtol=1e-13, atol=0)
 
 
 def _outside(mpc, x: np.ndarray) -> bool:
