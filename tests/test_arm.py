@@ -150,11 +150,36 @@ def test_the_v_box_keeps_the_torque_limits_over_the_reachable_states():
     assert worst > 0.7  # and the box is not absurdly small: measured 0.86
 
 
-def test_eta_bound_covers_the_measured_matched_uncertainty():
-    _, result, m = run("arm_tracking", SHORT)
-    eta = np.abs(result.trace["eta"][:-1]).max(axis=0)
-    assert np.all(eta <= np.array(m["inner_loop_eta_bound"]))
-    assert np.all(eta > 1.0)  # friction, damping and payload do act (measured 5.6, 8.4)
+def test_eta_bound_covers_the_matched_uncertainty_over_the_box():
+    """eta = qddot - v of the true arm under the loop's own inverse dynamics, by MuJoCo's
+    forward dynamics (not the design's grid of M_hat, n_hat): at random joint angles, the
+    velocities, the v box and the friction torque at the corners of their boxes (eta is
+    affine in v and in the friction, so its extremes over them are corners), for payloads up
+    to the design bound and the extra damping in the plant."""
+    stack = build(load_config("arm_tracking", ["sim.duration=0.1"]))
+    design, law = stack.controller.design, stack.controller.law
+    eta_bar, v_bar = design.eta_bound, design.v_bounds[:, 1]
+    x_bounds, path = stack.x_bounds, model_path("planar_arm")
+    friction, damping = np.array([1.0, 0.5]), np.array([0.5, 0.3])  # arm_tracking's plant
+    rng = np.random.default_rng(0)
+    worst = np.zeros(2)
+    for payload in (0.0, 0.25, 0.5):  # [kg], up to inner_loop.payload_bound
+        model = mujoco.MjModel.from_xml_path(str(path))
+        add_payload(model, payload, path)
+        model.dof_damping[:] += damping
+        data = mujoco.MjData(model)
+        for _ in range(300):
+            q = rng.uniform(x_bounds[:2, 0], x_bounds[:2, 1])
+            qd, v, f = (rng.choice([-1.0, 1.0], 2) * b for b in (x_bounds[2:, 1], v_bar, friction))
+            data.qpos[:], data.qvel[:] = q, qd
+            data.ctrl[:] = law.command(np.concatenate([q, qd]), v)
+            data.qfrc_applied[:] = f  # the friction at its bound, as the adversary applies it
+            mujoco.mj_forward(model, data)
+            worst = np.maximum(worst, np.abs(data.qacc - v))
+    assert np.all(worst <= eta_bar), (worst, eta_bar)
+    # and the bound is not vacuous: measured 0.78 and 0.81 of it (the grid's sum of maxima
+    # over the box, each term's worst at another state)
+    assert np.all(worst >= 0.7 * eta_bar), worst / eta_bar
 
 
 # ---------------------------------------------------------------------------------------------
@@ -194,13 +219,15 @@ def test_mpc_ism_beats_the_pd_baseline_and_what_it_costs_in_peak_torque(three_st
     ism, pd = three_stacks["ism"], three_stacks["pd"]
     assert 10 * _joint_rms(ism) < _joint_rms(pd)  # measured 1.5 against 40 mrad
     # The trade-off: the ISM's switching, low-passed, still passes through M_hat, so the
-    # peak torque is above the PD's (measured 28.8 against 19.1 N m on the shoulder) ...
-    assert ism["peak_torque"][0] < 1.6 * pd["peak_torque"][0]
-    assert ism["max_torque_demand_ratio"] < 0.5
-    # ... while the multirate discrete ISM beats the PD at the PD's peak torque (1 %).
+    # peak torque is above the PD's (measured 30.07 against 19.14 N m on the shoulder, 1.571x;
+    # 38 % of the torque limit) ...
+    assert 1.4 * pd["peak_torque"][0] < ism["peak_torque"][0] < 1.6 * pd["peak_torque"][0]
+    assert ism["max_torque_demand_ratio"] < 0.42
+    # ... while the multirate discrete ISM beats the PD 246x at the PD's peak torque (measured
+    # 19.26 against 19.14 N m, 0.64 % above it).
     _, _, mr = run("arm_multirate", SHORT)
     assert 100 * _joint_rms(mr) < _joint_rms(pd)
-    assert mr["peak_torque"][0] < 1.02 * pd["peak_torque"][0]
+    assert mr["peak_torque"][0] < 1.01 * pd["peak_torque"][0]
 
 
 def test_with_zero_mismatch_the_ism_leaves_the_nominal_behaviour_unchanged():
@@ -215,22 +242,40 @@ def test_with_zero_mismatch_the_ism_leaves_the_nominal_behaviour_unchanged():
     _, off, m_off = run("arm_tracking", [*exact, "ism.enabled=false", "mpc.tighten=false"])
     gap = np.abs(on.trace["x"] - off.trace["x"]).max(axis=0)
     # Tolerance: the filtered sign still switches on round-off (|v_ISM| up to 0.4 U_max
-    # after its 5 ms filter), so q moves by at most ~1 mrad and qdot by ~0.03 rad/s
-    # (measured 0.36, 0.65 mrad and 0.011, 0.020 rad/s).
-    assert np.all(gap[:2] < 1e-3) and np.all(gap[2:] < 0.03)
-    # tracking RMS within 0.5 mrad of the ISM-free run (measured 0.15 mrad with phi realigned at
-    # every MPC instant, docs/guarantees.md)
-    assert abs(_joint_rms(m_on) - _joint_rms(m_off)) < 5e-4
+    # after its 5 ms filter), so q and qdot move a little (measured 0.49, 0.87 mrad and 0.0122,
+    # 0.0215 rad/s); asserted 1.25x of each.
+    np.testing.assert_array_less(gap, 1.25 * np.array([0.49e-3, 0.87e-3, 0.0122, 0.0215]))
+    # tracking RMS within 0.2 mrad of the ISM-free run (measured 0.154 mrad with phi realigned
+    # at every MPC instant, docs/guarantees.md)
+    assert abs(_joint_rms(m_on) - _joint_rms(m_off)) < 2e-4
     assert np.abs(on.trace["eta"][:-1]).max() < 0.01  # the loop is exact on the nominal arm
 
 
+def _payload_run(mass: float) -> dict:
+    overrides = [f"plant.payload_mass={mass}", "inner_loop.payload_bound=0.5", "sim.duration=1.0"]
+    return run("arm_tracking", overrides)[2]
+
+
 def test_a_payload_heavier_than_the_design_bound_is_reported_not_hidden():
-    heavy = ["plant.payload_mass=4.0", "inner_loop.payload_bound=0.5", "sim.duration=1.0"]
-    _, _, m = run("arm_tracking", heavy)
-    assert m["mpc_residual_periods_above"] > 0  # measured: every period, worst ratio 7.5
-    assert m["mpc_residual_worst_ratio"] > 1.0
-    _, _, nominal = run("arm_tracking", ["sim.duration=1.0"])
-    assert nominal["mpc_residual_periods_above"] == 0
+    # At the design bound (0.5 kg) no period is flagged; at 8x it is (measured: 48 of 50
+    # periods, worst ratio 2.28, against 0.24 at the bound and 0.21 without a payload).
+    within = _payload_run(0.5)
+    assert within["mpc_residual_periods_above"] == 0
+    assert within["mpc_residual_worst_ratio"] < 0.3
+    heavy = _payload_run(4.0)
+    assert heavy["mpc_residual_periods_above"] > 0
+    assert heavy["mpc_residual_worst_ratio"] > 2.0
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(
+    strict=True,
+    reason="the monitor sees a payload only once eta leaves the ISM's reach: measured worst "
+    "ratios 0.19 at 1.0 kg, 0.20 at 2.0 kg, 0.70 at 3.0 kg (first flagged between 3 and 4 kg): "
+    "up to 6x the design bound goes unreported (the ISM's U_max = [17, 30] still dominates)",
+)
+def test_a_payload_twice_the_design_bound_is_reported():
+    assert _payload_run(1.0)["mpc_residual_periods_above"] > 0
 
 
 @pytest.mark.slow  # the seeded regression campaigns (tests/test_regression.py) cover it
