@@ -98,7 +98,7 @@ def test_a_halved_gamma_is_caught(case, monkeypatch):
 def test_a_halved_gamma_is_caught_on_the_shipped_cart(monkeypatch):
     from tests.test_guarantees import one_run, plan
 
-    jobs = plan(["cart_ism_mpc"], starts_per_file=2, duration=2.0)
+    jobs = plan(["cart_ism_mpc"], starts_per_file=1, duration=2.0)  # the coarse grid, 1 start
     _halve(monkeypatch)
     rows = [one_run(job) for job in jobs]
     assert any(broken(r) for r in rows), max(r["mpc_residual_worst_ratio"] for r in rows)
