@@ -10,7 +10,7 @@ Why not always bit for bit: NumPy's matrix products go through OpenBLAS, whose k
 multiply-adds. Measured here: a 2 x 2 matrix times a vector differs from the same two products
 and one sum written out in floats in 25 % of random cases, always by one rounding (it equals
 the fused result). A fast path in floats and a general path in ``@`` then agree to within a
-few roundings per step, which ``ROUNDING`` allows; the decisions (transmit, clip) must agree
+few roundings, which ``ROUNDING`` allows; the decisions (transmit, clip) must agree
 exactly.
 
 * ``SmartSensor2`` (2 states, 1 input, floats) against ``SmartSensor`` (NumPy, any size);
@@ -32,7 +32,9 @@ from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
 from mpcism_mj.nominal.linear import zoh
 from mpcism_mj.schemes.event_triggered import SmartSensor, SmartSensor2
 
-ROUNDING = 1e-12  # relative: a few fused roundings per step, accumulated over the steps
+# Relative to the values' scale (at least 1): measured worst 1.6e-15 (sensor, over 600 steps)
+# and 3.7e-16 (discrete ISM); a few fused roundings accumulated, asserted with 6x to spare.
+ROUNDING = 1e-14
 
 
 def _close(a, b) -> None:
@@ -210,9 +212,10 @@ def test_the_carts_fused_step_is_the_general_hooks(seed):
 def test_nominal_propagator_one_input_is_the_multi_input_path(case, monkeypatch):
     """One input keeps the vector recursion and inputs * u; the multi-input path a matrix
     recursion and inputs @ u. The twin gets the same B_dt with a zero column appended (its
-    ZOH patched to the same maps, so only the paths differ). Tolerance 1e-13 of the state's
+    ZOH patched to the same maps, so only the paths differ). To ``ROUNDING`` of the state's
     scale: BLAS forms the matrix-matrix and matrix-vector products with its own summation
-    (and fused multiply-adds), so the two may differ in the last bits, never by more."""
+    and fused multiply-adds (measured: 14 % of the entries differ, by at most 8.9e-16 of the
+    scale)."""
     rng = np.random.default_rng(400 + case)
     n = int(rng.integers(2, 6))
     A, B = _stable(rng, n), rng.normal(size=(n, 1))
@@ -230,4 +233,4 @@ def test_nominal_propagator_one_input_is_the_multi_input_path(case, monkeypatch)
         b = general.block(x, np.array([u[0], 0.0]), steps)
         assert a.shape == b.shape == (steps + 1, n)
         scale = np.abs(a).max()
-        np.testing.assert_allclose(a, b, rtol=0, atol=1e-13 * scale)
+        np.testing.assert_allclose(a, b, rtol=0, atol=ROUNDING * scale)
