@@ -20,6 +20,7 @@ from mpcism_mj import ConfigError, build, load_config, run
 from mpcism_mj.errors import SolverError
 
 KINDS = ("constant_sign", "aligned", "switching", "worst_margin")
+SIGNS = {"constant_sign": (1, -1), "aligned": (1,), "switching": (1, -1), "worst_margin": (1,)}
 FILES = {
     "cart_ism_mpc": "cart", "cart_multirate": "cart", "cart_event_triggered": "cart",
     "two_carts_ism_mpc": "two", "two_carts_multirate": "two", "two_carts_event_triggered": "two",
@@ -107,16 +108,29 @@ def one_run(args: tuple[str, str, int, list[float], float]) -> dict:
     return {"run": (name, kind, sign, x0), **{k: m.get(k) for k in keys}}
 
 
+# Counts that must be 0 for the guarantee to hold (besides status "ok" and a ratio <= 1).
+BREAKS = (
+    "state_violation_steps",
+    "max_input_violation",
+    "mpc_fallbacks",
+    "mpc_residual_periods_above",
+    "allocation_retries",
+    "torque_saturation_steps",
+)
+
+
+def broken(row: dict) -> list[str]:
+    """What in one run breaks the guarantee (empty: it held)."""
+    out = [f"status {row['status']}"] if row["status"] != "ok" else []
+    out += [f"{key} {row[key]}" for key in BREAKS if row.get(key)]
+    if row["mpc_residual_worst_ratio"] > 1.0:
+        out.append(f"mpc_residual_worst_ratio {row['mpc_residual_worst_ratio']:.3f}")
+    return out
+
+
 def check(rows: list[dict]) -> None:
-    bad = [
-        r for r in rows
-        if r["status"] != "ok" or r["state_violation_steps"] or r["max_input_violation"]
-        or r["mpc_fallbacks"] or r["mpc_residual_periods_above"] or r.get("allocation_retries")
-        or r.get("torque_saturation_steps")
-    ]  # fmt: skip
+    bad = [(r["run"], broken(r)) for r in rows if broken(r)]
     assert not bad, f"{len(bad)} of {len(rows)} runs broke the guarantee, e.g. {bad[:3]}"
-    worst = max(r["mpc_residual_worst_ratio"] for r in rows)
-    assert worst <= 1.0, worst
 
 
 def plan(names, starts_per_file: int, duration: float, seed: int = 0):
@@ -125,7 +139,9 @@ def plan(names, starts_per_file: int, duration: float, seed: int = 0):
         if (_scheme(name), kind) in REFUSED:
             continue
         starts = feasible_starts(name, kind, starts_per_file, seed, duration)
-        for sign, x0 in itertools.product((1, -1), starts):
+        # aligned and worst_margin choose their directions from the state: one sign (the
+        # package refuses -1 for them, test_a_sign_is_refused_where_it_has_no_effect)
+        for sign, x0 in itertools.product(SIGNS[kind], starts):
             jobs.append((name, kind, sign, x0, duration))
     return jobs
 
@@ -150,6 +166,17 @@ def test_the_multirate_design_refuses_what_it_cannot_guarantee(name, kind):
                                  *BELIEF[kind], *same]))  # fmt: skip
 
 
+@pytest.mark.parametrize("kind", ["aligned", "worst_margin", "paper", "friction", "constant"])
+def test_a_sign_is_refused_where_it_has_no_effect(kind):
+    # the state-driven kinds ran twice with both signs, the same run each time
+    with pytest.raises(ConfigError, match=rf"disturbance.sign = -1 has no effect on .*'{kind}'"):
+        build(load_config("cart_ism_mpc", [f"disturbance.kind='{kind}'", "disturbance.sign=-1"]))
+    for signed in ("constant_sign", "switching"):  # where it sets the first direction
+        overrides = [f"disturbance.kind='{signed}'", "disturbance.sign=-1"]
+        stack = build(load_config("cart_ism_mpc", overrides))
+        assert stack.plant.disturbances.items[0].sign == -1.0
+
+
 def test_the_paper_example_is_reported_as_not_dominated():
     with pytest.warns(RuntimeWarning, match="the ISM does not dominate"):
         _, _, m = run("cart_ism_mpc", ["sim.duration=0.4"])
@@ -171,7 +198,7 @@ def test_guarantee_on_the_full_grid():
 @pytest.mark.slow
 def test_guarantee_on_the_arm_full_grid():
     # 200 feasible starts for the by-construction case (regulation, robust terminal set), 40
-    # for each tracking file, every adversarial kind and both signs, 2 s each.
+    # for each tracking file, every adversarial kind (both signs of the signed ones), 2 s each.
     rows_plan = plan(["arm_regulation"], starts_per_file=200, duration=2.0)
     rows_plan += plan(["arm_tracking", "arm_event_triggered"], starts_per_file=40, duration=2.0,
                       seed=1)  # fmt: skip
@@ -214,12 +241,37 @@ def test_the_intersample_margin_bounds_the_excursion_under_the_hold(name):
     worst = _gaps(d.A_c, d.B_c, d.period, points[:, :n] * x_max, points[:, n:] * u_bar)
     assert np.all(worst <= mu), (worst, mu)
     assert np.all(worst >= 0.98 * mu), (worst, mu)  # tight: not a loose bound
-    # The design is built on X less gamma + mu; x_0 itself must lie there.
-    assert np.allclose(d.x_margin, d.gamma + mu)
-    lo, hi = d.x_box(0)
-    assert np.allclose(hi, d.x_bounds[:, 1] - d.x_margin)
-    with pytest.raises(SolverError, match="intersample"):
-        stack.controller.supervisor.mpc.solve(hi + 1e-3 * (hi - lo))
+    # The design is built on X less gamma + mu and x_0 itself must lie there. Where the solve
+    # starts refusing x_0 as outside that box is found by bisection along each axis (not read
+    # from the design): it is the true bound less gamma and the simulated excursion, to within
+    # the 2 % the excursion is attained to.
+    mpc = stack.controller.supervisor.mpc
+    for j in range(n):
+        for side in (1.0, -1.0):
+            edge = _refusal_edge(mpc, j, side, x_max[j])
+            room = x_max[j] - d.gamma - worst[j]  # mu >= worst: the box ends at or inside it
+            assert room - worst[j] * (1 / 0.98 - 1) - 1e-8 <= edge <= room + 1e-8, (j, side)
+
+
+def _refusal_edge(mpc, j: int, side: float, x_max: float) -> float:
+    """The largest |x_j| (the other states 0) that ``solve`` does not refuse as outside the
+    intersample box, by bisection on its refusal (other failures do not count)."""
+
+    def refused(t: float) -> bool:
+        x0 = np.zeros(mpc.n)
+        x0[j] = side * t
+        try:
+            mpc.solve(x0)
+        except SolverError as exc:
+            return "intersample" in str(exc)
+        return False
+
+    lo, hi = 0.0, x_max
+    assert not refused(lo) and refused(hi)
+    for _ in range(50):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (lo, mid) if refused(mid) else (mid, hi)
+    return lo
 
 
 def test_intersample_false_keeps_the_design_at_the_sampling_instants():
