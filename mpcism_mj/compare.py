@@ -7,7 +7,8 @@ listed; everything else (seed, x0, disturbance, MPC weights, rates) is the file'
 variants run depends on the file: a file with an inverse-dynamics inner loop (a manipulator,
 ``[inner_loop]``) gets the manipulator's stacks (``ARM_VARIANTS``, ``ARM_COLUMNS``: the
 computed-torque PD baseline, inverse dynamics + MPC without and with ISM, the multirate and
-the event-triggered schemes, docs/manipulator.md); any other file the ISM variants
+the event-triggered schemes, docs/manipulator.md; the nonlinear MPC without and with ISM,
+docs/nmpc.md); any other file the ISM variants
 (``VARIANTS``, ``COLUMNS``: continuous-sign ISM vs discrete ISM vs no ISM).
 
 Columns. x_RMS and Sigma_RMS as in Sec. 7 (Sigma is G x - phi for the sign ISM, s of (24)
@@ -22,7 +23,8 @@ Manipulator columns: per joint (shown "a / b"): tracking RMS and max |q - q_ref|
 and RMS applied torque [N m]; the smallest joint-range and velocity margins [rad, rad/s], the
 steps where the commanded torque was beyond the limits, chattering (total variation of the
 applied torque per second) [N m/s], the MPC periods whose residual exceeded gamma, MPC solves,
-updates (state packets for the event-triggered scheme) and in-loop solve times [us].
+updates (state packets for the event-triggered scheme), in-loop solve times [us], the physics
+steps with a joint or velocity bound exceeded and the real-time factor.
 """
 
 from __future__ import annotations
@@ -35,6 +37,7 @@ import numpy as np
 
 from mpcism_mj import config as config_mod
 from mpcism_mj.control.inner_loop import InverseDynamicsLoop
+from mpcism_mj.control.mpc import MPCDesign
 from mpcism_mj.resources import controller_path
 from mpcism_mj.running import metrics as metrics_mod
 from mpcism_mj.running import provenance, results
@@ -67,6 +70,9 @@ ARM_VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("ID + MPC/sign ISM", "ism_mpc", ("ism.variant='sign'",)),
     ("ID + multirate MPC/ISM", "multirate", ARM_MULTIRATE),
     ("ID + event-triggered MPC/ISM", "event_triggered", ARM_EVENT_TRIGGERED),
+    # the nonlinear MPC baseline (issue 17, docs/nmpc.md): torques straight to the plant
+    ("NMPC, no ISM", "nmpc", ("inner_loop.kind='none'", "ism.enabled=false")),
+    ("NMPC/ISM", "nmpc", ("inner_loop.kind='none'",)),
 )
 TORQUE_WINDOW_S = 0.02  # [s] moving mean of the torques in the manipulator's figure
 _OWN_SECTIONS = {"multirate": ("discrete_ism", "allocation"), "event_triggered": ("trigger",)}
@@ -96,6 +102,8 @@ ARM_COLUMNS = (
     ("n_up", "updates", "{}"),
     ("solve_median", "solve median [us]", "{:.0f}"),
     ("solve_p99", "solve p99 [us]", "{:.0f}"),
+    ("state_violation_steps", "state violation steps", "{}"),
+    ("rtf", "real-time factor", "{:.3g}"),
 )
 
 
@@ -116,8 +124,8 @@ def period_residual(stack: Stack, result: Result) -> float:
     d = stack.design
     # the MPC's own input: v_MPC [rad/s^2] behind an inner loop, u_MPC otherwise
     key = "v_mpc" if "v_mpc" in result.trace else "u_mpc"
-    if d is None or key not in result.trace:
-        return float("nan")
+    if not isinstance(d, MPCDesign) or key not in result.trace:
+        return float("nan")  # no MPC, or a nonlinear one (no (A_T, B_T): docs/nmpc.md)
     x = result.trace["x"][::every]
     u = result.trace[key][::every]
     if len(x) < 2:

@@ -29,6 +29,7 @@ SCHEME_SECTIONS = {
     "allocation": "multirate",
     "trigger": "event_triggered",
     "network": "event_triggered",
+    "nmpc": "nmpc",  # nonlinear MPC on the arm (issue 17)
 }
 ISM_VARIANTS = ("sign", "boundary", "filtered")
 TERMINAL_SETS = ("polytope", "ellipsoid", "none")
@@ -44,6 +45,7 @@ INNER_LOOP_KINDS = ("none", "inverse_dynamics")
 OUTER_LAWS = ("scheme", "pd")
 VIDEO_KINDS = ("auto", "mp4", "filmstrip", "none")
 # --- end manipulator --------------------------------------------------------------------------
+NMPC_SOLVERS = ("ipopt", "fatrop")  # nonlinear MPC (issue 17): CasADi nlpsol plugins
 
 
 # Keys that moved: what the design assumes is declared in [assume] (the belief), apart from
@@ -415,6 +417,37 @@ class VideoConfig:
 # --- end manipulator --------------------------------------------------------------------------
 
 
+# --- nonlinear MPC (issue 17, docs/nmpc.md) ---------------------------------------------------
+@dataclass(frozen=True)
+class NMPCConfig:
+    """The nonlinear MPC of scheme 'nmpc' (``mpcism_mj.control.nmpc``): multiple shooting on
+    the nominal (Pinocchio) dynamics, torques straight to the plant.
+
+    ``solver``: the CasADi nlpsol plugin, 'fatrop' (structure-exploiting) or 'ipopt'.
+    ``substeps``: Runge-Kutta 4 steps per MPC period in the prediction. ``max_iter``: the
+    solver's iteration cap (a solve that reaches it falls back). ``tol``: its convergence
+    tolerance. ``warm_start``: start each solve from the previous solution shifted by one
+    period (and, with IPOPT, its multipliers); false: from the reference (a cold start).
+    """
+
+    solver: str = "fatrop"
+    substeps: int = 1
+    max_iter: int = 100
+    tol: float = 1e-8
+    warm_start: bool = True
+
+    def __post_init__(self) -> None:
+        _one_of("nmpc.solver", self.solver, NMPC_SOLVERS)
+        if self.substeps < 1:
+            raise ConfigError(f"nmpc.substeps must be >= 1, got {self.substeps}")
+        if self.max_iter < 1:
+            raise ConfigError(f"nmpc.max_iter must be >= 1, got {self.max_iter}")
+        _positive("nmpc.tol", self.tol)
+
+
+# --- end nonlinear MPC ------------------------------------------------------------------------
+
+
 @dataclass(frozen=True)
 class DiscreteISMConfig:
     """Discrete-time ISM of scheme 'multirate' (Sec. 5, (24)-(26)), run every rates.ism_period.
@@ -555,6 +588,7 @@ class Config:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     inner_loop: InnerLoopConfig = field(default_factory=InnerLoopConfig)  # manipulator
     video: VideoConfig = field(default_factory=VideoConfig)  # manipulator
+    nmpc: NMPCConfig = field(default_factory=NMPCConfig)  # nonlinear MPC (issue 17)
     name: str = field(default="config", compare=False)
     source: Path | None = field(default=None, compare=False)
 

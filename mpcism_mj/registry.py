@@ -22,17 +22,28 @@ class Registry(Generic[T]):
         self.what = what  # "scheme"
         self.key = key  # the config key that names an entry, for error messages
         self._entries: dict[str, T] = {}
+        self._traits: dict[str, dict[str, Any]] = {}
 
-    def add(self, name: str) -> Callable[[T], T]:
-        """Decorator: register ``entry`` under ``name`` (a name is registered once)."""
+    def add(self, name: str, **traits: Any) -> Callable[[T], T]:
+        """Decorator: register ``entry`` under ``name`` (a name is registered once).
+
+        ``traits``: what the entry declares about itself for whoever builds it (a scheme's
+        ``drives_torques = True``: it commands the plant's torques itself, no inner loop).
+        """
 
         def register(entry: T) -> T:
             if name in self._entries and self._entries[name] is not entry:
                 raise ValueError(f"{self.what} '{name}' is already registered")
             self._entries[name] = entry
+            self._traits[name] = dict(traits)
             return entry
 
         return register
+
+    def traits(self, name: str) -> dict[str, Any]:
+        """What the entry ``name`` declared when it registered ({} for none)."""
+        self.get(name)
+        return dict(self._traits.get(name, {}))
 
     def get(self, name: str) -> T:
         _load_shipped()

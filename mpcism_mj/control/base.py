@@ -35,6 +35,9 @@ class Controller(ABC):
 
     #: inputs (m): set by the subclass
     m: int = 1
+    #: True for a controller that commands a manipulator's joint torques itself, without the
+    #: inverse-dynamics loop (the nonlinear MPC): the run reports the manipulator's metrics.
+    drives_joint_torques: bool = False
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start a run from x0 (n,); keep ``trace`` to record into."""
@@ -121,12 +124,16 @@ class MPCSupervisor:
         if self.shift_plans and self._plan is not None and self._age < d.horizon:
             shifted = self._plan[self._age :]
             return np.vstack([shifted, np.repeat(shifted[-1:], self._age, axis=0)])
+        return np.repeat(self.safe_input(x)[None, :], d.horizon, axis=0)
+
+    def safe_input(self, x: np.ndarray) -> np.ndarray:
+        """The safe law's input (m,) at the state x (n,): the auxiliary law, clipped to the
+        MPC's input box (a nonlinear MPC's supervisor maps it through the inverse dynamics)."""
+        d = self.mpc.design
         if getattr(self.mpc, "tracking", False):
             n, m = d.A_d.shape[0], d.B_d.shape[1]
-            u_aux = d.clip_input(self.mpc.u_ref[:m] - d.K @ (x - self.mpc.x_ref[:n]))
-        else:
-            u_aux = d.clip_input(-d.K @ x)
-        return np.repeat(u_aux[None, :], d.horizon, axis=0)
+            return d.clip_input(self.mpc.u_ref[:m] - d.K @ (x - self.mpc.x_ref[:n]))
+        return d.clip_input(-d.K @ x)
 
     def counters(self) -> dict:
         return {

@@ -569,7 +569,8 @@ def box_excess(values: np.ndarray, bounds: np.ndarray) -> np.ndarray:
 
 
 def metrics(stack, result) -> dict[str, Any]:
-    """The manipulator's metrics; {} for a run without an inner loop.
+    """The manipulator's metrics; {} for a run without an inner loop or a controller that
+    drives the joint torques itself (``Controller.drives_joint_torques``).
 
     Per joint: ``tracking_rms_joints`` [rad] (RMS of q - q_ref over samples 1..n_s, as
     x_RMS), ``max_tracking_error_joints`` [rad], ``peak_torque`` and ``rms_torque`` [N m] (the
@@ -577,7 +578,8 @@ def metrics(stack, result) -> dict[str, Any]:
     [rad] and ``max_velocity_violation`` [rad/s] (0 when held), ``joint_limit_margin`` [rad]
     and ``velocity_limit_margin`` [rad/s] (smallest distance to the bound; < 0 violated).
     """
-    if not isinstance(stack.controller, InverseDynamicsLoop):
+    torques = stack.controller.drives_joint_torques  # the nonlinear MPC (issue 17)
+    if not isinstance(stack.controller, InverseDynamicsLoop) and not torques:
         return {}
     tr, nq = result.trace, stack.info.nq
     x = tr["x"]

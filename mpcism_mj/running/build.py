@@ -146,6 +146,14 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     n, m = info.n, info.nu
     if config.inner_loop.kind == "inverse_dynamics":  # manipulator (issue 9): fail fast
         inner_loop.check_actuators(info, path)
+    # --- nonlinear MPC (issue 17): a scheme that drives the torques itself has no inner loop
+    drives_torques = controller is None and SCHEMES.traits(config.scheme).get("drives_torques")
+    if drives_torques and config.inner_loop.kind != "none":
+        raise ConfigError(
+            f"scheme '{config.scheme}' drives the joint torques itself; set inner_loop.kind = "
+            f"'none' (got '{config.inner_loop.kind}')"
+        )
+    # --- end nonlinear MPC
     schedule = make_schedule(
         info.dt, config.sim.duration, config.rates.ism_period, config.rates.mpc_period
     )
@@ -211,7 +219,7 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     if controller is None and inner is not None and inner.outer == "pd":  # manipulator
         controller = inner.pd(reference)
     elif controller is None:
-        if not design_nominal.is_linear:
+        if not design_nominal.is_linear and not drives_torques:
             raise ConfigError(
                 f"plant.model: {path.name} has a nonlinear nominal model; the QP MPC of scheme "
                 f"'{config.scheme}' needs a linear one"
