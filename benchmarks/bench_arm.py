@@ -12,7 +12,16 @@ one process, the cases interleaved within each repeat:
 
 Targets (issue 9): real-time factor >= 20, MPC median <= 100 us, rollout <= 6x the bare loop.
 
-    python benchmarks/bench_arm.py [--repeats 7]
+5. the nonlinear MPC (issue 17, docs/nmpc.md) beside the linear one, the same 10 s run of
+   the same file, every case once per repeat in turn (interleaved): the linear ID + MPC/ISM,
+   the NMPC without and with the ISM, on fatrop and on IPOPT. Per in-loop solve: the wall
+   time (what ``mpc_solve_us`` reports) and the solver call's CPU time (``thread_time``: on
+   a machine shared with other jobs the wall time also counts the time the process waited),
+   the iterations, the run's real-time factor and its tracking RMS; the ratio of each median
+   to the linear MPC's. SPEC 6: "the nonlinear MPC's solve time reported beside the linear
+   one's", the measured half of the 2013 "at lower cost" claim.
+
+    python benchmarks/bench_arm.py [--repeats 7] [--nmpc-repeats 2] [--no-nmpc]
 """
 
 from __future__ import annotations
@@ -29,6 +38,14 @@ from mpcism_mj.running.loop import simulate
 from mpcism_mj.schemes.common import reference_window
 
 OVERRIDES = ["sim.duration=10.0", "sim.progress=false"]
+NMPC = ["scheme='nmpc'", "inner_loop.kind='none'"]
+NMPC_CASES = (
+    ("ID + MPC/ISM (linear, DAQP)", []),
+    ("NMPC, no ISM (fatrop)", [*NMPC, "ism.enabled=false", "nmpc.solver='fatrop'"]),
+    ("NMPC/ISM (fatrop)", [*NMPC, "nmpc.solver='fatrop'"]),
+    ("NMPC, no ISM (IPOPT)", [*NMPC, "ism.enabled=false", "nmpc.solver='ipopt'"]),
+    ("NMPC/ISM (IPOPT)", [*NMPC, "nmpc.solver='ipopt'"]),
+)
 
 
 def once(cfg: config_mod.Config) -> tuple[float, float, float, np.ndarray, int]:
@@ -114,9 +131,84 @@ def _scheme_step(cfg: config_mod.Config, steps: int) -> dict[str, float]:
     }
 
 
+class _CpuTimed:
+    """A solver call with its CPU time (``time.thread_time``) recorded in ``spent`` [us]."""
+
+    def __init__(self, call, spent: list[float]) -> None:
+        self.call, self.spent = call, spent
+
+    def __call__(self, *args, **kwargs):
+        start = time.thread_time()
+        out = self.call(*args, **kwargs)
+        self.spent.append((time.thread_time() - start) * 1e6)
+        return out
+
+    def stats(self):
+        return self.call.stats()
+
+
+def _timed_stack(overrides: list[str]):
+    """A fresh stack of ``arm_tracking`` whose MPC solver calls record their CPU time."""
+    from mpcism_mj.control.nmpc import NonlinearMPC
+
+    stack = build(config_mod.load("arm_tracking", [*OVERRIDES, *overrides]))
+    mpc, cpu = stack.controller.supervisor.mpc, []
+    if isinstance(mpc, NonlinearMPC):
+        mpc._cold = _CpuTimed(mpc._cold, cpu)
+        if mpc._warm is not None:
+            mpc._warm = _CpuTimed(mpc._warm, cpu)
+    else:
+        mpc._evaluate = _CpuTimed(mpc._evaluate, cpu)
+    return stack, cpu
+
+
+def nmpc_section(repeats: int) -> None:
+    """Section 5 of the module docstring."""
+    runs = {
+        label: {"wall": [], "cpu": [], "iterations": [], "rtf": [], "rms": []}
+        for label, _ in NMPC_CASES
+    }
+    for _ in range(repeats):
+        for label, overrides in NMPC_CASES:
+            stack, cpu = _timed_stack(overrides)
+            result = simulate(stack)
+            row = runs[label]
+            row["wall"].extend(result.solve_us)
+            row["cpu"].extend(cpu)
+            row["iterations"].extend(getattr(stack.controller.supervisor.mpc, "iterations", []))
+            row["rtf"].append(result.sim_s / result.wall_s)
+            tr = result.trace
+            error = tr["x"][1:, :2] - tr["x_ref"][1:, :2]
+            row["rms"].append(np.sqrt(np.mean(error**2, axis=0)) * 1e3)
+    print(
+        f"\n5. nonlinear MPC beside the linear one: arm_tracking, 10 s, N = 10 at 50 Hz; "
+        f"{repeats} repeats, interleaved\n"
+    )
+    head = (
+        f"   {'case':<28} {'solves':>6} {'wall median':>11} {'p99':>8} {'CPU median':>10} "
+        f"{'p99':>8} {'iters':>5} {'RTF':>6} {'x linear (wall, CPU)':>21}  tracking RMS [mrad]"
+    )
+    print(head)
+    base = runs[NMPC_CASES[0][0]]
+    base_wall, base_cpu = np.median(base["wall"]), np.median(base["cpu"])
+    for label, _ in NMPC_CASES:
+        row = runs[label]
+        wall, cpu = np.asarray(row["wall"]), np.asarray(row["cpu"])
+        its = f"{np.median(row['iterations']):5.0f}" if row["iterations"] else "    -"
+        rms = np.median(row["rms"], axis=0)
+        print(
+            f"   {label:<28} {wall.size:6d} {np.median(wall):9.0f}us {np.percentile(wall, 99):7.0f}"
+            f" {np.median(cpu):8.0f}us {np.percentile(cpu, 99):8.0f} {its} "
+            f"{np.median(row['rtf']):6.2f} {np.median(wall) / base_wall:9.0f}x "
+            f"{np.median(cpu) / base_cpu:9.0f}x  {rms[0]:.2f} / {rms[1]:.2f}"
+        )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--nmpc-repeats", type=int, default=2)
+    parser.add_argument("--no-nmpc", action="store_true", help="skip section 5")
     args = parser.parse_args()
     cfg = config_mod.load("arm_tracking", OVERRIDES)
     once(cfg)  # warm-up: imports, CasADi's first build
@@ -156,6 +248,8 @@ def main() -> int:
     print("4. parts [us per step, each on its own]")
     for name, us in parts(cfg).items():
         print(f"   {name:<36} {us:6.2f}")
+    if not args.no_nmpc:
+        nmpc_section(args.nmpc_repeats)
     return 0
 
 

@@ -175,8 +175,9 @@ def test_a_warm_start_from_the_shifted_solution_takes_fewer_iterations(nmpc_ism,
     stack, result, _ = nmpc_ism
     every = stack.schedule.mpc_every
     x = result.trace["x"]
-    cold = NonlinearMPC(dataclasses.replace(mpc.design, warm_start=False), mpc.dynamics,
-                        mpc.inverse)  # fmt: skip
+    cold = NonlinearMPC(
+        dataclasses.replace(mpc.design, warm_start=False), mpc.dynamics, mpc.inverse
+    )
     mpc.reset_warm_start()
     mpc.set_reference(*_window(stack, 0.0))
     first = mpc.solve(x[0])
@@ -193,8 +194,9 @@ def test_a_warm_start_from_the_shifted_solution_takes_fewer_iterations(nmpc_ism,
 @pytest.fixture(scope="module")
 def capped(nmpc_ism, mpc) -> NonlinearMPC:
     """The same FHOCP with nmpc.max_iter = 1: every solve from off the reference fails."""
-    capped = NonlinearMPC(dataclasses.replace(mpc.design, max_iter=1, warm_start=False),
-                          mpc.dynamics, mpc.inverse)  # fmt: skip
+    capped = NonlinearMPC(
+        dataclasses.replace(mpc.design, max_iter=1, warm_start=False), mpc.dynamics, mpc.inverse
+    )
     capped.set_reference(*_window(nmpc_ism[0], 1.0))
     return capped
 
@@ -253,15 +255,17 @@ def test_the_nmpc_with_the_ism_tracks_within_its_limits(nmpc_ism):
 
 @pytest.mark.slow
 def test_every_failed_solve_falls_back_and_the_safe_law_holds_the_arm():
-    """nmpc.max_iter = 1: every solve fails, is counted, and the run goes on (the shifted
-    plan, then the linear stack's auxiliary law through the inverse dynamics): no crash,
-    no violation, the arm held near x(0) (measured 6 mrad)."""
+    """nmpc.max_iter = 1: every solve fails, is counted, and the run goes on (no plan to
+    shift: the linear stack's auxiliary law through the inverse dynamics, the ISM below it):
+    no crash, no violation, the arm held within 2 mrad of x(0) (measured 0.43 / 0.47 mrad;
+    over the whole 4 s move 0.67 / 0.75 mrad RMS, the linear MPC/ISM's order)."""
     with pytest.warns(RuntimeWarning, match="MPC solve failed"):
         _, _, m = run("arm_tracking", [*NMPC, "sim.duration=0.2", "nmpc.max_iter=1"])
     assert m["status"] == "ok"
     assert m["mpc_fallbacks"] == m["n_mpc_solves"] == 11
     assert m["state_violation_steps"] == 0 and m["torque_saturation_steps"] == 0
-    assert max(m["max_tracking_error_joints"]) < 0.02
+    assert max(m["max_tracking_error_joints"]) < 2e-3
+    assert list(m["mpc_fallback_reasons"]) == ["fatrop: 1 after 1 iteration(s)"]
 
 
 @pytest.mark.slow
@@ -290,10 +294,10 @@ def test_ipopt_solves_the_same_problem_and_its_warm_start_saves_iterations(nmpc_
     stack, result, _ = nmpc_ism
     x = result.trace["x"]
     every = stack.schedule.mpc_every
-    warm = NonlinearMPC(dataclasses.replace(mpc.design, solver="ipopt"), mpc.dynamics,
-                        mpc.inverse)  # fmt: skip
-    cold = NonlinearMPC(dataclasses.replace(mpc.design, solver="ipopt", warm_start=False),
-                        mpc.dynamics, mpc.inverse)  # fmt: skip
+    warm = NonlinearMPC(dataclasses.replace(mpc.design, solver="ipopt"), mpc.dynamics, mpc.inverse)
+    cold = NonlinearMPC(
+        dataclasses.replace(mpc.design, solver="ipopt", warm_start=False), mpc.dynamics, mpc.inverse
+    )
     warm.set_reference(*_window(stack, 0.0))
     warm.solve(x[0])
     for solver in (warm, cold, mpc):
@@ -334,8 +338,11 @@ def test_compare_writes_the_nmpc_rows():
 
 def test_the_nmpc_needs_the_inner_loop_off():
     config = load_config("arm_tracking", ["scheme='nmpc'"])
-    with pytest.raises(ConfigError, match=r"^scheme 'nmpc' drives the joint torques itself; "
-                       r"set inner_loop\.kind = 'none' \(got 'inverse_dynamics'\)$"):  # fmt: skip
+    with pytest.raises(
+        ConfigError,
+        match=r"^scheme 'nmpc' drives the joint torques itself; "
+        r"set inner_loop\.kind = 'none' \(got 'inverse_dynamics'\)$",
+    ):
         build(config)
 
 

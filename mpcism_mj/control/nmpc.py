@@ -123,12 +123,14 @@ def _solver_options(design: NMPCDesign, n_gaps: int, warm: bool) -> dict:
         if warm:
             # Warm start from the shifted primal-dual point: a small barrier parameter and
             # little push off the bounds, or IPOPT moves the guess back into the interior.
-            options.update({
-                "ipopt.warm_start_init_point": "yes",
-                "ipopt.mu_init": 1e-5,
-                "ipopt.warm_start_bound_push": 1e-9,
-                "ipopt.warm_start_mult_bound_push": 1e-9,
-            })  # fmt: skip
+            options.update(
+                {
+                    "ipopt.warm_start_init_point": "yes",
+                    "ipopt.mu_init": 1e-5,
+                    "ipopt.warm_start_bound_push": 1e-9,
+                    "ipopt.warm_start_mult_bound_push": 1e-9,
+                }
+            )
         return {**common, **options}
     options = {
         "structure_detection": "auto",
@@ -139,12 +141,14 @@ def _solver_options(design: NMPCDesign, n_gaps: int, warm: bool) -> dict:
         "fatrop.max_iter": design.max_iter,
     }
     if warm:  # the same as IPOPT's
-        options.update({
-            "fatrop.warm_start_init_point": True,
-            "fatrop.mu_init": 1e-5,
-            "fatrop.warm_start_mult_bound_push": 1e-9,
-            "fatrop.bound_push": 1e-9,
-        })  # fmt: skip
+        options.update(
+            {
+                "fatrop.warm_start_init_point": True,
+                "fatrop.mu_init": 1e-5,
+                "fatrop.warm_start_mult_bound_push": 1e-9,
+                "fatrop.bound_push": 1e-9,
+            }
+        )
     return {**common, **options}
 
 
@@ -266,9 +270,11 @@ class NonlinearMPC:
         n, m, N = self.n, self.m, self.design.horizon
         stages = self._lam_x[:-n].reshape(N, n + m)
         lam_x = np.concatenate(
-            [np.vstack([stages[1:], np.concatenate([self._lam_x[-n:], stages[-1, n:]])]).ravel(),
-             self._lam_x[-n:]]
-        )  # fmt: skip
+            [
+                np.vstack([stages[1:], np.concatenate([self._lam_x[-n:], stages[-1, n:]])]).ravel(),
+                self._lam_x[-n:],
+            ]
+        )
         # g's multipliers: x_0's becomes the old x_1's (the costate of stage 1), and so on
         lam_g = np.concatenate([self._lam_g[n:], self._lam_g[-n:]])
         return lam_x, lam_g
@@ -290,8 +296,14 @@ class NonlinearMPC:
         p[:n] = x0
         p[n : n + (N + 1) * n] = self.x_ref
         p[n + (N + 1) * n :] = self.u_ref
-        args = {"x0": guess, "p": p, "lbx": self._lbx, "ubx": self._ubx,
-                "lbg": self._zeros_g, "ubg": self._zeros_g}  # fmt: skip
+        args = {
+            "x0": guess,
+            "p": p,
+            "lbx": self._lbx,
+            "ubx": self._ubx,
+            "lbg": self._zeros_g,
+            "ubg": self._zeros_g,
+        }
         if warm:
             args["lam_x0"], args["lam_g0"] = self._shifted_multipliers()
         solver = self._warm if warm else self._cold
@@ -310,7 +322,8 @@ class NonlinearMPC:
         self.last_gap = float(gap.max(initial=0.0))
         if not stats.get("success", False) or not np.all(np.isfinite(w)):
             self.reset_warm_start()
-            raise SolverError(f"{d.solver}: {stats.get('return_status', 'failed')}")
+            status = stats.get("return_status", "failed")
+            raise SolverError(f"{d.solver}: {status} after {self.last_iterations} iteration(s)")
         if self.last_gap > DYNAMICS_TOL:
             self.reset_warm_start()
             raise SolverError(f"{d.solver}: shooting gap {self.last_gap:.2e} after the solve")

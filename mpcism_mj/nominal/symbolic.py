@@ -38,14 +38,11 @@ from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.pinocchio_model import NominalModel
 
 
-def _cross(a, b):
-    return ca.cross(a, b)
-
-
 def _rotation(axis: np.ndarray, angle):
     """Rodrigues: the rotation by ``angle`` about the unit ``axis`` (3,), a 3x3 expression."""
-    k = ca.DM(np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]],
-                        [-axis[1], axis[0], 0.0]]))  # fmt: skip
+    k = ca.DM(
+        np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+    )
     return ca.DM.eye(3) + ca.sin(angle) * k + (1.0 - ca.cos(angle)) * ca.mtimes(k, k)
 
 
@@ -144,21 +141,21 @@ class SymbolicDynamics:
                 v_par, a_par = velocities[j.parent - 1]
             Rt = R.T
             # X^-1 m for a motion m = (v, w) given in the parent: (R'(v - p x w), R' w)
-            v_lin = ca.mtimes(Rt, v_par[0] - _cross(p, v_par[1]))
+            v_lin = ca.mtimes(Rt, v_par[0] - ca.cross(p, v_par[1]))
             v_ang = ca.mtimes(Rt, v_par[1])
-            a_lin = ca.mtimes(Rt, a_par[0] - _cross(p, a_par[1]))
+            a_lin = ca.mtimes(Rt, a_par[0] - ca.cross(p, a_par[1]))
             a_ang = ca.mtimes(Rt, a_par[1])
             S_lin, S_ang = ca.DM(j.S[:3]), ca.DM(j.S[3:])
             vj_lin, vj_ang = S_lin * qd[j.idx], S_ang * qd[j.idx]
             v_lin, v_ang = v_lin + vj_lin, v_ang + vj_ang
             # v x (S qd): (w x vj_lin + v x vj_ang, w x vj_ang)
-            a_lin = a_lin + S_lin * qdd[j.idx] + _cross(v_ang, vj_lin) + _cross(v_lin, vj_ang)
-            a_ang = a_ang + S_ang * qdd[j.idx] + _cross(v_ang, vj_ang)
+            a_lin = a_lin + S_lin * qdd[j.idx] + ca.cross(v_ang, vj_lin) + ca.cross(v_lin, vj_ang)
+            a_ang = a_ang + S_ang * qdd[j.idx] + ca.cross(v_ang, vj_ang)
             f = self._inertia_times(j, a_lin, a_ang)
             h = self._inertia_times(j, v_lin, v_ang)
             # v x* h: (w x h_f, w x h_n + v x h_f)
-            f_lin = f[0] + _cross(v_ang, h[0])
-            f_ang = f[1] + _cross(v_ang, h[1]) + _cross(v_lin, h[0])
+            f_lin = f[0] + ca.cross(v_ang, h[0])
+            f_ang = f[1] + ca.cross(v_ang, h[1]) + ca.cross(v_lin, h[0])
             frames.append((R, p))
             velocities.append(((v_lin, v_ang), (a_lin, a_ang)))
             forces.append([f_lin, f_ang])
@@ -173,7 +170,7 @@ class SymbolicDynamics:
                 # X f for a force (f, n): (R f, R n + p x R f)
                 Rf = ca.mtimes(R, f_lin)
                 forces[j.parent - 1][0] += Rf
-                forces[j.parent - 1][1] += ca.mtimes(R, f_ang) + _cross(p, Rf)
+                forces[j.parent - 1][1] += ca.mtimes(R, f_ang) + ca.cross(p, Rf)
         return ca.vertcat(*tau)
 
     @staticmethod
@@ -181,8 +178,8 @@ class SymbolicDynamics:
         """I m for a spatial inertia (mass, CoM c, I_c) and a motion (v, w):
         f = m (v - c x w), n = I_c w + c x f."""
         c = ca.DM(joint.com)
-        f = joint.mass * (lin - _cross(c, ang))
-        n = ca.mtimes(ca.DM(joint.inertia_com), ang) + _cross(c, f)
+        f = joint.mass * (lin - ca.cross(c, ang))
+        n = ca.mtimes(ca.DM(joint.inertia_com), ang) + ca.cross(c, f)
         return f, n
 
     def mass_matrix(self, q):

@@ -307,7 +307,13 @@ def build_nmpc(config: Config, parts: Parts) -> NMPCController:
     if config.ism.enabled:
         di = DoubleIntegrator(nq)
         ism = ContinuousISM(
-            di.A, di.B0, np.zeros((0,)), umax, parts.schedule.ism_period, config.ism.variant,
-            config.ism.delta, config.ism.filter_tau,
-        )  # fmt: skip
+            di.A,
+            di.B0,
+            np.zeros((0,)),
+            umax,
+            parts.schedule.ism_period,
+            config.ism.variant,
+            config.ism.delta,
+            config.ism.filter_tau,
+        )
     return NMPCController(mpc, ism, parts, nominal, config.ism.realign, M_bar, umax)
