@@ -18,10 +18,12 @@ Targets (issue 9): real-time factor >= 20, MPC median <= 100 us, rollout <= 6x t
    time (what ``mpc_solve_us`` reports) and the solver call's CPU time (``thread_time``: on
    a machine shared with other jobs the wall time also counts the time the process waited),
    the iterations, the run's real-time factor and its tracking RMS; the ratio of each median
-   to the linear MPC's. SPEC 6: "the nonlinear MPC's solve time reported beside the linear
+   to the linear MPC's; then every MPC instant of each run solved again, in order, from the
+   loop's warm start, the fastest of ``--replays`` tries per instant (what a solve costs with
+   the CPU to itself). SPEC 6: "the nonlinear MPC's solve time reported beside the linear
    one's", the measured half of the 2013 "at lower cost" claim.
 
-    python benchmarks/bench_arm.py [--repeats 7] [--nmpc-repeats 2] [--no-nmpc]
+    python benchmarks/bench_arm.py [--repeats 7] [--nmpc-repeats 2] [--replays 3] [--no-nmpc]
 """
 
 from __future__ import annotations
@@ -162,10 +164,56 @@ def _timed_stack(overrides: list[str]):
     return stack, cpu
 
 
-def nmpc_section(repeats: int) -> None:
+def replay(stack, result, cpu: list[float], repeats: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each MPC instant of the run solved again, in order, ``repeats`` times from the same
+    solver state (the warm start the loop had): the fastest wall and CPU time of each [us]
+    (``cpu``: the stack's record of its solver calls' CPU times). The minimum of a few tries
+    leaves out what other processes cost a solve, as far as a solve can escape them."""
+    from mpcism_mj.control.nmpc import NonlinearMPC
+
+    ctrl = stack.controller
+    scheme = getattr(ctrl, "inner", ctrl)
+    mpc = scheme.supervisor.mpc
+    nonlinear = isinstance(mpc, NonlinearMPC)
+    every, dt = stack.schedule.mpc_every, stack.schedule.dt
+    if nonlinear:
+        mpc.reset_warm_start()
+    else:
+        mpc._warm[:] = 0.0
+    best, best_cpu = [], []
+    for k, x_k in enumerate(result.trace["x"][::every]):
+        t0 = k * every * dt
+        if nonlinear:
+            mpc.set_reference(*scheme.reference_window(t0))
+            saved = (mpc._guess, mpc._lam_x, mpc._lam_g)
+        else:
+            mpc.set_reference(*reference_window(scheme.parts, mpc, t0, mpc.design.period))
+            saved = mpc._warm.copy()
+        times, cpus = [], []
+        for _ in range(repeats):
+            if nonlinear:
+                mpc._guess, mpc._lam_x, mpc._lam_g = saved
+            else:
+                mpc._warm[:] = saved
+            times.append(mpc.solve(x_k).solve_us)
+            cpus.append(cpu[-1])
+        best.append(min(times))
+        best_cpu.append(min(cpus))
+    return np.asarray(best), np.asarray(best_cpu)
+
+
+def nmpc_section(repeats: int, replays: int) -> None:
     """Section 5 of the module docstring."""
     runs = {
-        label: {"wall": [], "cpu": [], "iterations": [], "rtf": [], "rms": []}
+        label: {
+            "wall": [],
+            "cpu": [],
+            "iterations": [],
+            "rtf": [],
+            "rms": [],
+            "best": [],
+            "best_cpu": [],
+        }
         for label, _ in NMPC_CASES
     }
     for _ in range(repeats):
@@ -180,6 +228,10 @@ def nmpc_section(repeats: int) -> None:
             tr = result.trace
             error = tr["x"][1:, :2] - tr["x_ref"][1:, :2]
             row["rms"].append(np.sqrt(np.mean(error**2, axis=0)) * 1e3)
+            if replays:
+                best, best_cpu = replay(stack, result, cpu, replays)
+                row["best"].extend(best)
+                row["best_cpu"].extend(best_cpu)
     print(
         f"\n5. nonlinear MPC beside the linear one: arm_tracking, 10 s, N = 10 at 50 Hz; "
         f"{repeats} repeats, interleaved\n"
@@ -202,6 +254,20 @@ def nmpc_section(repeats: int) -> None:
             f"{np.median(row['rtf']):6.2f} {np.median(wall) / base_wall:9.0f}x "
             f"{np.median(cpu) / base_cpu:9.0f}x  {rms[0]:.2f} / {rms[1]:.2f}"
         )
+    if replays:
+        print(
+            f"\n   the run's MPC instants solved again, in order from the loop's warm start, "
+            f"the fastest of {replays} per instant [us]:"
+        )
+        base_best, base_best_cpu = np.median(base["best"]), np.median(base["best_cpu"])
+        for label, _ in NMPC_CASES:
+            best, best_cpu = np.asarray(runs[label]["best"]), np.asarray(runs[label]["best_cpu"])
+            print(
+                f"   {label:<28} wall median {np.median(best):8.0f} p99 "
+                f"{np.percentile(best, 99):8.0f}  CPU median {np.median(best_cpu):8.0f} p99 "
+                f"{np.percentile(best_cpu, 99):8.0f}  x linear {np.median(best) / base_best:5.0f}"
+                f" (wall), {np.median(best_cpu) / base_best_cpu:5.0f} (CPU)"
+            )
 
 
 def main() -> int:
@@ -209,6 +275,7 @@ def main() -> int:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--nmpc-repeats", type=int, default=2)
     parser.add_argument("--no-nmpc", action="store_true", help="skip section 5")
+    parser.add_argument("--replays", type=int, default=3, help="section 5's re-solves (0: none)")
     args = parser.parse_args()
     cfg = config_mod.load("arm_tracking", OVERRIDES)
     once(cfg)  # warm-up: imports, CasADi's first build
@@ -249,7 +316,7 @@ def main() -> int:
     for name, us in parts(cfg).items():
         print(f"   {name:<36} {us:6.2f}")
     if not args.no_nmpc:
-        nmpc_section(args.nmpc_repeats)
+        nmpc_section(args.nmpc_repeats, args.replays)
     return 0
 
 

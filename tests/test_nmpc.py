@@ -130,9 +130,7 @@ def mpc(nmpc_ism) -> NonlinearMPC:
 
 def _window(stack, t0: float):
     """The reference window at t0 as the controller forms it: x_ref (N + 1, n), v (N, nq)."""
-    ctrl = stack.controller
-    r = stack.reference.states(t0 + ctrl._offsets)
-    return r, (r[1:] - r[:-1] @ ctrl._A_T) @ ctrl._B_inv_T
+    return stack.controller.reference_window(t0)
 
 
 def test_the_solution_keeps_its_bounds_and_its_dynamics(nmpc_ism, mpc):

@@ -150,15 +150,19 @@ class NMPCController(Controller):
         np.add(self.u_mpc, self._tau_ism, out=self._u)
         return self._u
 
+    def reference_window(self, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        """x_ref at t0, t0 + T, ..., t0 + N T (N + 1, n) and the double integrators' input
+        v_k = B_d^+ (r_{k+1} - A_d r_k) (N, nq), as ``schemes.common.reference_window``."""
+        r = self.parts.reference.states(t0 + self._offsets)
+        return r, (r[1:] - r[:-1] @ self._A_T) @ self._B_inv_T
+
     def _mpc_instant(self, i: int, x: np.ndarray) -> None:
         if self._x_pred is not None:
             gap = x - self._x_pred
             self.monitor.observe(float(np.sqrt(gap @ gap)), 0.0)  # no design bound: measured
         self.trace["update"][i] = 1
         self.n_up += 1
-        r = self.parts.reference.states(i * self.schedule.dt + self._offsets)
-        v = (r[1:] - r[:-1] @ self._A_T) @ self._B_inv_T
-        self.mpc.set_reference(r, v)
+        self.mpc.set_reference(*self.reference_window(i * self.schedule.dt))
         sup = self.supervisor
         fallbacks = sup.fallbacks
         plan = sup.plan(x)
