@@ -12,7 +12,18 @@ one process, the cases interleaved within each repeat:
 
 Targets (issue 9): real-time factor >= 20, MPC median <= 100 us, rollout <= 6x the bare loop.
 
-    python benchmarks/bench_arm.py [--repeats 7]
+5. the nonlinear MPC (issue 17, docs/nmpc.md) beside the linear one, the same 10 s run of
+   the same file, every case once per repeat in turn (interleaved): the linear ID + MPC/ISM,
+   the NMPC without and with the ISM, on fatrop and on IPOPT. Per in-loop solve: the wall
+   time (what ``mpc_solve_us`` reports) and the solver call's CPU time (``thread_time``: on
+   a machine shared with other jobs the wall time also counts the time the process waited),
+   the iterations, the run's real-time factor and its tracking RMS; the ratio of each median
+   to the linear MPC's; then every MPC instant of each run solved again, in order, from the
+   loop's warm start, the fastest of ``--replays`` tries per instant (what a solve costs with
+   the CPU to itself). SPEC 6: "the nonlinear MPC's solve time reported beside the linear
+   one's", the measured half of the 2013 "at lower cost" claim.
+
+    python benchmarks/bench_arm.py [--repeats 7] [--nmpc-repeats 2] [--replays 3] [--no-nmpc]
 """
 
 from __future__ import annotations
@@ -29,6 +40,14 @@ from mpcism_mj.running.loop import simulate
 from mpcism_mj.schemes.common import reference_window
 
 OVERRIDES = ["sim.duration=10.0", "sim.progress=false"]
+NMPC = ["scheme='nmpc'", "inner_loop.kind='none'"]
+NMPC_CASES = (
+    ("ID + MPC/ISM (linear, DAQP)", []),
+    ("NMPC, no ISM (fatrop)", [*NMPC, "ism.enabled=false", "nmpc.solver='fatrop'"]),
+    ("NMPC/ISM (fatrop)", [*NMPC, "nmpc.solver='fatrop'"]),
+    ("NMPC, no ISM (IPOPT)", [*NMPC, "ism.enabled=false", "nmpc.solver='ipopt'"]),
+    ("NMPC/ISM (IPOPT)", [*NMPC, "nmpc.solver='ipopt'"]),
+)
 
 
 def once(cfg: config_mod.Config) -> tuple[float, float, float, np.ndarray, int]:
@@ -114,9 +133,149 @@ def _scheme_step(cfg: config_mod.Config, steps: int) -> dict[str, float]:
     }
 
 
+class _CpuTimed:
+    """A solver call with its CPU time (``time.thread_time``) recorded in ``spent`` [us]."""
+
+    def __init__(self, call, spent: list[float]) -> None:
+        self.call, self.spent = call, spent
+
+    def __call__(self, *args, **kwargs):
+        start = time.thread_time()
+        out = self.call(*args, **kwargs)
+        self.spent.append((time.thread_time() - start) * 1e6)
+        return out
+
+    def stats(self):
+        return self.call.stats()
+
+
+def _timed_stack(overrides: list[str]):
+    """A fresh stack of ``arm_tracking`` whose MPC solver calls record their CPU time."""
+    from mpcism_mj.control.nmpc import NonlinearMPC
+
+    stack = build(config_mod.load("arm_tracking", [*OVERRIDES, *overrides]))
+    mpc, cpu = stack.controller.supervisor.mpc, []
+    if isinstance(mpc, NonlinearMPC):
+        mpc._cold = _CpuTimed(mpc._cold, cpu)
+        if mpc._warm is not None:
+            mpc._warm = _CpuTimed(mpc._warm, cpu)
+    else:
+        mpc._evaluate = _CpuTimed(mpc._evaluate, cpu)
+    return stack, cpu
+
+
+def replay(stack, result, cpu: list[float], repeats: int) -> tuple[np.ndarray, np.ndarray]:
+    """Each MPC instant of the run solved again, in order, ``repeats`` times from the same
+    solver state (the warm start the loop had): the fastest wall and CPU time of each [us]
+    (``cpu``: the stack's record of its solver calls' CPU times). The minimum of a few tries
+    leaves out what other processes cost a solve, as far as a solve can escape them."""
+    from mpcism_mj.control.nmpc import NonlinearMPC
+
+    ctrl = stack.controller
+    scheme = getattr(ctrl, "inner", ctrl)
+    mpc = scheme.supervisor.mpc
+    nonlinear = isinstance(mpc, NonlinearMPC)
+    every, dt = stack.schedule.mpc_every, stack.schedule.dt
+    if nonlinear:
+        mpc.reset_warm_start()
+    else:
+        mpc._warm[:] = 0.0
+    best, best_cpu = [], []
+    for k, x_k in enumerate(result.trace["x"][::every]):
+        t0 = k * every * dt
+        if nonlinear:
+            mpc.set_reference(*scheme.reference_window(t0))
+            saved = (mpc._guess, mpc._lam_x, mpc._lam_g)
+        else:
+            mpc.set_reference(*reference_window(scheme.parts, mpc, t0, mpc.design.period))
+            saved = mpc._warm.copy()
+        times, cpus = [], []
+        for _ in range(repeats):
+            if nonlinear:
+                mpc._guess, mpc._lam_x, mpc._lam_g = saved
+            else:
+                mpc._warm[:] = saved
+            times.append(mpc.solve(x_k).solve_us)
+            cpus.append(cpu[-1])
+        best.append(min(times))
+        best_cpu.append(min(cpus))
+    return np.asarray(best), np.asarray(best_cpu)
+
+
+def nmpc_section(repeats: int, replays: int) -> None:
+    """Section 5 of the module docstring."""
+    runs = {
+        label: {
+            "wall": [],
+            "cpu": [],
+            "iterations": [],
+            "rtf": [],
+            "rms": [],
+            "best": [],
+            "best_cpu": [],
+        }
+        for label, _ in NMPC_CASES
+    }
+    for _ in range(repeats):
+        for label, overrides in NMPC_CASES:
+            stack, cpu = _timed_stack(overrides)
+            result = simulate(stack)
+            row = runs[label]
+            row["wall"].extend(result.solve_us)
+            row["cpu"].extend(cpu)
+            row["iterations"].extend(getattr(stack.controller.supervisor.mpc, "iterations", []))
+            row["rtf"].append(result.sim_s / result.wall_s)
+            tr = result.trace
+            error = tr["x"][1:, :2] - tr["x_ref"][1:, :2]
+            row["rms"].append(np.sqrt(np.mean(error**2, axis=0)) * 1e3)
+            if replays:
+                best, best_cpu = replay(stack, result, cpu, replays)
+                row["best"].extend(best)
+                row["best_cpu"].extend(best_cpu)
+    print(
+        f"\n5. nonlinear MPC beside the linear one: arm_tracking, 10 s, N = 10 at 50 Hz; "
+        f"{repeats} repeats, interleaved\n"
+    )
+    head = (
+        f"   {'case':<28} {'solves':>6} {'wall median':>11} {'p99':>8} {'CPU median':>10} "
+        f"{'p99':>8} {'iters':>5} {'RTF':>6} {'x linear (wall, CPU)':>21}  tracking RMS [mrad]"
+    )
+    print(head)
+    base = runs[NMPC_CASES[0][0]]
+    base_wall, base_cpu = np.median(base["wall"]), np.median(base["cpu"])
+    for label, _ in NMPC_CASES:
+        row = runs[label]
+        wall, cpu = np.asarray(row["wall"]), np.asarray(row["cpu"])
+        its = f"{np.median(row['iterations']):5.0f}" if row["iterations"] else "    -"
+        rms = np.median(row["rms"], axis=0)
+        print(
+            f"   {label:<28} {wall.size:6d} {np.median(wall):9.0f}us {np.percentile(wall, 99):7.0f}"
+            f" {np.median(cpu):8.0f}us {np.percentile(cpu, 99):8.0f} {its} "
+            f"{np.median(row['rtf']):6.2f} {np.median(wall) / base_wall:9.0f}x "
+            f"{np.median(cpu) / base_cpu:9.0f}x  {rms[0]:.2f} / {rms[1]:.2f}"
+        )
+    if replays:
+        print(
+            f"\n   the run's MPC instants solved again, in order from the loop's warm start, "
+            f"the fastest of {replays} per instant [us]:"
+        )
+        base_best, base_best_cpu = np.median(base["best"]), np.median(base["best_cpu"])
+        for label, _ in NMPC_CASES:
+            best, best_cpu = np.asarray(runs[label]["best"]), np.asarray(runs[label]["best_cpu"])
+            print(
+                f"   {label:<28} wall median {np.median(best):8.0f} p99 "
+                f"{np.percentile(best, 99):8.0f}  CPU median {np.median(best_cpu):8.0f} p99 "
+                f"{np.percentile(best_cpu, 99):8.0f}  x linear {np.median(best) / base_best:5.0f}"
+                f" (wall), {np.median(best_cpu) / base_best_cpu:5.0f} (CPU)"
+            )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--nmpc-repeats", type=int, default=2)
+    parser.add_argument("--no-nmpc", action="store_true", help="skip section 5")
+    parser.add_argument("--replays", type=int, default=3, help="section 5's re-solves (0: none)")
     args = parser.parse_args()
     cfg = config_mod.load("arm_tracking", OVERRIDES)
     once(cfg)  # warm-up: imports, CasADi's first build
@@ -156,6 +315,8 @@ def main() -> int:
     print("4. parts [us per step, each on its own]")
     for name, us in parts(cfg).items():
         print(f"   {name:<36} {us:6.2f}")
+    if not args.no_nmpc:
+        nmpc_section(args.nmpc_repeats, args.replays)
     return 0
 
 

@@ -434,10 +434,14 @@ def check(rows: list[dict]) -> None:
     assert max(r["mpc_residual_worst_ratio"] for r in rows) <= 1.0
 
 
+SIGNED = ("constant_sign", "switching")  # the kinds that read disturbance.sign
+
+
 @pytest.mark.parametrize("kind", KINDS)
 def test_the_tube_holds_on_the_cart_under_each_adversary(kind):
     x0 = feasible_starts("cart", kind, 1, seed=3)[0]
-    rows = [one_run("cart", kind, sign, x0, 1.0) for sign in (1, -1)]
+    signs = (1, -1) if kind in SIGNED else (1,)  # the other kinds choose their own directions
+    rows = [one_run("cart", kind, sign, x0, 1.0) for sign in signs]
     check(rows)
     assert max(r["tube_error_worst_ratio"] for r in rows) > 0.3  # the error does move in F
 
@@ -479,16 +483,18 @@ def _job(args) -> dict:
 @pytest.mark.slow
 def test_the_tube_holds_on_a_grid_of_feasible_starts():
     # 25 feasible starts on the cart, 6 on the two carts, the arm from its file's start; every
-    # adversarial kind with both signs, 3 s (the arm 2 s), on two worker processes.
+    # adversarial kind (both signs of the kinds that read one), 3 s (the arm 2 s), on two
+    # worker processes.
     jobs = []
     for plant, count in (("cart", 25), ("two", 6), ("arm", 1)):
         for kind in KINDS:
             starts = feasible_starts(plant, kind, count, seed=11) if plant != "arm" else [None]
-            for sign, x0 in itertools.product((1, -1), starts):
+            signs = (1, -1) if kind in SIGNED else (1,)
+            for sign, x0 in itertools.product(signs, starts):
                 jobs.append((plant, kind, sign, x0, 3.0 if plant != "arm" else 2.0))
     with ProcessPoolExecutor(max_workers=2) as pool:
         rows = list(pool.map(_job, jobs, chunksize=4))
-    assert len(rows) == 8 * (25 + 6 + 1)
+    assert len(rows) == 6 * (25 + 6 + 1)
     check(rows)
 
 
