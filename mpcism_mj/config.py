@@ -44,6 +44,10 @@ INNER_LOOP_KINDS = ("none", "inverse_dynamics")
 OUTER_LAWS = ("scheme", "pd")
 VIDEO_KINDS = ("auto", "mp4", "filmstrip", "none")
 # --- end manipulator --------------------------------------------------------------------------
+# --- sensing and actuation (issue 15, docs/realism.md) ----------------------------------------
+NOISE_KINDS = ("gaussian", "uniform")
+VELOCITY_ESTIMATES = ("true", "difference", "filtered")
+# --- end sensing and actuation ----------------------------------------------------------------
 
 
 # Keys that moved: what the design assumes is declared in [assume] (the belief), apart from
@@ -316,6 +320,88 @@ class AssumeConfig:
             )
 
 
+# --- sensing and actuation (issue 15, docs/realism.md) ----------------------------------------
+def _nonnegative_channels(key: str, values: tuple[float, ...]) -> None:
+    if not values:
+        raise ConfigError(f"{key} must be a number or a list of numbers, got []")
+    for value in values:
+        _nonnegative(key, value)
+
+
+def _whole_steps(key: str, value: int) -> None:
+    if value < 0:
+        raise ConfigError(f"{key} must be a whole number of physics steps >= 0, got {value}")
+
+
+@dataclass(frozen=True)
+class SensingConfig:
+    """How the controller measures the state: the truth of the sensors, never the design's.
+
+    ``noise``: white noise on each measured state, per state (n,) or one for all [m, rad,
+    m/s, rad/s]: the standard deviation (``noise_kind = 'gaussian'``) or the half-width of a
+    uniform (``'uniform'``); with an estimated velocity only the positions are measured, so
+    the noise is on them. ``quantization`` (nq,) [m, rad]: encoder resolution, q_meas = res
+    round(q / res) (0: none). ``velocity``: 'true' (measured with the noise), 'difference'
+    (backward difference of the measured positions over one physics step) or 'filtered' (its
+    first-order low-pass, time constant ``velocity_tau`` [s]). ``delay``: whole physics steps
+    between measuring and the controller seeing it. Own random stream from ``sim.seed``.
+    Default: the exact, undelayed state (``mpcism_mj.plant.sensing``).
+    """
+
+    noise: tuple[float, ...] = (0.0,)
+    noise_kind: str = "gaussian"
+    quantization: tuple[float, ...] = (0.0,)
+    velocity: str = "true"
+    velocity_tau: float = 0.01
+    delay: int = 0
+
+    @property
+    def on(self) -> bool:
+        """Whether any non-ideality is set (the loop then has a sensing stage)."""
+        return (
+            any(self.noise) or any(self.quantization) or self.velocity != "true" or self.delay > 0
+        )
+
+    def __post_init__(self) -> None:
+        _nonnegative_channels("sensing.noise", self.noise)
+        _one_of("sensing.noise_kind", self.noise_kind, NOISE_KINDS)
+        _nonnegative_channels("sensing.quantization", self.quantization)
+        _one_of("sensing.velocity", self.velocity, VELOCITY_ESTIMATES)
+        _positive("sensing.velocity_tau", self.velocity_tau)
+        if self.velocity != "filtered" and self.velocity_tau != 0.01:
+            raise ConfigError(
+                f"sensing.velocity_tau applies to sensing.velocity = 'filtered' only, not "
+                f"'{self.velocity}'"
+            )
+        _whole_steps("sensing.delay", self.delay)
+
+
+@dataclass(frozen=True)
+class ActuationConfig:
+    """How the command reaches the plant: the truth of the actuators, never the design's.
+
+    ``delay``: whole physics steps between the command and the plant (the actuator applies 0
+    until the first command arrives). ``lag`` (m,) [s]: a first-order actuator time constant
+    per input, or one for all (0: none), MuJoCo's own actuator dynamics on the plant's model
+    (``mpcism_mj.plant.actuation``). Default: the command acts at once.
+    """
+
+    delay: int = 0
+    lag: tuple[float, ...] = (0.0,)
+
+    @property
+    def on(self) -> bool:
+        """Whether any non-ideality is set (the loop then has an actuation stage)."""
+        return self.delay > 0 or any(self.lag)
+
+    def __post_init__(self) -> None:
+        _whole_steps("actuation.delay", self.delay)
+        _nonnegative_channels("actuation.lag", self.lag)
+
+
+# --- end sensing and actuation ----------------------------------------------------------------
+
+
 @dataclass(frozen=True)
 class ReferenceConfig:
     """The reference the MPC tracks (regulation to the origin when ``kind = 'none'``).
@@ -555,6 +641,8 @@ class Config:
     network: NetworkConfig = field(default_factory=NetworkConfig)
     inner_loop: InnerLoopConfig = field(default_factory=InnerLoopConfig)  # manipulator
     video: VideoConfig = field(default_factory=VideoConfig)  # manipulator
+    sensing: SensingConfig = field(default_factory=SensingConfig)  # issue 15
+    actuation: ActuationConfig = field(default_factory=ActuationConfig)  # issue 15
     name: str = field(default="config", compare=False)
     source: Path | None = field(default=None, compare=False)
 

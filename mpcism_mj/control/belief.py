@@ -21,6 +21,7 @@ key: an undeclared bound is not zero.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -90,6 +91,25 @@ def belief(assume: AssumeConfig, info: ModelInfo) -> Belief:
     )
 
 
+def warn_if_outside_guarantee(b: Belief) -> None:
+    """Say once, when the run starts, that a declared ``assume.noise`` or ``assume.delay`` > 0
+    lies outside what the design accounts for: the guarantee of ``docs/guarantees.md`` is
+    derived for the exact, undelayed state (not at build: as the ISM's dominance warning)."""
+    declared = []
+    if np.any(b.noise > 0):
+        declared.append(f"assume.noise = {np.round(b.noise, 12).tolist()}")
+    if b.delay > 0:
+        declared.append(f"assume.delay = {b.delay:g} s")
+    if declared:
+        warnings.warn(
+            f"{' and '.join(declared)} declared, but the design does not account for "
+            f"measurement noise or delay: the guarantee (docs/guarantees.md) is for the exact, "
+            f"undelayed state and does not cover them (docs/realism.md)",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+
+
 def driven_dofs(S: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(dof each input drives (m,), its gain |S[dof, j]| (m,)): a motor drives one joint."""
     dofs = np.array([int(np.flatnonzero(S[:, j])[0]) for j in range(S.shape[1])])
@@ -141,4 +161,11 @@ def design_bounds(b: Belief, info: ModelInfo, x_bounds: np.ndarray, inner_loop: 
     return total + Bounds(np.zeros(m), b.unmatched, np.zeros(m), kind="none")
 
 
-__all__ = ["Belief", "belief", "design_bounds", "driven_dofs", "joint_forces_as_inputs"]
+__all__ = [
+    "Belief",
+    "belief",
+    "design_bounds",
+    "driven_dofs",
+    "joint_forces_as_inputs",
+    "warn_if_outside_guarantee",
+]

@@ -504,7 +504,7 @@ class InverseDynamicsLoop(Controller):
         u_ism = M_hat v_ISM, u_ism_bound = |M_hat| U_ism (multirate); the scheme's own values
         [rad/s^2] move to v_mpc, v_ism, v_ism_bound."""
         tr, law = self.trace, self.law
-        x = tr["x"][:samples]
+        x = tr.get("x_meas", tr["x"])[:samples]  # the state the law was evaluated at
         for key in ("u_mpc", "u_ism", "u_ism_bound"):
             if key in tr:
                 tr["v" + key[1:]] = tr[key].copy()

@@ -18,6 +18,13 @@ import numpy as np
 
 from mpcism_mj.errors import ConfigError
 
+# A motor's own first-order filter is actuation lag the nominal model does not know
+# (truth-side, ``mpcism_mj.plant.actuation``): accepted beside no dynamics.
+_MOTOR_DYNAMICS = (
+    int(mujoco.mjtDyn.mjDYN_NONE),
+    int(mujoco.mjtDyn.mjDYN_FILTER),
+    int(mujoco.mjtDyn.mjDYN_FILTEREXACT),
+)
 _JOINT_TYPES = {
     int(mujoco.mjtJoint.mjJNT_HINGE): "hinge",
     int(mujoco.mjtJoint.mjJNT_SLIDE): "slide",
@@ -53,7 +60,7 @@ def actuation_matrix(model: mujoco.MjModel, path: Path) -> np.ndarray:
     for a in range(model.nu):
         if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
             raise ConfigError(f"{path}: actuator {a} must act on a joint")
-        if model.actuator_dyntype[a] != mujoco.mjtDyn.mjDYN_NONE or model.actuator_biastype[a]:
+        if model.actuator_dyntype[a] not in _MOTOR_DYNAMICS or model.actuator_biastype[a]:
             raise ConfigError(f"{path}: actuator {a} must be a plain <motor>")
         gain = model.actuator_gear[a, 0] * model.actuator_gainprm[a, 0]
         if gain == 0:

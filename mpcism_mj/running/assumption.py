@@ -23,6 +23,17 @@ way on both sides (``design_bounds`` on the truth's parameters and on the declar
 extra damping the file adds): an adversary that puts the friction's bound into a constant
 torque shows there as a parameter outside its key, while the bound it shares is held.
 
+Sensing and actuation (``[sensing]``, ``[actuation]``; rows only when the plant has one of
+them or ``[assume]`` declares noise or delay, so an ideal run's report is unchanged):
+
+* ``noise`` (n,): the measurement error the sensors allow on each state, a priori
+  (``Sensor.error_bound``: the noise bound, Gaussian as 3 sigma, plus res / 2 on a quantized
+  position; an estimated velocity 2 e_q / dt plus its truncation and filter lag), against
+  ``assume.noise`` [state units];
+* ``delay`` [s]: sensing + actuation delay plus the largest actuator lag (a first-order lag
+  of time constant tau delays a slow signal by tau: its phase at low frequency), against
+  ``assume.delay``.
+
 ``ism_dominates_true``: the sliding condition U_max >= W + |(G B)^-1 G B_perp| w_u on the
 true bounds (U_max >= eta's true bound on a manipulator), beside the design's
 ``ism_dominates``. A run without a design (a user's own controller) reports
@@ -80,9 +91,27 @@ def truth_belief(stack: Stack) -> Belief:
         frictionloss=np.array(plant.model.dof_frictionloss, dtype=float),
         damping=damping,
         payload_mass=cfg.plant.payload_mass,
-        noise=stack.belief.noise,
+        noise=stack.belief.noise,  # the sensing truth needs the run: ``sensing_truth``
         delay=stack.belief.delay,
     )
+
+
+def sensing_truth(stack: Stack, result: Result) -> tuple[np.ndarray, float] | None:
+    """(the measurement error bound (n,), the total delay [s]) of the plant's sensors and
+    actuators, or None when it has neither (the exact, undelayed state)."""
+    sensor, actuator = stack.sensing, stack.actuation
+    if sensor is None and actuator is None:
+        return None
+    info, dt = stack.info, stack.schedule.dt
+    noise, delay = np.zeros(info.n), 0.0
+    if sensor is not None:
+        v = result.trace["x"][:, info.nq :]
+        accel = np.abs(np.diff(v, axis=0)).max(axis=0, initial=0.0) / dt
+        noise = sensor.error_bound(accel)
+        delay += sensor.delay * dt
+    if actuator is not None:
+        delay += actuator.delay_s + float(actuator.lag.max(initial=0.0))
+    return noise, delay
 
 
 def report(stack: Stack, result: Result, metrics: dict[str, Any]) -> dict[str, Any]:
@@ -125,6 +154,11 @@ def report(stack: Stack, result: Result, metrics: dict[str, Any]) -> dict[str, A
             out["ism_dominates_true"] = bool(np.all(margin >= 0))
             out["ism_margin_true"] = margin.tolist() if margin.size > 1 else float(margin[0])
     rows["unmatched"] = entry(true_bounds.unmatched, stack.design_bounds.unmatched)
+    truth = sensing_truth(stack, result)
+    if truth is not None or np.any(b.noise > 0) or b.delay > 0:
+        noise, delay = truth if truth is not None else (np.zeros(info.n), 0.0)
+        rows["noise"] = params["noise"] = entry(noise, b.noise)
+        rows["delay"] = params["delay"] = entry(delay, b.delay)
     alarms = sum(int(metrics.get(key, 0) or 0) for key in ALARMS)
     rows["residual_alarms"] = entry(alarms, 0)
     within = all(row["within"] for row in rows.values())
@@ -161,4 +195,4 @@ def violated_line(report: dict[str, Any]) -> str:
     return "outside the design's assumption: " + ", ".join(parts) + why
 
 
-__all__ = ["entry", "report", "truth_belief", "violated_line"]
+__all__ = ["entry", "report", "sensing_truth", "truth_belief", "violated_line"]

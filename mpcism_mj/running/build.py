@@ -25,9 +25,11 @@ from mpcism_mj.control.belief import belief, design_bounds
 from mpcism_mj.control.reference import Reference, check_reference
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal import NominalModel
+from mpcism_mj.plant.actuation import actuation_stage, check_lag, lagged_model
 from mpcism_mj.plant.disturbances import Disturbance, WorstMargin, _per_channel, from_section
 from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco, model_info
 from mpcism_mj.plant.mujoco_plant import Plant, add_payload
+from mpcism_mj.plant.sensing import Sensor
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.resources import model_path
 from mpcism_mj.running.rates import make_schedule
@@ -174,12 +176,19 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
         reference, x_bounds, np.arange(schedule.n_steps + 1) * schedule.dt, info.state_names
     )
     Q, R = _weights(config, n, m) if controller is None else (np.eye(n), np.eye(m))
+    mj = _lagged(config, mj, path)  # issue 15: the actuators' lag, on the plant's copy only
     _plant_changes(config, mj, info)
     disturbances = from_section(config.disturbance, extra)
     for item in disturbances.items:  # the adversary that aims at the tightest constraint
         if isinstance(item, WorstMargin):
             item.x_max = np.max(np.abs(x_bounds), axis=1)
     plant = Plant(path, disturbances, u_bounds, schedule.n_steps, config.sim.seed, model=mj)
+    # Sensing and actuation as on hardware (issue 15, truth-side): a stage only when one is on.
+    rows = schedule.n_steps + 1
+    sensor = None
+    if config.sensing.on:
+        sensor = Sensor(config.sensing, info.nq, info.nv, info.dt, rows, config.sim.seed)
+    actuator = actuation_stage(config.actuation, plant.model, plant.data, rows)
     # The design reads the belief only ([assume] and the nominal model), never the truth.
     assumed = belief(config.assume, info)
     inner_loop_on = config.inner_loop.kind == "inverse_dynamics"
@@ -227,6 +236,7 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
         config=config, plant=plant, controller=controller, schedule=schedule, x0=x0,
         x_bounds=x_bounds, u_bounds=u_bounds, info=info, reference=reference, nominal=nominal,
         model_path=path, belief=assumed, design_bounds=design_w, inner=inner,
+        sensing=sensor, actuation=actuator,
     )  # fmt: skip
 
 
@@ -239,6 +249,12 @@ def _check_x0(config: Config, x0: np.ndarray, x_bounds: np.ndarray, info: ModelI
             f"{x_bounds[j, 1]:g}] of {info.state_names[j]}; set sim.allow_infeasible_x0 = true "
             f"to run from it anyway"
         )
+
+
+def _lagged(config: Config, mj, path: Path):
+    """The plant's model with ``actuation.lag`` on its actuators (recompiled), or ``mj``."""
+    lag = check_lag(config.actuation.lag, mj, path)
+    return lagged_model(path, lag) if np.any(lag > 0) else mj
 
 
 def _plant_changes(config: Config, mj, info: ModelInfo) -> None:

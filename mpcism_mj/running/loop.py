@@ -7,6 +7,12 @@ reports a warning through its user-warning callback; the loop captures those mes
 (nothing is printed or logged to a file), looks at them after every physics step and
 stops the run at the step the bad state happened, before MuJoCo's reset state enters the
 trace: reported, never hidden.
+
+Sensing and actuation as on hardware (``mpcism_mj.plant.sensing``, ``.actuation``): with a
+sensing stage the loop reads the true x into the trace's ``x`` and gives the controller the
+measurement, its row of ``x_meas``; with an actuation stage the command reaches the plant
+delayed and lagged. Each stage is chosen once, before the loop: without them the loop is the
+ideal one, at no extra cost per step.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
+from mpcism_mj.control.belief import warn_if_outside_guarantee
 from mpcism_mj.plant.mujoco_plant import BAD_STATE_WARNINGS
 from mpcism_mj.running.stack import Stack
 
@@ -30,9 +37,11 @@ class Result:
     """What a run produced: the per-sample trace and the controller's counters.
 
     ``trace`` arrays have one row per physics sample i = 0..n_steps (t = 0..duration):
-    ``t`` (rows,) [s], ``x`` (rows, n), ``u_cmd`` (rows, m) the commanded input, ``u``
-    (rows, m) the applied (saturated) input, ``w_m`` (rows, m) the true matched disturbance,
-    ``x_ref`` (rows, n) with a reference, and the controller's own fields.
+    ``t`` (rows,) [s], ``x`` (rows, n) the true state, ``u_cmd`` (rows, m) the commanded
+    input, ``u`` (rows, m) the applied (saturated; delayed and lagged with an actuation stage)
+    input, ``w_m`` (rows, m) the true matched disturbance, ``x_ref`` (rows, n) with a
+    reference, ``x_meas`` (rows, n) what the controller saw, with a sensing stage only, and
+    the controller's own fields.
     """
 
     trace: dict[str, np.ndarray]
@@ -108,25 +117,37 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
         "u_cmd": np.zeros((rows, m)),
     }
     tx, tu = trace["x"], trace["u_cmd"]
+    read, control, actuate = plant.read, ctrl.step, plant.step  # bound once: the hot path
+    # Sensing and actuation as on hardware (issue 15): a stage only when the stack has one,
+    # chosen here once; without them the loop below is the ideal one, the controller gets
+    # the trace's own x row.
+    seen, x_start = tx, stack.x0
+    if stack.sensing is not None:
+        seen = trace["x_meas"] = np.zeros_like(tx)
+        read = stack.sensing.bind(tx, plant.read)
+        x_start = stack.sensing.start(stack.x0)
+    if stack.actuation is not None:
+        actuate = stack.actuation.bind(tu, plant.step)
+    if stack.belief is not None and stack.design_bounds is not None:  # a designed stack
+        warn_if_outside_guarantee(stack.belief)
     plant.reset(stack.x0)
-    ctrl.reset(stack.x0, trace)
+    ctrl.reset(x_start, trace)
     status, samples = "ok", rows
     show = progress == "always" or (progress and sys.stderr.isatty())
     bar = tqdm(total=n_steps, unit="step", delay=1.0, disable=not show, leave=False)
     chunk = max(1, n_steps // 100)
-    seen = 0  # MuJoCo messages already looked at
-    read, control, actuate = plant.read, ctrl.step, plant.step  # bound once: the hot path
+    said = 0  # MuJoCo messages already looked at
     start = time.perf_counter()
     try:  # a signal or an error inside the loop: the bar is cleared before anything is said
         for i in range(rows):
-            x = tx[i]  # the trace's row: the plant is read straight into it
+            x = seen[i]  # the trace's row (x, or x_meas): the plant is read straight into it
             read(x)
             u = control(i, x)
             tu[i] = u
             if i < n_steps:
                 actuate(u)
-                if len(messages) > seen:  # MuJoCo said something during this step
-                    seen = len(messages)
+                if len(messages) > said:  # MuJoCo said something during this step
+                    said = len(messages)
                     reason = _bad_state(stack, messages)
                     if reason is not None:
                         status = f"diverged before t = {(i + 1) * sched.dt:.4f} s: MuJoCo: {reason}"
@@ -141,8 +162,12 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
     ctrl.finish(samples)
     if samples < rows:
         trace = {k: v[:samples] for k, v in trace.items()}
-    # The applied input: the command saturated at the true bounds, as MuJoCo's ctrlrange does.
-    trace["u"] = np.clip(trace["u_cmd"], stack.u_bounds[:, 0], stack.u_bounds[:, 1])
+    # The applied input: the command saturated at the true bounds, as MuJoCo's ctrlrange does
+    # (delayed and lagged as the actuators did, with an actuation stage).
+    if stack.actuation is not None:
+        trace["u"] = stack.actuation.applied(trace["u_cmd"], stack.u_bounds)
+    else:
+        trace["u"] = np.clip(trace["u_cmd"], stack.u_bounds[:, 0], stack.u_bounds[:, 1])
     trace["w_m"] = plant.matched_trace(trace["x"])
     if not stack.reference.is_zero:
         trace["x_ref"] = stack.reference.states(trace["t"])

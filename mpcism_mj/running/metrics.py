@@ -94,6 +94,12 @@ def compute(stack: Stack, result: Result) -> dict[str, Any]:
     if "x_nom" in tr:
         out["max_dev_nominal"] = float(np.abs(tr["x"] - tr["x_nom"]).max(initial=0.0))
     out.update(stack.controller.design_metrics())
+    # --- sensing and actuation (issue 15): only for a plant with a sensing or actuation stage
+    if stack.sensing is not None:
+        out.update(stack.sensing.metrics(tr))
+    if stack.actuation is not None:
+        out.update(stack.actuation.metrics(tr, result.sim_s))
+    # --- end sensing and actuation
     # --- manipulator metrics (issue 9, docs/manipulator.md): only for a run with an inner loop
     out.update(inner_loop.metrics(stack, result))
     # --- end manipulator metrics
@@ -153,6 +159,11 @@ OPTIONAL_KEYS = (
     "plan_packets_lost",
     "plan_packets_delivered",
     "sensor_timeouts",
+    "measurement_error_max",
+    "sensing_delay_s",
+    "u_cmd_tv_per_s",
+    "actuation_delay_s",
+    "actuation_lag_s",
 )
 
 

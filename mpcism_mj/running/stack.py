@@ -12,9 +12,11 @@ from mpcism_mj.control.base import Controller
 from mpcism_mj.control.belief import Belief
 from mpcism_mj.control.inner_loop import InnerLoopDesign
 from mpcism_mj.control.reference import Reference
+from mpcism_mj.plant.actuation import Actuator
 from mpcism_mj.plant.disturbances import Bounds
 from mpcism_mj.plant.mjcf import ModelInfo
 from mpcism_mj.plant.mujoco_plant import Plant
+from mpcism_mj.plant.sensing import Sensor
 from mpcism_mj.running.rates import Schedule
 
 
@@ -36,6 +38,8 @@ class Stack:
     belief: Belief | None = None  # the declared [assume] bounds, per channel
     design_bounds: Bounds | None = None  # what the scheme was designed with (eta's on an arm)
     inner: InnerLoopDesign | None = None  # the manipulator's inner-loop design
+    sensing: Sensor | None = None  # the sensors' non-idealities (None: the exact state)
+    actuation: Actuator | None = None  # the actuators' delay and lag (None: ideal)
     ran: bool = False  # set by loop.simulate: a stack runs once
 
     @property

@@ -583,7 +583,7 @@ class EventTriggeredController(Controller):
     def _measure_residual(self, samples: int) -> None:
         d = self.supervisor.mpc.design
         every, tr = self.schedule.mpc_every, self.trace
-        x, u = tr["x"], tr["u_mpc"]
+        x, u = tr.get("x_meas", tr["x"]), tr["u_mpc"]  # the measured state, as the monitors
         for start in range(0, samples - every, every):
             held = u[start : start + every]
             if np.any(held != held[0]):  # a plan arrived inside the period: not one hold
