@@ -69,9 +69,9 @@ def check_lag(config_lag: tuple[float, ...], model: mujoco.MjModel, path: Path) 
     """``actuation.lag`` per input (nu,) [s], checked against the model's own dynamics."""
     nu = model.nu
     if len(config_lag) not in (1, nu):
-        raise ConfigError(
-            f"actuation.lag must have 1 or {nu} entries (one per input), got {len(config_lag)}"
-        )
+        entries = "1 entry" if nu == 1 else f"1 or {nu} entries"
+        got = len(config_lag)
+        raise ConfigError(f"actuation.lag must have {entries} (one per input), got {got}")
     lag = np.full(nu, float(config_lag[0])) if len(config_lag) == 1 else np.array(config_lag)
     own = model_lag(model)
     if np.any(lag > 0) and np.any(own > 0):

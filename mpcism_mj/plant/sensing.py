@@ -19,8 +19,8 @@ exactly as without it. It is added before the quantization (analog noise, then t
 converter), so quantized positions are whole multiples of res. With an estimated velocity
 only positions are measured: the noise is on them (a per-state value for a velocity must be
 0) and the velocity inherits it through the difference. **Decision:** the estimator has run
-before t0: q_m,-1 = q_m,0 - dt v_0 and f_-1 = v_0, so the first estimate is the initial
-velocity; for i < k the controller sees the first measurement.
+before t0: its first estimate is the initial velocity, d_0 = f_0 = v_0; for i < k the
+controller sees the first measurement.
 
 ``error_bound`` is the measurement error the truth allows a priori, per state, for the
 assumption report (``mpcism_mj.running.assumption``): noise bound (Gaussian: 3 sigma) plus
@@ -49,9 +49,8 @@ def _channels(key: str, values: tuple[float, ...], size: int, what: str) -> np.n
     if len(values) == 1:
         return np.full(size, float(values[0]))
     if len(values) != size:
-        raise ConfigError(
-            f"{key} must have 1 or {size} entries (one per {what}), got {len(values)}"
-        )
+        entries = "1 entry" if size == 1 else f"1 or {size} entries"
+        raise ConfigError(f"{key} must have {entries} (one per {what}), got {len(values)}")
     return np.array(values, dtype=float)
 
 
@@ -131,9 +130,7 @@ class Sensor:
         if self.velocity == "true":
             return
         q = out[:nq].copy()
-        if self._q_prev is None:
-            self._q_prev = q - self.dt * self._v0
-        d = (q - self._q_prev) / self.dt
+        d = self._v0 if self._q_prev is None else (q - self._q_prev) / self.dt
         self._q_prev = q
         if self.velocity == "filtered":
             self._v_filtered += self.alpha * (d - self._v_filtered)

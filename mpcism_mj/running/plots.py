@@ -5,7 +5,8 @@ Plotting reads a trace (a dict of arrays, one row per physics sample) and a ``Fi
 
 - ``states.png``: one panel per state: the plant x (solid), the nominal trajectory x_nom
   (dashed grey), the reference x_ref (dotted), the true state bounds (red) and the innermost
-  tightened MPC bounds (dashed orange); the MPC update instants as ticks along the bottom.
+  tightened MPC bounds (dashed orange); the MPC update instants as ticks along the bottom;
+  with a sensing stage, the state the controller measured, x_meas (thin, light).
 - ``input.png``: one panel per input: the applied u (thin black), u_mpc (blue), u_ism as a
   moving min-max envelope with its moving mean (green), the true input bounds (red) and the
   MPC's own input bound (dashed blue); MPC instants as ticks.
@@ -61,9 +62,11 @@ C_TIGHT = "tab:orange"
 C_MPC = "tab:blue"
 C_ISM = "tab:green"
 C_UPDATE = "tab:blue"
+C_MEAS = "tab:cyan"
 
 L_PLANT = "plant $x$"
 L_NOM = "nominal $\\hat{x}$"
+L_MEAS = "measured $x_{\\mathrm{meas}}$"
 L_REF = "reference $x_{\\mathrm{ref}}$"
 L_XBOUND = "state bound"
 L_TIGHT = "tightened (MPC)"
@@ -140,10 +143,13 @@ def _states_figure(trace: Trace, info: FigureInfo) -> Figure:
     t, x = _time(trace), _columns(trace, "x")
     n = _check_width(x, info.state_names, info.state_units, "x", "state")
     x_nom, x_ref = _columns(trace, "x_nom"), _columns(trace, "x_ref")
+    x_meas = _columns(trace, "x_meas")
     bounds = _bounds(info.x_bounds, n, "x_bounds")
     tight = None if info.x_tight is None else _bounds(info.x_tight, n, "x_tight")
     fig, axes = _new_figure(n, info.title)
     for j, ax in enumerate(axes):
+        if x_meas is not None:
+            ax.plot(t, x_meas[:, j], color=C_MEAS, lw=0.6, alpha=0.7, label=L_MEAS, zorder=2)
         ax.plot(t, x[:, j], color=C_PLANT, lw=1.2, label=L_PLANT, zorder=4)
         if x_nom is not None:
             ax.plot(t, x_nom[:, j], color=C_NOM, lw=1.2, ls="--", label=L_NOM, zorder=3)
