@@ -285,7 +285,9 @@ class AssumeConfig:
     * ``matched_change`` (m,) [N, N m]: that change bound given directly (empty: from the kind);
     * ``noise`` (n,): the measurement error bound on each state, and ``delay`` [s] the
       sensing-to-actuation delay; the guarantee of ``docs/guarantees.md`` is derived for exact,
-      undelayed measurement (0, the default).
+      undelayed measurement (0, the default), so a value > 0 is held against the sensors and
+      actuators of the run (``[sensing]``, ``[actuation]``: Gaussian noise as 3 sigma, a lag
+      as its time constant) and the run warns once that the guarantee does not cover it.
     """
 
     matched_amplitude: tuple[float, ...] = ()

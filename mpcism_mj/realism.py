@@ -243,6 +243,13 @@ def tables(rows: list[dict[str, Any]]) -> str:
 
 # --- figure ----------------------------------------------------------------------------------
 
+# (key, axis label) per plant: the cart's x_RMS is its MPC's transient, the same for every
+# variant within 0.2 %: its ISM's work shows in the deviation from the nominal instead.
+FIGURE_QUANTITIES = {
+    "cart": (("max_dev_nominal", "max |x - x_nom| [state norm]"),
+             ("u_tv_per_s", "chattering [N/s]")),
+    "arm": (("accuracy", "tracking RMS [mrad]"), ("u_tv_per_s", "chattering [N m/s]")),
+}  # fmt: skip
 FIGURE_KINDS = (
     ("noise", "noise σ"),
     ("quantization", "quantization res"),
@@ -252,14 +259,14 @@ FIGURE_KINDS = (
 
 
 def figure(rows: list[dict[str, Any]], path: Path) -> Path:
-    """Accuracy and chattering against the level of each non-ideality, per plant."""
+    """Accuracy (cart: the deviation from the nominal) and chattering against the level of
+    each non-ideality, per plant, one line per variant."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     plants = list(dict.fromkeys(r["plant"] for r in rows))
-    quantities = [("accuracy", ACCURACY), ("u_tv_per_s", None)]
     fig, axes = plt.subplots(
         2 * len(plants), len(FIGURE_KINDS), figsize=(15, 3.1 * 2 * len(plants)), squeeze=False
     )
@@ -268,7 +275,7 @@ def figure(rows: list[dict[str, Any]], path: Path) -> Path:
         mine = [r for r in rows if r["plant"] == plant]
         ideal = {r["variant"]: r for r in mine if r["kind"] == "ideal"}
         unit = "m" if plant == "cart" else "rad"
-        for q, (key, label) in enumerate(quantities):
+        for q, (key, label) in enumerate(FIGURE_QUANTITIES[plant]):
             for k, (kind, title) in enumerate(FIGURE_KINDS):
                 ax = axes[2 * p + q, k]
                 levels = sorted({r["level"] for r in mine if r["kind"] == kind})
@@ -284,15 +291,10 @@ def figure(rows: list[dict[str, Any]], path: Path) -> Path:
                 ax.set_xticks(range(len(ticks)), ticks)
                 ax.set_yscale("log")
                 ax.grid(True, which="both", alpha=0.3)
-                ax.set_xlabel(f"{title}" + (f" [{unit}]" if kind in ("noise", "quantization")
-                                            else " [ms]"))  # fmt: skip
+                units = {"noise": f"{unit}, {unit}/s", "quantization": unit}.get(kind, "ms")
+                ax.set_xlabel(f"{plant}: {title} [{units}]")
                 if k == 0:
-                    ylabel = (
-                        f"{plant}: {label[plant]}"
-                        if label
-                        else f"{plant}: chattering [{INPUT_UNIT[plant]}/s]"
-                    )
-                    ax.set_ylabel(ylabel)
+                    ax.set_ylabel(f"{plant}: {label}")
     fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=len(handles),
                frameon=False)  # fmt: skip
     fig.suptitle(

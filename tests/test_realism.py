@@ -95,14 +95,26 @@ def test_a_stage_that_changes_nothing_gives_the_ideal_trace_bit_for_bit():
 # --- noise -----------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("variant", ["sign", "boundary", "filtered"])
-def test_noise_raises_the_chattering_of_every_continuous_ism(variant):
-    ov = [SHORT, f"ism.variant='{variant}'"]
+def test_noise_raises_the_chattering_of_the_isms_that_are_continuous_in_sigma():
+    # the boundary layer's linear part and the discrete ISM's d_hat pass the noise on
+    ov = [SHORT, "ism.variant='boundary'"]
+    clean = quiet("cart_ism_mpc", ov)[2]["u_tv_per_s"]
+    assert quiet("cart_ism_mpc", [*ov, "sensing.noise=0.001"])[2]["u_tv_per_s"] > 5 * clean
+    clean = quiet("cart_multirate", [SHORT])[2]["u_tv_per_s"]
+    assert quiet("cart_multirate", [SHORT, "sensing.noise=0.001"])[2]["u_tv_per_s"] > 5 * clean
+
+
+@pytest.mark.parametrize(
+    ("variant", "low", "high"),
+    [("boundary", 50.0, np.inf), ("filtered", 0.8, 1.2), ("sign", 0.0, 1.0)],
+)
+def test_in_sliding_mode_noise_raises_the_chattering_of_the_boundary_layer_only(variant, low, high):
+    # near the origin, in sliding mode: the sampled sign law already alternates nearly every
+    # step (noise makes its sign random: fewer switches), the filtered one is set by its filter
+    ov = [SHORT, "sim.x0=[0.1, 0.0]", f"ism.variant='{variant}'"]
     clean = quiet("cart_ism_mpc", ov)[2]["u_tv_per_s"]
     noisy = quiet("cart_ism_mpc", [*ov, "sensing.noise=0.001"])[2]["u_tv_per_s"]
-    assert noisy > 1.1 * clean
-    if variant == "boundary":  # the layer's linear part passes the noise on, gain 1/delta
-        assert noisy > 5 * clean
+    assert low * clean < noisy < high * clean
 
 
 def test_gaussian_noise_is_white_with_its_sigma_from_its_own_stream():
