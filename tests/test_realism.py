@@ -95,13 +95,14 @@ def test_a_stage_that_changes_nothing_gives_the_ideal_trace_bit_for_bit():
 # --- noise -----------------------------------------------------------------------------------
 
 
-def test_noise_raises_the_chattering_of_the_isms_that_are_continuous_in_sigma():
+@pytest.mark.parametrize(
+    ("name", "overrides"), [("cart_ism_mpc", ["ism.variant='boundary'"]), ("cart_multirate", [])]
+)
+def test_noise_raises_the_chattering_of_the_isms_that_are_continuous_in_sigma(name, overrides):
     # the boundary layer's linear part and the discrete ISM's d_hat pass the noise on
-    ov = [SHORT, "ism.variant='boundary'"]
-    clean = quiet("cart_ism_mpc", ov)[2]["u_tv_per_s"]
-    assert quiet("cart_ism_mpc", [*ov, "sensing.noise=0.001"])[2]["u_tv_per_s"] > 5 * clean
-    clean = quiet("cart_multirate", [SHORT])[2]["u_tv_per_s"]
-    assert quiet("cart_multirate", [SHORT, "sensing.noise=0.001"])[2]["u_tv_per_s"] > 5 * clean
+    ov = [SHORT, *overrides]
+    clean = quiet(name, ov)[2]["u_tv_per_s"]
+    assert quiet(name, [*ov, "sensing.noise=0.001"])[2]["u_tv_per_s"] > 5 * clean
 
 
 @pytest.mark.parametrize(
