@@ -93,8 +93,7 @@ class Sensor:
         self._quantized = np.flatnonzero(self.resolution > 0)
         self._res = self.resolution[self._quantized]
         self._measured = np.zeros((rows, n)) if self.delay else None  # undelayed, with k > 0
-        self._q_prev = np.zeros(nq)
-        self._v_filtered = np.zeros(nv)
+        self._reset(np.zeros(n))  # ``start`` resets from the run's x0
 
     @property
     def noise_bound(self) -> np.ndarray:
