@@ -507,7 +507,7 @@ class InverseDynamicsLoop(Controller):
         tube's feedback); the scheme's own values [rad/s^2] move to v_mpc, v_ism, v_ism_bound,
         v_tube."""
         tr, law = self.trace, self.law
-        x = tr["x"][:samples]
+        x = tr.get("x_meas", tr["x"])[:samples]  # the state the law was evaluated at
         for key in ("u_mpc", "u_ism", "u_ism_bound", "u_tube"):
             if key in tr:
                 tr["v" + key[1:]] = tr[key].copy()

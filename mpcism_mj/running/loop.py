@@ -7,6 +7,12 @@ reports a warning through its user-warning callback; the loop captures those mes
 (nothing is printed or logged to a file), looks at them after every physics step and
 stops the run at the step the bad state happened, before MuJoCo's reset state enters the
 trace: reported, never hidden.
+
+Sensing and actuation as on hardware (``mpcism_mj.plant.sensing``, ``.actuation``): with a
+sensing stage the loop reads the true x into the trace's ``x`` and gives the controller the
+measurement, its row of ``x_meas``; with an actuation stage the command reaches the plant
+delayed and lagged. Each stage is chosen once, before the loop: without them the loop is the
+ideal one, at no extra cost per step.
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from tqdm import tqdm
 
 from mpcism_mj._mujoco import mujoco
 from mpcism_mj.control.base import check_command
+from mpcism_mj.control.belief import warn_if_outside_guarantee
 from mpcism_mj.plant.mujoco_plant import BAD_STATE_WARNINGS
 from mpcism_mj.running.stack import Stack
 
@@ -31,9 +38,11 @@ class Result:
     """What a run produced: the per-sample trace and the controller's counters.
 
     ``trace`` arrays have one row per physics sample i = 0..n_steps (t = 0..duration):
-    ``t`` (rows,) [s], ``x`` (rows, n), ``u_cmd`` (rows, m) the commanded input, ``u``
-    (rows, m) the applied (saturated) input, ``w_m`` (rows, m) the true matched disturbance,
-    ``x_ref`` (rows, n) with a reference, and the controller's own fields.
+    ``t`` (rows,) [s], ``x`` (rows, n) the true state, ``u_cmd`` (rows, m) the commanded
+    input, ``u`` (rows, m) the applied (saturated; delayed and lagged with an actuation stage)
+    input, ``w_m`` (rows, m) the true matched disturbance, ``x_ref`` (rows, n) with a
+    reference, ``x_meas`` (rows, n) what the controller saw, with a sensing stage only, and
+    the controller's own fields.
     """
 
     trace: dict[str, np.ndarray]
@@ -109,12 +118,25 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
         "u_cmd": np.zeros((rows, m)),
     }
     tx, tu = trace["x"], trace["u_cmd"]
+    read, control, actuate = plant.recorder(tx), ctrl.step, plant.step  # the hot path
+    # Sensing and actuation as on hardware (issue 15): a stage only when the stack has one,
+    # chosen here once; without them the loop below is the ideal one, the controller gets
+    # the trace's own x row.
+    seen, x_start = tx, stack.x0
+    if stack.sensing is not None:
+        seen = trace["x_meas"] = np.zeros_like(tx)
+        read = stack.sensing.bind(tx, read, seen)
+        x_start = stack.sensing.start(stack.x0)
+    if stack.actuation is not None:
+        actuate = stack.actuation.bind(tu, plant.step)
+    if stack.belief is not None and stack.design_bounds is not None:  # a designed stack
+        warn_if_outside_guarantee(stack.belief)
     # The controller reads x through a second, read-only view of the trace: a controller
     # that writes into its x (or x0) gets NumPy's "read-only" error instead of rewriting
     # the recorded history.
-    seen_x = tx.view()
+    seen_x = seen.view()
     seen_x.flags.writeable = False
-    x0 = stack.x0.view()
+    x0 = x_start.view()
     x0.flags.writeable = False
     plant.reset(stack.x0)
     ctrl.reset(x0, trace)
@@ -122,21 +144,20 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
     show = progress == "always" or (progress and sys.stderr.isatty())
     bar = tqdm(total=n_steps, unit="step", delay=1.0, disable=not show, leave=False)
     chunk = max(1, n_steps // 100)
-    seen = 0  # MuJoCo messages already looked at
-    read, control, actuate = plant.recorder(tx), ctrl.step, plant.step  # the hot path
+    said = 0  # MuJoCo messages already looked at
     name = type(ctrl).__name__
     start = time.perf_counter()
     try:  # a signal or an error inside the loop: the bar is cleared before anything is said
         for i in range(rows):
-            read(i)  # the plant is read straight into the trace's row i
+            read(i)  # the plant is read straight into the trace's row i (and x_meas's)
             u = control(i, seen_x[i])
             if i == 0:  # the command's shape and type, once
                 check_command(u, m, f"{name}.step(i, x)")
             tu[i] = u
             if i < n_steps:
                 actuate(u)
-                if len(messages) > seen:  # MuJoCo said something during this step
-                    seen = len(messages)
+                if len(messages) > said:  # MuJoCo said something during this step
+                    said = len(messages)
                     reason = _bad_state(stack, messages)
                     if reason is not None:
                         status = f"diverged before t = {(i + 1) * sched.dt:.4f} s: MuJoCo: {reason}"
@@ -151,8 +172,12 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
     ctrl.finish(samples)
     if samples < rows:
         trace = {k: v[:samples] for k, v in trace.items()}
-    # The applied input: the command saturated at the true bounds, as MuJoCo's ctrlrange does.
-    trace["u"] = np.clip(trace["u_cmd"], stack.u_bounds[:, 0], stack.u_bounds[:, 1])
+    # The applied input: the command saturated at the true bounds, as MuJoCo's ctrlrange does
+    # (delayed and lagged as the actuators did, with an actuation stage).
+    if stack.actuation is not None:
+        trace["u"] = stack.actuation.applied(trace["u_cmd"], stack.u_bounds)
+    else:
+        trace["u"] = np.clip(trace["u_cmd"], stack.u_bounds[:, 0], stack.u_bounds[:, 1])
     trace["w_m"] = plant.matched_trace(trace["x"])
     if not stack.reference.is_zero:
         trace["x_ref"] = stack.reference.states(trace["t"])
