@@ -70,19 +70,31 @@ def _one_of(key: str, value: str, options: tuple[str, ...]) -> None:
         raise ConfigError(f"{key} must be one of {list(options)}, got '{value}'")
 
 
+ACTUATIONS = ("as_is", "torque")
+
+
 @dataclass(frozen=True)
 class PlantConfig:
     """The MuJoCo plant: ``model`` is a name in ``models/`` or a path to an MJCF file.
 
-    ``payload_mass`` [kg]: a point mass at the model's site ``tip``, added to the plant's
-    MjModel only (the nominal model does not know it); 0 = none.
+    ``payload_mass`` [kg]: a point mass at the model's site ``payload_site`` (default
+    ``tip``), added to the plant's MjModel only (the nominal model does not know it); 0 = none.
+    ``actuation``: ``as_is`` (the MJCF's actuators, which must be plain motors) or ``torque``
+    (position and velocity servos and affine ``<general>`` actuators become torque motors on
+    the same joints, their ``forcerange``, else the joint's ``actuatorfrcrange``, the new
+    ``ctrlrange``; edited in memory, the file is not touched: ``mpcism_mj.plant.mjcf``).
     """
 
     model: str = "cart_spring_damper"
     payload_mass: float = 0.0  # manipulator (issue 9)
+    payload_site: str = "tip"
+    actuation: str = "as_is"
 
     def __post_init__(self) -> None:
         _nonnegative("plant.payload_mass", self.payload_mass)
+        _one_of("plant.actuation", self.actuation, ACTUATIONS)
+        if not self.payload_site:
+            raise ConfigError("plant.payload_site must name a site of the model, got ''")
 
 
 @dataclass(frozen=True)

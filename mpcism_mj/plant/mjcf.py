@@ -6,6 +6,15 @@ joints have quaternion positions, nq != nv), an actuator that is not a plain joi
 From the model come the actuation matrix S (generalized force per unit control), the
 default limits (``actuator_ctrlrange`` for the inputs, ``jnt_range`` for the positions:
 mink's and Gymnasium's convention) and the names and units of states and inputs.
+
+``actuation = "torque"`` (``plant.actuation``) reads a robot as users have it (MuJoCo
+Menagerie's arms drive their joints with position servos, ``<position>`` or ``<general>``
+with an affine bias, and give the torque limits as ``forcerange``): MuJoCo's model editing
+(``MjSpec``) turns every joint servo into a torque motor on the same joint and gear (gain 1,
+no bias, no activation dynamics: ``set_to_motor``), with the torque limit as its
+``ctrlrange``: ``forcerange``, else the joint's ``actuatorfrcrange`` divided by the gear,
+the tighter of the two when both are given. The spec is read from the file and compiled in
+memory; the file is never written.
 """
 
 from __future__ import annotations
@@ -24,15 +33,36 @@ _JOINT_TYPES = {
 }
 
 
-def load_mujoco(path: Path) -> mujoco.MjModel:
-    """Compile the MJCF at ``path`` and check that the testbed can run it."""
+ACTUATIONS = ("as_is", "torque")
+
+
+def load_mujoco(path: Path, actuation: str = "as_is") -> mujoco.MjModel:
+    """Compile the MJCF at ``path`` and check that the testbed can run it.
+
+    ``actuation``: ``"as_is"`` (the file's actuators) or ``"torque"`` (its servos turned into
+    torque motors, ``to_torque_motors``; the file itself is left untouched).
+    """
     if not path.is_file():
         raise ConfigError(f"MJCF model file not found: {path}")
+    if actuation not in ACTUATIONS:
+        raise ConfigError(f"plant.actuation must be one of {list(ACTUATIONS)}, got '{actuation}'")
     try:
-        model = mujoco.MjModel.from_xml_path(str(path))
+        if actuation == "torque":
+            model = to_torque_motors(mujoco.MjSpec.from_file(str(path)), path)
+        else:
+            model = mujoco.MjModel.from_xml_path(str(path))
+    except ConfigError:
+        raise
     except ValueError as exc:
         reason = " ".join(str(exc).split())
         raise ConfigError(f"{path}: broken MJCF: {reason}") from None
+    for a in range(model.nu):
+        if model.actuator_biastype[a] != mujoco.mjtBias.mjBIAS_NONE:  # a servo, not a motor
+            raise ConfigError(
+                f"{path}: actuator '{_actuator_name(model, a)}' is a servo (biastype "
+                f"{mujoco.mjtBias(model.actuator_biastype[a]).name}), not a plain <motor>; set "
+                f"plant.actuation = 'torque' to drive its joint with a torque motor"
+            )
     if not model.opt.timestep > 0:
         raise ConfigError(f"{path}: option timestep must be > 0, got {model.opt.timestep:g}")
     for j in range(model.njnt):
@@ -43,6 +73,99 @@ def load_mujoco(path: Path) -> mujoco.MjModel:
                 f"are supported (the state is [q, v] with nq = nv)"
             )
     return model
+
+
+# Activation dynamics a servo may have (a setpoint filter); a torque motor has none.
+_SERVO_DYNAMICS = tuple(
+    int(d)
+    for d in (
+        mujoco.mjtDyn.mjDYN_NONE,
+        mujoco.mjtDyn.mjDYN_INTEGRATOR,
+        mujoco.mjtDyn.mjDYN_FILTER,
+        mujoco.mjtDyn.mjDYN_FILTEREXACT,
+    )
+)
+_SERVO_BIAS = (int(mujoco.mjtBias.mjBIAS_NONE), int(mujoco.mjtBias.mjBIAS_AFFINE))
+
+
+def _actuator_name(model: mujoco.MjModel, a: int) -> str:
+    return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_ACTUATOR, a) or f"#{a}"
+
+
+def _is_motor(model: mujoco.MjModel, a: int) -> bool:
+    return (
+        int(model.actuator_dyntype[a]) == int(mujoco.mjtDyn.mjDYN_NONE)
+        and int(model.actuator_gaintype[a]) == int(mujoco.mjtGain.mjGAIN_FIXED)
+        and int(model.actuator_biastype[a]) == int(mujoco.mjtBias.mjBIAS_NONE)
+    )
+
+
+def torque_limit(model: mujoco.MjModel, a: int, path: Path) -> np.ndarray:
+    """The torque limit [lo, hi] of joint actuator ``a`` in its force units (before the gear):
+    its ``forcerange``, the joint's ``actuatorfrcrange`` / gear, or both intersected."""
+    lo, hi = -np.inf, np.inf
+    if model.actuator_forcelimited[a]:
+        lo, hi = model.actuator_forcerange[a]
+    joint = int(model.actuator_trnid[a, 0])
+    gear = float(model.actuator_gear[a, 0])
+    if model.jnt_actfrclimited[joint] and gear != 0:
+        j_lo, j_hi = sorted(model.jnt_actfrcrange[joint] / gear)
+        lo, hi = max(lo, j_lo), min(hi, j_hi)
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        jname = mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_JOINT, joint) or f"#{joint}"
+        raise ConfigError(
+            f"plant.actuation = 'torque': {path.name}: actuator '{_actuator_name(model, a)}' "
+            f"has no forcerange and its joint '{jname}' no actuatorfrcrange: no torque limit "
+            f"to become the motor's ctrlrange; give one of them in the MJCF"
+        )
+    if not lo < hi:
+        raise ConfigError(
+            f"plant.actuation = 'torque': {path.name}: actuator '{_actuator_name(model, a)}' "
+            f"has an empty torque range [{lo:g}, {hi:g}]"
+        )
+    return np.array([lo, hi])
+
+
+def to_torque_motors(spec: mujoco.MjSpec, path: Path) -> mujoco.MjModel:
+    """Compile ``spec`` with every joint servo turned into a torque motor (module docstring).
+
+    Accepted: actuators on a joint with a fixed gain, no bias or an affine one (``<position>``,
+    ``<velocity>``, ``<intvelocity>``, affine ``<general>``) and activation dynamics none,
+    integrator or filter (a servo's setpoint filter: a torque motor has none). A motor stays
+    a motor (a ctrlrange is added from its torque limit when it has none). Anything else (a
+    muscle, a cylinder, a tendon or site transmission) is a ConfigError naming the actuator.
+    """
+    model = spec.compile()  # the file's own actuators: their kinds and limits
+    for a, actuator in enumerate(spec.actuators):
+        name = _actuator_name(model, a)
+        if model.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
+            raise ConfigError(
+                f"plant.actuation = 'torque': {path.name}: actuator '{name}' does not act on a "
+                f"joint; only joint actuators can become torque motors"
+            )
+        if _is_motor(model, a):
+            if not model.actuator_ctrllimited[a] and model.actuator_gainprm[a, 0] > 0:
+                actuator.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+                actuator.ctrlrange = torque_limit(model, a, path) / model.actuator_gainprm[a, 0]
+            continue
+        servo = (
+            model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
+            and int(model.actuator_biastype[a]) in _SERVO_BIAS
+            and int(model.actuator_dyntype[a]) in _SERVO_DYNAMICS
+        )
+        if not servo:
+            raise ConfigError(
+                f"plant.actuation = 'torque': {path.name}: actuator '{name}' (gaintype "
+                f"{mujoco.mjtGain(model.actuator_gaintype[a]).name}, biastype "
+                f"{mujoco.mjtBias(model.actuator_biastype[a]).name}, dyntype "
+                f"{mujoco.mjtDyn(model.actuator_dyntype[a]).name}) is not a position or "
+                f"velocity servo; only those and plain motors become torque motors"
+            )
+        limit = torque_limit(model, a, path)
+        actuator.set_to_motor()
+        actuator.ctrllimited = mujoco.mjtLimited.mjLIMITED_TRUE
+        actuator.ctrlrange = limit
+    return spec.compile()
 
 
 def actuation_matrix(model: mujoco.MjModel, path: Path) -> np.ndarray:

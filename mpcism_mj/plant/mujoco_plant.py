@@ -131,8 +131,11 @@ class Plant:
 PAYLOAD_SITE = "tip"
 
 
-def add_payload(model: mujoco.MjModel, mass: float, path: Path) -> None:
-    """Attach a point mass ``mass`` [kg] at the site ``tip`` to the body that carries it.
+def add_payload(
+    model: mujoco.MjModel, mass: float, path: Path, site_name: str = PAYLOAD_SITE
+) -> None:
+    """Attach a point mass ``mass`` [kg] at the site ``site_name`` (``plant.payload_site``,
+    default ``tip``) to the body that carries it.
 
     Changes that body's inertial in ``model`` only (the plant's copy; the nominal model never
     sees it): body_mass, body_ipos (the new centre of mass) and body_inertia / body_iquat (the
@@ -141,10 +144,17 @@ def add_payload(model: mujoco.MjModel, mass: float, path: Path) -> None:
     """
     if mass == 0.0:
         return
-    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, PAYLOAD_SITE)
+    site = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SITE, site_name)
     if site < 0:
+        names = [mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SITE, i) for i in range(model.nsite)]
         raise ConfigError(
-            f"plant.payload_mass: {path.name} has no site '{PAYLOAD_SITE}' to carry the payload"
+            f"plant.payload_mass: {path.name} has no site '{site_name}' to carry the payload "
+            f"(plant.payload_site); its sites: {[n for n in names if n]}"
+        )
+    if model.site_bodyid[site] == 0:
+        raise ConfigError(
+            f"plant.payload_site: site '{site_name}' of {path.name} is on the world body; the "
+            f"payload must ride on a moving body"
         )
     b = int(model.site_bodyid[site])
     m0, c0, p = float(model.body_mass[b]), model.body_ipos[b].copy(), model.site_pos[site].copy()
