@@ -38,6 +38,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import mujoco
 import numpy as np
 import scipy.optimize
 
@@ -51,8 +52,8 @@ from mpcism_mj.nominal.inverse_dynamics import (
     DoubleIntegrator,
     InverseDynamics,
     grid_bound,
+    invariant_joints,
     joint_grid,
-    mass_matrix_gap,
     quadratic_bound,
     sample_box,
 )
@@ -62,7 +63,20 @@ from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco
 from mpcism_mj.plant.mujoco_plant import add_payload
 from mpcism_mj.running.rates import Schedule
 
-PARITY_ATOL = 1e-8  # Pinocchio's M(q) against MuJoCo's: both exact, round-off only
+
+@dataclass(frozen=True)
+class PlantModel:
+    """The plant's MuJoCo model as the design reads it: the MJCF at ``path`` with
+    ``plant.actuation`` applied, and a payload [kg] at ``plant.payload_site`` when asked."""
+
+    path: Path
+    actuation: str = "as_is"
+    payload_site: str = "tip"
+
+    def load(self, payload: float = 0.0) -> mujoco.MjModel:
+        model = load_mujoco(self.path, self.actuation)
+        add_payload(model, payload, self.path, self.payload_site)
+        return model
 
 
 def _per_joint(key: str, values: tuple[float, ...], nq: int) -> np.ndarray:
@@ -94,6 +108,7 @@ class InnerLoopDesign:
     pd_kp: np.ndarray  # (nq,)
     pd_kd: np.ndarray  # (nq,)
     path: Path  # the MJCF the nominal model was built from
+    plant_model: PlantModel  # how the design loads it (actuation, payload site)
     samples: Any  # the nominal M, g, Coriolis on the joint grid (``sample_box``)
     grid: np.ndarray  # the joint grid
     qd_max: np.ndarray  # (nv,) the velocity bounds [rad/s]
@@ -107,7 +122,9 @@ class InnerLoopDesign:
         payload site, joint ``friction`` [N m] and extra ``damping`` [N m s/rad] (nv,), at the
         design's v box; the truth's, for ``within_assumption``."""
         rate = np.asarray(friction, dtype=float) + np.asarray(damping, dtype=float) * self.qd_max
-        eta = EtaBound(self.path, self.samples, self.grid, payload, rate, self.qd_max, (1.0,))
+        eta = EtaBound(
+            self.plant_model, self.samples, self.grid, payload, rate, self.qd_max, (1.0,)
+        )
         return eta.at(self.v_bounds[:, 1])
 
     def wrap(self, controller: Controller) -> InverseDynamicsLoop:
@@ -145,15 +162,21 @@ def one_line(message: str) -> str:
     return " ".join(lines)
 
 
-def check_actuators(info: ModelInfo, path: Path) -> None:
+def fully_actuated(info: ModelInfo) -> bool:
     """One motor per joint: nu = nv and every joint driven by exactly one actuator."""
-    S = info.S
-    driven = [np.flatnonzero(S[:, a]) for a in range(info.nu)]
-    dofs = sorted(int(d[0]) for d in driven)
-    if info.nu != info.nv or dofs != list(range(info.nv)):
+    dofs = sorted(int(np.flatnonzero(info.S[:, a])[0]) for a in range(info.nu))
+    return info.nu == info.nv and dofs == list(range(info.nv))
+
+
+def check_actuators(info: ModelInfo, path: Path) -> None:
+    """One motor per joint (``fully_actuated``), or a ConfigError saying why it is needed."""
+    if not fully_actuated(info):
+        dofs = sorted(int(np.flatnonzero(info.S[:, a])[0]) for a in range(info.nu))
         raise ConfigError(
             f"{path}: the inverse-dynamics inner loop needs one motor per joint; the model has "
-            f"{info.nu} actuator(s) on dofs {dofs} for {info.nv} joint(s)"
+            f"{info.nu} actuator(s) on dofs {dofs} for {info.nv} joint(s): it is not fully "
+            f"actuated, and its nonlinear dynamics cannot be made the double integrators the "
+            f"linear QP MPC is designed on"
         )
 
 
@@ -187,13 +210,10 @@ def design(
     nq = nv = info.nv
     q_box = x_bounds[:nq]
     qd_max = np.max(np.abs(x_bounds[nq:]), axis=1)
-    mj = load_mujoco(path)  # the MJCF as written: no plant changes
-    gap = mass_matrix_gap(nominal, mj, q_box)
-    if gap > PARITY_ATOL:
-        raise ConfigError(
-            f"{path}: Pinocchio's M(q) differs from MuJoCo's by {gap:.3g}; give every body an "
-            f"explicit <inertial> (Pinocchio ignores mass inferred from geoms)"
-        )
+    # The MJCF as the plant reads it (servos converted with plant.actuation = "torque"),
+    # without the plant's changes; its parity with Pinocchio was checked by the build.
+    plant_model = PlantModel(path, config.plant.actuation, config.plant.payload_site)
+    mj = plant_model.load()
     belief.need("payload_mass", "damping", why="eta's bound, the v box")
     payload = belief.payload_mass
     dofs = np.array([int(np.flatnonzero(info.S[:, a])[0]) for a in range(info.nu)])
@@ -201,7 +221,7 @@ def design(
     tau_max = np.zeros(nv)
     tau_max[dofs] = gains * np.minimum(-u_bounds[:, 0], u_bounds[:, 1])
 
-    grid = joint_grid(q_box, cfg.grid)
+    grid = joint_grid(q_box, cfg.grid, invariant_joints(mj))
     hat = sample_box(mj, grid)
     # n_hat: gravity, Coriolis at |qdot| <= qd_max, modelled damping and springs.
     spring = nominal.stiffness * np.max(np.abs(q_box - nominal.springref[:, None]), axis=1)
@@ -222,7 +242,7 @@ def design(
     friction = np.zeros(nv)
     friction[dofs] = gains * np.asarray(torque_bounds.matched, dtype=float)
     damping = belief.damping
-    eta = EtaBound(path, hat, grid, payload, friction + damping * qd_max, qd_max)
+    eta = EtaBound(plant_model, hat, grid, payload, friction + damping * qd_max, qd_max)
     if cfg.v_max:
         v_bar = _per_joint("inner_loop.v_max", cfg.v_max, nq)
         need = mass_bound @ v_bar + bias_bound
@@ -267,6 +287,7 @@ def design(
         pd_kp=_per_joint("inner_loop.pd_kp", cfg.pd_kp, nq),
         pd_kd=_per_joint("inner_loop.pd_kd", cfg.pd_kd, nq),
         path=path,
+        plant_model=plant_model,
         samples=hat,
         grid=grid,
         qd_max=qd_max,
@@ -322,7 +343,7 @@ class EtaBound:
 
     def __init__(
         self,
-        path: Path,
+        model: PlantModel,
         hat,
         grid: np.ndarray,
         payload: float,
@@ -339,9 +360,7 @@ class EtaBound:
         for fraction in fractions if payload > 0 else (0.0,):
             loaded = hat
             if fraction:
-                model = load_mujoco(path)
-                add_payload(model, fraction * payload, path)
-                loaded = sample_box(model, grid)
+                loaded = sample_box(model.load(fraction * payload), grid)
             inv = np.linalg.inv(loaded.M)
             abs_inv = np.abs(inv)
             gain = np.abs(np.einsum("...jk,...kl->...jl", inv, loaded.M - hat.M))

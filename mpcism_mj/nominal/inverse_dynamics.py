@@ -155,20 +155,34 @@ class RigidBodyTerms:
     def __init__(self, model: mujoco.MjModel) -> None:
         self.model = model
         self.data = mujoco.MjData(model)
-        self.nv = model.nv
+        self.nv = nv = model.nv
         self._M = np.zeros((model.nv, model.nv))
         self._bias = np.zeros(model.nv)
+        self._qpos, self._qvel = self.data.qpos, self.data.qvel  # views, fetched once
+        # The velocities of the polarisation: 0, e_k, then e_k + e_l (k < l), and the index
+        # pairs (k, l) of the last ones.
+        eye = np.eye(nv)
+        self._pairs = [(k, j) for k in range(nv) for j in range(k + 1, nv)]
+        self._velocities = np.vstack(
+            [np.zeros((1, nv)), eye, *(eye[[k]] + eye[[j]] for k, j in self._pairs)]
+        )
+        self._biases = np.zeros((len(self._velocities), nv))
+        # (velocity, output row) per evaluation, views made once: the loop in ``at`` is
+        # 1 + nv (nv + 1) / 2 MuJoCo calls a point (29 for seven joints), its overhead counts.
+        self._evaluations = list(zip(list(self._velocities), list(self._biases), strict=True))
+        self._diagonal = np.arange(nv)
+        self._pair_index = np.array(self._pairs, dtype=int).reshape(-1, 2).T
 
     def _position(self, q: np.ndarray) -> None:
         m, d = self.model, self.data
-        d.qpos[:] = q
-        d.qvel[:] = 0.0
+        self._qpos[:] = q
+        self._qvel[:] = 0.0
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
 
     def _bias_at(self, qd: np.ndarray) -> np.ndarray:
         m, d = self.model, self.data
-        d.qvel[:] = qd
+        self._qvel[:] = qd
         mujoco.mj_comVel(m, d)
         mujoco.mj_rne(m, d, 0, self._bias)
         return self._bias.copy()
@@ -179,22 +193,71 @@ class RigidBodyTerms:
         self._position(q)
         mujoco.mj_crb(m, d)
         mujoco.mj_fullM(m, d, self._M)
-        g = self._bias_at(np.zeros(nv))
-        eye = np.eye(nv)
-        single = [self._bias_at(eye[k]) - g for k in range(nv)]
+        qvel, biases = self._qvel, self._biases
+        com_vel, rne = mujoco.mj_comVel, mujoco.mj_rne
+        for qd, row in self._evaluations:
+            qvel[:] = qd
+            com_vel(m, d)
+            rne(m, d, 0, row)
+        g = biases[0].copy()
+        single = biases[1 : nv + 1] - g  # (nv, nv): c(e_k) per row k
         gamma = np.zeros((nv, nv, nv))
-        for k in range(nv):
-            gamma[:, k, k] = single[k]
-            for j in range(k + 1, nv):
-                both = self._bias_at(eye[k] + eye[j]) - g
-                gamma[:, k, j] = gamma[:, j, k] = 0.5 * (both - single[k] - single[j])
+        k_index = self._diagonal
+        gamma[:, k_index, k_index] = single.T
+        if self._pairs:
+            ks, js = self._pair_index
+            both = biases[nv + 1 :] - g  # c(e_k + e_l) per pair
+            # 0.5 ((both - single_k) - single_l): the polarisation, pair by pair
+            cross = 0.5 * (both - single[ks] - single[js])
+            gamma[:, ks, js] = cross.T
+            gamma[:, js, ks] = cross.T
         return self._M.copy(), g, gamma
 
 
-def joint_grid(q_bounds: np.ndarray, points: int) -> np.ndarray:
-    """The grid over the joint box q_bounds (nq, 2): (points,) * nq + (nq,) positions."""
-    axes = [np.linspace(lo, hi, points) for lo, hi in q_bounds]
+def joint_grid(
+    q_bounds: np.ndarray, points: int, invariant: np.ndarray | None = None
+) -> np.ndarray:
+    """The grid over the joint box q_bounds (nq, 2): (points,) * nq + (nq,) positions.
+
+    ``invariant`` (nq,) bool: joints on which M, g and Gamma do not depend
+    (``invariant_joints``) get one point (the box's centre) instead of ``points``: the
+    maxima over the box are the same, ``grid_bound`` adds no margin along them.
+    """
+    if invariant is None:
+        invariant = np.zeros(len(q_bounds), dtype=bool)
+    axes = [
+        np.array([0.5 * (lo + hi)]) if fixed else np.linspace(lo, hi, points)
+        for (lo, hi), fixed in zip(q_bounds, invariant, strict=True)
+    ]
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+def invariant_joints(model: mujoco.MjModel) -> np.ndarray:
+    """(nq,) bool: the joints M(q), g(q) and the Coriolis tensor do not depend on.
+
+    The first joint of a chain (its body hangs from the world through fixed bodies only) moves
+    the whole chain rigidly: a slide translates it, which changes neither its kinetic energy
+    nor its potential energy's gradient; a hinge turns it about a fixed axis, which changes
+    neither when the axis is parallel to gravity (or there is none). The Panda's first joint
+    (vertical, at the base) is one; the planar arms' shoulders (horizontal axes) are not.
+    """
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    gravity = np.array(model.opt.gravity, dtype=float)
+    if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY:
+        gravity = np.zeros(3)
+    out = np.zeros(model.nq, dtype=bool)
+    for j in range(model.njnt):
+        b = int(model.jnt_bodyid[j])
+        if model.body_jntnum[b] != 1 or model.body_weldid[model.body_parentid[b]] != 0:
+            continue
+        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+            out[model.jnt_qposadr[j]] = True
+        elif model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
+            axis = data.xaxis[j]
+            parallel = np.linalg.norm(np.cross(axis, gravity)) <= 1e-12 * np.linalg.norm(gravity)
+            out[model.jnt_qposadr[j]] = bool(parallel)
+    return out
 
 
 def grid_bound(values: np.ndarray, nq: int) -> np.ndarray:

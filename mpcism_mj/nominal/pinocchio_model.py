@@ -5,12 +5,25 @@ b(q, v); the joint damping it reads from the MJCF; the springs it does not read 
 ``stiffness``), so they come from MuJoCo's compiled model. Friction (``frictionloss``) and
 anything the run adds to the plant (payload, extra damping, injected forces) is left out:
 that is what the ISM and the robust MPC must cope with.
+
+What Pinocchio's MJCF parser does not read is taken from MuJoCo's compiled model, the
+plant's: the gravity vector of ``<option>`` (Pinocchio keeps its default -9.81 z), and
+the armature and damping an actuator adds to its joint (MuJoCo 4's actuator ``armature``
+and ``damping``, times gear^2). Several chains attached to the world body: Pinocchio's
+parser reads the first one only, so it is given the model with the world's children
+wrapped in one fixed, massless body (``pinocchio_source``). ``mpcism_mj.nominal.parity``
+checks the result against MuJoCo at sampled states.
 """
 
 from __future__ import annotations
 
+import contextlib
+import tempfile
+import xml.etree.ElementTree as ET
+from collections.abc import Iterator
 from pathlib import Path
 
+import mujoco
 import numpy as np
 import pinocchio as pin
 
@@ -18,22 +31,63 @@ from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
 from mpcism_mj.plant.mjcf import actuation_matrix, load_mujoco
 
+WORLD_ROOT = "mpcism_world_root"  # the fixed body that carries the world's chains for Pinocchio
+
+
+@contextlib.contextmanager
+def pinocchio_source(path: Path, mj: mujoco.MjModel) -> Iterator[Path]:
+    """The MJCF file Pinocchio is to read: ``path`` itself when the world body carries at
+    most one body, else a temporary copy (MuJoCo's own export of the file, includes resolved)
+    whose world's bodies hang from one fixed, massless body: the same tree, one root."""
+    roots = int(np.count_nonzero(mj.body_parentid[1:] == 0))
+    if roots <= 1:
+        yield path
+        return
+    tree = ET.fromstring(mujoco.MjSpec.from_file(str(path)).to_xml())
+    world = tree.find("worldbody")
+    root = ET.Element("body", {"name": WORLD_ROOT})
+    for child in list(world):
+        if child.tag in ("body", "frame"):
+            world.remove(child)
+            root.append(child)
+    world.append(root)
+    with tempfile.TemporaryDirectory(prefix="mpcism-pinocchio-") as folder:
+        wrapped = Path(folder) / path.name
+        wrapped.write_text(ET.tostring(tree, encoding="unicode"))
+        yield wrapped
+
 
 class NominalModel:
-    """x' = h(x) + B(x) u for the MJCF at ``path``, unmodelled terms left out."""
+    """x' = h(x) + B(x) u for the MJCF at ``path``, unmodelled terms left out.
+
+    ``mj``: the compiled MuJoCo model of the plant before the run's own changes (with
+    ``plant.actuation = 'torque'``, the converted one; Pinocchio ignores actuators, so the
+    file gives it the same rigid-body model).
+    """
 
     def __init__(self, path: Path, mj=None) -> None:
         mj = mj if mj is not None else load_mujoco(path)
+        source = path
         try:
-            self.pin_model = pin.buildModelFromMJCF(str(path))
+            with pinocchio_source(path, mj) as source:
+                self.pin_model = pin.buildModelFromMJCF(str(source))
         except Exception as exc:  # Pinocchio raises bare RuntimeErrors / ValueErrors
-            raise ConfigError(f"{path}: Pinocchio cannot build the model: {exc}") from None
-        self.pin_data = self.pin_model.createData()
+            reason = str(exc).replace(str(source), str(path))
+            raise ConfigError(f"{path}: Pinocchio cannot build the model: {reason}") from None
         if (self.pin_model.nq, self.pin_model.nv) != (mj.nq, mj.nv):
             raise ConfigError(
                 f"{path}: Pinocchio and MuJoCo disagree on the joints "
                 f"(nq, nv) = {(self.pin_model.nq, self.pin_model.nv)} vs {(mj.nq, mj.nv)}"
             )
+        mj_names = [mujoco.mj_id2name(mj, mujoco.mjtObj.mjOBJ_JOINT, j) for j in range(mj.njnt)]
+        pin_names = list(self.pin_model.names)[1:]
+        if all(mj_names) and pin_names != mj_names:
+            raise ConfigError(
+                f"{path}: Pinocchio orders the joints {pin_names}, MuJoCo {mj_names}; the "
+                f"state x = [q, v] needs one order"
+            )
+        self._read_from_mujoco(mj)
+        self.pin_data = self.pin_model.createData()
         self.nq, self.nv, self.nu = mj.nq, mj.nv, mj.nu
         self.n = self.nq + self.nv
         self.stiffness = np.array([mj.jnt_stiffness[mj.dof_jntid[i]] for i in range(mj.nv)])
@@ -42,6 +96,28 @@ class NominalModel:
         self.actuation = actuation_matrix(mj, path)
         self.A, self.B0 = self._linearize()
         self.is_linear = self._check_linear()
+
+    def _read_from_mujoco(self, mj: mujoco.MjModel) -> None:
+        """Gravity and the actuators' armature and damping, which Pinocchio does not read
+        (each changed only where it differs: a model without them keeps Pinocchio's bits)."""
+        gravity = np.array(mj.opt.gravity, dtype=float)
+        if mj.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY:
+            gravity = np.zeros(3)
+        if not np.array_equal(self.pin_model.gravity.linear, gravity):
+            self.pin_model.gravity.linear = gravity
+        for a in range(mj.nu):
+            if mj.actuator_trntype[a] != mujoco.mjtTrn.mjTRN_JOINT:
+                continue
+            dof = int(mj.jnt_dofadr[mj.actuator_trnid[a, 0]])
+            gear2 = float(mj.actuator_gear[a, 0]) ** 2
+            if mj.actuator_armature[a]:
+                armature = self.pin_model.armature.copy()
+                armature[dof] += gear2 * float(mj.actuator_armature[a])
+                self.pin_model.armature = armature
+            if mj.actuator_damping[a]:
+                damping = self.pin_model.damping.copy()
+                damping[dof] += gear2 * float(mj.actuator_damping[a])
+                self.pin_model.damping = damping
 
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M(q): (nv, nv) joint-space inertia [kg, kg m^2]."""

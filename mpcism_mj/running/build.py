@@ -24,7 +24,7 @@ from mpcism_mj.control.base import Controller, SimpleController
 from mpcism_mj.control.belief import belief, design_bounds
 from mpcism_mj.control.reference import Reference, check_reference
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.nominal import NominalModel
+from mpcism_mj.nominal import NominalModel, parity
 from mpcism_mj.plant.disturbances import Disturbance, WorstMargin, _per_channel, from_section
 from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco, model_info
 from mpcism_mj.plant.mujoco_plant import Plant, add_payload
@@ -141,7 +141,7 @@ def build(
 def _build(config: Config, controller: Controller | None, extra: list[Disturbance] | None) -> Stack:
     relative = config.source.parent if config.source else None
     path = model_path(config.plant.model, relative_to=relative)
-    mj = load_mujoco(path)
+    mj = load_mujoco(path, config.plant.actuation)  # servos -> torque motors with "torque"
     info = model_info(mj, path)
     n, m = info.n, info.nu
     if config.inner_loop.kind == "inverse_dynamics":  # manipulator (issue 9): fail fast
@@ -164,6 +164,7 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
         nominal = NominalModel(path, mj)  # before the plant's own changes to the model
     except ConfigError as exc:  # manipulator (issue 9): Pinocchio's parser errors span lines
         raise ConfigError(inner_loop.one_line(str(exc))) from None
+    parity.check(nominal, mj, path, x_bounds)  # every plant: the nominal must be the plant's
     if np.any(nominal.springref != 0):
         raise ConfigError(
             f"plant.model: {path.name} has a joint springref != 0; the MPC and the ISM "
@@ -212,10 +213,7 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
         controller = inner.pd(reference)
     elif controller is None:
         if not design_nominal.is_linear:
-            raise ConfigError(
-                f"plant.model: {path.name} has a nonlinear nominal model; the QP MPC of scheme "
-                f"'{config.scheme}' needs a linear one"
-            )
+            raise ConfigError(_nonlinear_refusal(config, info, path))
         controller = SCHEMES.get(config.scheme)(config, parts)
     if isinstance(controller, SimpleController):  # a user's law needs the clock
         controller.dt = schedule.dt
@@ -247,7 +245,25 @@ def _plant_changes(config: Config, mj, info: ModelInfo) -> None:
     values = _per_channel("disturbance.damping", damping, info.nv, "joint")
     if np.any(values):
         mj.dof_damping[:] += values
-    add_payload(mj, config.plant.payload_mass, info.path)  # manipulator (issue 9); 0: nothing
+    # manipulator (issue 9); 0: nothing
+    add_payload(mj, config.plant.payload_mass, info.path, config.plant.payload_site)
+
+
+def _nonlinear_refusal(config: Config, info: ModelInfo, path: Path) -> str:
+    """Why a nonlinear plant without the inner loop cannot run the file's scheme."""
+    why = (
+        f"plant.model: {path.name} has a nonlinear nominal model; the QP MPC of scheme "
+        f"'{config.scheme}' needs a linear one"
+    )
+    if inner_loop.fully_actuated(info):
+        return (
+            f"{why}; set inner_loop.kind = 'inverse_dynamics' (one motor per joint: the "
+            f"inverse dynamics make it joint double integrators)"
+        )
+    return (
+        f"{why}, and it is not fully actuated ({info.nu} motor(s) for {info.nv} joint(s)), so "
+        f"the inverse-dynamics inner loop, which needs one motor per joint, cannot make it one"
+    )
 
 
 __all__ = ["MAX_SAMPLES", "Path", "build", "input_bounds", "state_bounds"]
