@@ -322,43 +322,38 @@ class LinearMPC:
         A0, B0 = ca.MX.sym("A0", n, n), ca.MX.sym("B0", n, m)
         x_ref, u_ref = ca.MX.sym("x_ref", (N + 1) * n), ca.MX.sym("u_ref", N * m)
         terms = self._terms(A0, B0, x0)
-        if reference:
-            terms = self._track(terms, x_ref, u_ref)
         if d.terminal == "ellipsoid":
             if reference:
                 raise ConfigError("mpc.terminal: the ellipsoid (19) is for regulation only")
             U, excess, objective = self._nlp(terms, x0, A0, B0, warm)
+            outputs = self._outputs(terms, U, excess, objective, x0, x_ref, u_ref)
         else:
-            U, excess, objective = self._qp(terms, warm, solver)
-        Gamma, free, q_bar = terms[0], terms[1], terms[4]
-        # The solvers minimise U'(Gamma' Qb Gamma + Rb) U + 2 l' U; the FHOCP's cost (28)
-        # adds the terms without U.
-        if reference:
-            e0, e_free = x0 - x_ref[:n], free - x_ref[n:]
-            cost = objective + ca.bilin(ca.DM(d.Q), e0) + ca.bilin(q_bar, e_free)
-            cost += ca.bilin(ca.DM(np.kron(np.eye(N), d.R)), u_ref)
-            inputs = [x0, A0, B0, warm, x_ref, u_ref]
-        else:
-            cost = objective + ca.bilin(ca.DM(d.Q), x0) + ca.bilin(q_bar, free)
-            inputs = [x0, A0, B0, warm]
-        self._function = ca.Function(
-            "fhocp_step", inputs, [U, excess, free + ca.mtimes(Gamma, U), cost]
-        )
+            outputs = self._qp_outputs(terms, warm, solver, x0, x_ref, u_ref)
+        head = [x0, A0, B0, warm]
+        tail = [x_ref, u_ref] if reference else []
+        self._function = ca.Function("fhocp_step", head + tail, outputs)
         # Buffers: inputs and outputs are dense, column-major, owned here for the run.
         self._x0, self._warm = np.zeros(n), np.zeros(N * m)
         self._A0, self._B0 = np.zeros(n * n), np.zeros(n * m)
         self.x_ref, self.u_ref = np.zeros((N + 1) * n), np.zeros(N * m)
         self._U, self._states = np.zeros(N * m), np.zeros(N * n)
         self._excess, self._cost = np.zeros(1), np.zeros(1)
-        self._buffer, self._evaluate = self._function.buffer()
-        args = [self._x0, self._A0, self._B0, self._warm]
-        if reference:
-            args += [self.x_ref, self.u_ref]
-        for j, arg in enumerate(args):
-            self._buffer.set_arg(j, memoryview(arg))
-        for j, out in enumerate((self._U, self._excess, self._states, self._cost)):
-            self._buffer.set_res(j, memoryview(out))
+        results = (self._U, self._excess, self._states, self._cost)
+        tail_args = [self.x_ref, self.u_ref] if reference else []
+        args = [self._x0, self._A0, self._B0, self._warm, *tail_args]
+        self._buffer, self._evaluate = _buffered(self._function, args, results)
+        # The periodic MPC's first step is always T: the condensing (Gamma, Phi, the Hessian,
+        # a few hundred kilo-flops for the arm of seven joints) depends on it only, so a
+        # second function takes it as constants, evaluated once by CasADi from the same
+        # expressions (bit for bit what the general function computes per call).
+        self._fixed = None
+        if d.terminal != "ellipsoid":
+            fixed_terms = self._terms(A0, B0, x0, constant=(d.A_d, d.B_d))
+            outputs = self._qp_outputs(fixed_terms, warm, solver, x0, x_ref, u_ref)
+            function = ca.Function("fhocp_step_T", [x0, warm, *tail], outputs)
+            self._fixed = _buffered(function, [self._x0, self._warm, *tail_args], results)
         self._maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._period_key = round(d.period * 1e12)
         # The intersample margin asks x_0 itself to lie in X' (recursive after the first
         # solve: docs/guarantees.md); a start outside it is infeasible for this design.
         self._x0_box = d.x_box(0) if d.x_margin.size else None
@@ -370,12 +365,35 @@ class LinearMPC:
         self._set_first_step(d.period)
         with _quiet_c_stdout():
             self._evaluate()
+            if self._fixed is not None:
+                self._fixed[1]()
         self._warm[:] = 0.0
 
-    def _terms(self, A0, B0, x0) -> tuple:
+    def _outputs(self, terms: tuple, U, excess, objective, x0, x_ref, u_ref) -> list:
+        """[U, excess, x_1..x_N, cost (28)]: the solvers minimise U'(Gamma' Qb Gamma + Rb) U
+        + 2 l' U; the FHOCP's cost adds the terms without U."""
+        d, n, N = self.design, self.n, self.design.horizon
+        Gamma, free, q_bar = terms[0], terms[1], terms[4]
+        if self.tracking:
+            e0, e_free = x0 - x_ref[:n], free - x_ref[n:]
+            cost = objective + ca.bilin(ca.DM(d.Q), e0) + ca.bilin(q_bar, e_free)
+            cost += ca.bilin(ca.DM(np.kron(np.eye(N), d.R)), u_ref)
+        else:
+            cost = objective + ca.bilin(ca.DM(d.Q), x0) + ca.bilin(q_bar, free)
+        return [U, excess, free + ca.mtimes(Gamma, U), cost]
+
+    def _qp_outputs(self, terms: tuple, warm, solver: str, x0, x_ref, u_ref) -> list:
+        if self.tracking:
+            terms = self._track(terms, x_ref, u_ref)
+        U, excess, objective = self._qp(terms, warm, solver)
+        return self._outputs(terms, U, excess, objective, x0, x_ref, u_ref)
+
+    def _terms(self, A0, B0, x0, constant: tuple | None = None) -> tuple:
         """Symbolic condensed FHOCP with first step (A0, B0): X = free + Gamma U over x_1..x_N,
-        free = Phi x0; the solvers minimise U' W U + 2 l' U. Returns (Gamma, free, W, l, Q_bar).
-        """
+        free = Phi x0; the solvers minimise U' W U + 2 l' U. Returns (Gamma, free, W, l, Q_bar,
+        Gamma' Q_bar). ``constant`` = (A0, B0) numeric: the parts that depend on the first
+        step only (Gamma, Phi, W, Gamma' Q_bar) come as constants, evaluated by CasADi from
+        the same expressions on the symbols A0, B0 (the same arithmetic, once)."""
         d = self.design
         n, m, N = self.n, self.m, d.horizon
         Ad, Bd = ca.DM(d.A_d), ca.DM(d.B_d)
@@ -387,19 +405,25 @@ class LinearMPC:
             u_map[:, k * m : (k + 1) * m] += Bd
             phi_rows.append(x_map)
             gamma_rows.append(u_map)
-        Gamma = ca.vertcat(*gamma_rows)
-        free = ca.mtimes(ca.vertcat(*phi_rows), x0)
+        Gamma, Phi = ca.vertcat(*gamma_rows), ca.vertcat(*phi_rows)
         q_bar = ca.DM(scipy.linalg.block_diag(*([d.Q] * (N - 1) + [d.P])))
-        weight = ca.mtimes([Gamma.T, q_bar, Gamma]) + ca.DM(np.kron(np.eye(N), d.R))
-        return Gamma, free, weight, ca.mtimes([Gamma.T, q_bar, free]), q_bar
+        # Gamma' Qb once: mtimes of a list multiplies from the left, so this is the product
+        # both the Hessian and the linear term start with.
+        shaped = ca.mtimes(Gamma.T, q_bar)
+        weight = ca.mtimes(shaped, Gamma) + ca.DM(np.kron(np.eye(N), d.R))
+        if constant is not None:
+            parts = ca.Function("fhocp_first_step", [A0, B0], [Gamma, Phi, weight, shaped])
+            Gamma, Phi, weight, shaped = (ca.MX(v) for v in parts(*constant))
+        free = ca.mtimes(Phi, x0)
+        return Gamma, free, weight, ca.mtimes(shaped, free), q_bar, shaped
 
     def _track(self, terms: tuple, x_ref: ca.MX, u_ref: ca.MX) -> tuple:
         """The linear term of the tracking cost: Gamma' Qb (free - r_1..N) - Rb v."""
-        Gamma, free, weight, _, q_bar = terms
+        Gamma, free, weight, _, q_bar, shaped = terms
         d, n, N = self.design, self.n, self.design.horizon
         r_bar = ca.DM(np.kron(np.eye(N), d.R))
-        linear = ca.mtimes([Gamma.T, q_bar, free - x_ref[n:]]) - ca.mtimes(r_bar, u_ref)
-        return Gamma, free, weight, linear, q_bar
+        linear = ca.mtimes(shaped, free - x_ref[n:]) - ca.mtimes(r_bar, u_ref)
+        return Gamma, free, weight, linear, q_bar, shaped
 
     def _x_limits(self) -> tuple[ca.DM, ca.DM]:
         """The tightened boxes X_1..X_N (15), stacked: (lower (N n,), upper (N n,))."""
@@ -419,7 +443,7 @@ class LinearMPC:
         """The polytope (or no) terminal set: a QP with CasADi ``conic``."""
         d = self.design
         n, N, m = self.n, d.horizon, self.m
-        Gamma, free, weight, linear, _ = terms
+        Gamma, free, weight, linear = terms[:4]
         Hf = ca.DM(d.terminal_H)
         A = ca.vertcat(Gamma, ca.mtimes(Hf, Gamma[-n:, :]))
         x_lo, x_hi = self._x_limits()
@@ -450,7 +474,7 @@ class LinearMPC:
         # nlpsol needs the problem on its own symbols, with p = (x0, A0, B0) packed.
         U_s, x0_s = ca.MX.sym("U", N * m), ca.MX.sym("x0", n)
         A0_s, B0_s = ca.MX.sym("A0", n, n), ca.MX.sym("B0", n, m)
-        Gamma_s, free_s, weight_s, linear_s, _ = self._terms(A0_s, B0_s, x0_s)
+        Gamma_s, free_s, weight_s, linear_s = self._terms(A0_s, B0_s, x0_s)[:4]
         X_s = free_s + ca.mtimes(Gamma_s, U_s)
         problem = {
             "x": U_s,
@@ -532,13 +556,16 @@ class LinearMPC:
                     )
         self._set_first_step(d.period if first_period is None else first_period)
         self._x0[:] = x0
+        buffer, evaluate = self._buffer, self._evaluate
+        if self._fixed is not None and self._loaded_key == self._period_key:
+            buffer, evaluate = self._fixed
         start = time.perf_counter()
         try:
-            self._evaluate()
+            evaluate()
         except RuntimeError as exc:  # some backends (qpOASES) raise instead of flagging
             raise SolverError(f"{self.solver_name}: {str(exc).splitlines()[-1]}") from None
         solve_us = (time.perf_counter() - start) * 1e6
-        stats = self._buffer.stats()
+        stats = buffer.stats()
         U = self._U.copy()
         # U'U < inf means every entry is finite; only when it is not (a NaN or an inf, or an
         # overflow of the sum) is the entrywise check needed to tell.
@@ -559,6 +586,16 @@ class LinearMPC:
         )
 
 
+def _buffered(function: ca.Function, args: list[np.ndarray], results) -> tuple:
+    """(buffer, evaluate) of ``function`` on preallocated arrays (``Function.buffer``)."""
+    buffer, evaluate = function.buffer()
+    for j, arg in enumerate(args):
+        buffer.set_arg(j, memoryview(arg))
+    for j, out in enumerate(results):
+        buffer.set_res(j, memoryview(out))
+    return buffer, evaluate
+
+
 @contextlib.contextmanager
 def _quiet_c_stdout() -> Iterator[None]:
     """Silence what solver libraries print from C (qpOASES' banner, OSQP's setup) at build."""
@@ -576,3 +613,166 @@ def _quiet_c_stdout() -> Iterator[None]:
         finally:
             os.dup2(saved, fd)
             os.close(saved)
+
+
+# --- separable FHOCPs (issue 15: the arm of seven joints) -------------------------------------
+SEPARATE_ABOVE = 40  # decision variables N m beyond which a separable FHOCP is split
+
+
+def blocks(design: MPCDesign) -> list[tuple[np.ndarray, np.ndarray]]:
+    """The FHOCP's independent parts: (state indices, input indices) per block, in order of
+    their first state. States and inputs are coupled by a non-zero entry of A_d, B_d, Q, R,
+    P or of a terminal row; the state and input boxes bound one component each. One block
+    when nothing separates."""
+    n, m = design.B_d.shape
+    parent = list(range(n + m))  # union-find over states 0..n-1 and inputs n..n+m-1
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    def join(i: int, j: int) -> None:
+        parent[find(i)] = find(j)
+
+    couplings = [(design.A_d, 0, 0), (design.Q, 0, 0), (design.P, 0, 0)]
+    couplings += [(design.B_d, 0, n), (design.R, n, n)]
+    for M, row_off, col_off in couplings:
+        for i, j in zip(*np.nonzero(M), strict=True):
+            join(int(i) + row_off, int(j) + col_off)
+    for row in design.terminal_H:
+        touched = np.flatnonzero(row)
+        for j in touched[1:]:
+            join(int(touched[0]), int(j))
+    groups: dict[int, list[int]] = {}
+    for i in range(n + m):
+        groups.setdefault(find(i), []).append(i)
+    out = []
+    for members in groups.values():
+        states = np.array([i for i in members if i < n], dtype=int)
+        inputs = np.array([i - n for i in members if i >= n], dtype=int)
+        if states.size and inputs.size:
+            out.append((states, inputs))
+        elif states.size or inputs.size:  # a state no input reaches, or an idle input
+            return [(np.arange(n), np.arange(m))]
+    return sorted(out, key=lambda b: int(b[0][0]))
+
+
+def sub_design(design: MPCDesign, states: np.ndarray, inputs: np.ndarray) -> MPCDesign:
+    """The part of ``design`` on ``states`` (k,) and ``inputs`` (l,) of one block."""
+    ix, iu = np.ix_(states, states), np.ix_(states, inputs)
+    box = design.box
+    rows = np.flatnonzero(np.any(design.terminal_H[:, states] != 0, axis=1))
+    return MPCDesign(
+        A_d=design.A_d[ix],
+        B_d=design.B_d[iu],
+        A_c=design.A_c[ix],
+        B_c=design.B_c[iu],
+        period=design.period,
+        Q=design.Q[ix],
+        R=design.R[np.ix_(inputs, inputs)],
+        P=design.P[ix],
+        K=design.K[np.ix_(inputs, states)],
+        horizon=design.horizon,
+        u_bounds=design.u_bounds[inputs],
+        x_bounds=design.x_bounds[states],
+        gamma=np.asarray(design.gamma)[states] if box else design.gamma,
+        lipschitz=design.lipschitz,
+        radii=design.radii[:, states] if box else design.radii,
+        terminal_H=design.terminal_H[np.ix_(rows, states)],
+        terminal_h=design.terminal_h[rows],
+        rho_f=design.rho_f,
+        terminal=design.terminal,
+        terminal_margin=(
+            np.asarray(design.terminal_margin)[states]
+            if np.ndim(design.terminal_margin)
+            else design.terminal_margin
+        ),
+        aux_radii=design.aux_radii,
+        x_margin=design.x_margin[states] if design.x_margin.size else design.x_margin,
+    )
+
+
+class SeparableMPC:
+    """The FHOCP (28) of a separable problem solved as its independent parts.
+
+    The arm's joints behind the inverse dynamics are decoupled double integrators; with Q, R
+    block-diagonal per joint and the state and input boxes, the FHOCP is a sum of one
+    problem per joint with nothing in common (``blocks``): the same minimiser, found by
+    seven QPs of 10 variables instead of one of 70. That matters for the speed only: DAQP
+    factorises the Hessian and the constraint rows of a dense QP at every call, O((N m)^3)
+    of work for N m = 70 on the seven-joint arm (2.5 ms in the loop) against 7 x 10^3.
+    ``LinearMPC`` per block; the interface is ``LinearMPC``'s (``solve`` returns the plans,
+    costs and predictions put together, and the time of all the parts).
+    """
+
+    def __init__(
+        self,
+        design: MPCDesign,
+        parts: list[tuple[np.ndarray, np.ndarray]],
+        solver: str = "daqp",
+        reference: bool = False,
+    ) -> None:
+        self.design = design
+        self.solver_name = solver
+        self.tracking = reference
+        self.n, self.m = design.B_d.shape
+        self.parts = [
+            (states, inputs, LinearMPC(sub_design(design, states, inputs), solver, reference))
+            for states, inputs in parts
+        ]
+        self._first_maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
+        self._pinv: dict[int, np.ndarray] = {}
+
+    def first_step_map(self, first_period: float) -> tuple[np.ndarray, np.ndarray]:
+        """(A_0 (n, n), B_0 (n, m)) over the first interval, cached, read-only."""
+        key = round(first_period * 1e12)
+        if key not in self._first_maps:
+            d = self.design
+            if abs(first_period - d.period) < 1e-12:
+                A0, B0 = d.A_d.copy(), d.B_d.copy()
+            else:
+                A0, B0 = zoh(d.A_c, d.B_c, first_period)
+            A0.flags.writeable = B0.flags.writeable = False
+            self._first_maps[key] = (A0, B0)
+        return self._first_maps[key]
+
+    def input_inverse(self, first_period: float | None = None) -> np.ndarray:
+        """B^+ (m, n) of the map over ``first_period`` (default: T), cached."""
+        period = self.design.period if first_period is None else first_period
+        key = round(period * 1e12)
+        if key not in self._pinv:
+            self._pinv[key] = np.linalg.pinv(self.first_step_map(period)[1])
+        return self._pinv[key]
+
+    def set_reference(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
+        """The window for the next solve: x_ref (N + 1, n), u_ref (N, m), split per part."""
+        for states, inputs, mpc in self.parts:
+            mpc.set_reference(x_ref[:, states], u_ref[:, inputs])
+
+    def solve(self, x0: np.ndarray, first_period: float | None = None) -> MPCSolution:
+        """Every part from its states of x0 (n,); SolverError if any part fails."""
+        N = self.design.horizon
+        plan, predicted = np.empty((N, self.m)), np.empty((N + 1, self.n))
+        cost = 0.0
+        start = time.perf_counter()
+        for states, inputs, mpc in self.parts:
+            part = mpc.solve(x0[states], first_period)
+            plan[:, inputs] = part.plan
+            predicted[:, states] = part.predicted
+            cost += part.cost
+        solve_us = (time.perf_counter() - start) * 1e6
+        return MPCSolution(plan=plan, cost=cost, solve_us=solve_us, predicted=predicted)
+
+
+def make_mpc(
+    design: MPCDesign, solver: str = "daqp", reference: bool = False
+) -> LinearMPC | SeparableMPC:
+    """The FHOCP's solver: ``SeparableMPC`` for a separable problem of more than
+    ``SEPARATE_ABOVE`` decision variables on the QP path, else one ``LinearMPC`` (the
+    shipped carts and two- and three-joint arms: 3 to 30 variables)."""
+    parts = blocks(design) if design.terminal != "ellipsoid" else []
+    if len(parts) > 1 and design.horizon * design.B_d.shape[1] > SEPARATE_ABOVE:
+        return SeparableMPC(design, parts, solver, reference)
+    return LinearMPC(design, solver, reference)

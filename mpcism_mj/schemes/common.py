@@ -21,7 +21,7 @@ from mpcism_mj.control.guarantees import (
     open_loop_residual,
 )
 from mpcism_mj.control.ism import ContinuousISM, sliding_rows
-from mpcism_mj.control.mpc import LinearMPC, design_mpc, residual_bound
+from mpcism_mj.control.mpc import LinearMPC, design_mpc, make_mpc, residual_bound
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal import NominalModel
@@ -239,7 +239,7 @@ def mpc_and_ism(
             nominal.A, nominal.B0, np.array(config.ism.G, dtype=float), Umax,
             schedule.ism_period, config.ism.variant, config.ism.delta, config.ism.filter_tau,
         )  # fmt: skip
-    mpc = LinearMPC(design, config.mpc.solver, reference=not parts.reference.is_zero)
+    mpc = make_mpc(design, config.mpc.solver, reference=not parts.reference.is_zero)
     return mpc, ism
 
 

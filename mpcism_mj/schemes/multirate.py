@@ -31,7 +31,7 @@ from mpcism_mj.control.base import (
 from mpcism_mj.control.belief import per_channel
 from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
 from mpcism_mj.control.monitor import TOLERANCE, PeriodMonitor, ratio
-from mpcism_mj.control.mpc import LinearMPC, MPCDesign, design_mpc
+from mpcism_mj.control.mpc import MPCDesign, design_mpc, make_mpc
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.running.rates import Schedule
@@ -320,7 +320,7 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
         sup = residual.gamma_sup(gamma, U_ism) if intersample(config) else None
         design = _level_design(config, parts, U_ism, per_component(config, parts, gamma),
                                name, sup)  # fmt: skip
-        mpc = LinearMPC(design, config.mpc.solver, reference=not parts.reference.is_zero)
+        mpc = make_mpc(design, config.mpc.solver, reference=not parts.reference.is_zero)
         levels.append(AllocationLevel(threshold, U_ism, gamma, design, mpc))
     allocated = AllocatedMPC(levels, config.allocation.rule)
     controller = MultirateController(allocated, ism, schedule, nominal.n, residual, parts)
