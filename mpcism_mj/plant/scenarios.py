@@ -60,3 +60,27 @@ SCENARIOS.add("planar_arm3")(
         "mpc.terminal": "none",
     }
 )
+
+# The Franka Emika Panda (models/panda.xml, 7 joints; docs/manipulator.md): its position
+# servos become torque motors with their forcerange (87 N m on joints 1-4, 12 N m on 5-7) as
+# the limits, the inverse-dynamics inner loop makes it seven double integrators, the MPC of
+# the planar arms at 50 Hz with horizon 10 tracks. The joint box is the file's: the Panda's
+# ranges are wider than any point-to-point move needs, and the design's bounds are maxima
+# over a grid of the box with 3 points per joint (3^7 = 2187 states).
+_PANDA_N = 14
+SCENARIOS.add("panda")(
+    {
+        "plant.actuation": "torque",
+        "inner_loop.kind": "inverse_dynamics",
+        "inner_loop.grid": 3,
+        "rates.mpc_period": 0.02,
+        "mpc.horizon": 10,
+        "mpc.terminal": "none",
+        "mpc.tightening": "box",
+        "mpc.Q": [
+            [(1e4 if i < 7 else 10.0) if i == j else 0.0 for j in range(_PANDA_N)]
+            for i in range(_PANDA_N)
+        ],
+        "mpc.R": [[1.0 if i == j else 0.0 for j in range(7)] for i in range(7)],
+    }
+)
