@@ -18,6 +18,7 @@ import pytest
 from mpcism_mj import ConfigError, build, load_config, run
 from mpcism_mj.cli import main
 from mpcism_mj.control.mpc import LinearMPC, SeparableMPC, blocks, design_mpc, make_mpc
+from mpcism_mj.errors import SolverError
 from mpcism_mj.nominal import NominalModel, parity
 from mpcism_mj.nominal.inverse_dynamics import DoubleIntegrator, invariant_joints
 from mpcism_mj.plant.mjcf import load_mujoco
@@ -563,10 +564,20 @@ def test_the_separable_mpc_finds_the_single_qps_minimiser():
         u_ref = np.zeros((10, 7))
         for mpc in (separable, single):
             mpc.set_reference(x_ref, u_ref)
-        a, b = separable.solve(x0), single.solve(x0)
-        np.testing.assert_allclose(a.plan, b.plan, atol=1e-6)
-        np.testing.assert_allclose(a.predicted, b.predicted, atol=1e-6)
-        assert a.cost == pytest.approx(b.cost, rel=1e-8)
+        # the periodic step (one function for the parts) and a shorter first step (the
+        # asynchronous MPC's: the parts one by one)
+        for first in (None, 0.013):
+            a, b = separable.solve(x0, first), single.solve(x0, first)
+            np.testing.assert_allclose(a.plan, b.plan, atol=1e-6)
+            np.testing.assert_allclose(a.predicted, b.predicted, atol=1e-6)
+            assert a.cost == pytest.approx(b.cost, rel=1e-8)
+    # joint 1 at its bound moving out at the velocity bound: its part cannot hold the box,
+    # and the whole solve fails, as the single QP does
+    x0 = np.zeros(14)
+    x0[0], x0[7] = 0.299, 0.799
+    for mpc in (separable, single):
+        with pytest.raises(SolverError):
+            mpc.solve(x0)
 
 
 def test_the_fixed_first_step_function_is_the_general_one_bit_for_bit():

@@ -346,12 +346,13 @@ class LinearMPC:
         # a few hundred kilo-flops for the arm of seven joints) depends on it only, so a
         # second function takes it as constants, evaluated once by CasADi from the same
         # expressions (bit for bit what the general function computes per call).
-        self._fixed = None
+        self._fixed, self.fixed_function = None, None
         if d.terminal != "ellipsoid":
             fixed_terms = self._terms(A0, B0, x0, constant=(d.A_d, d.B_d))
             outputs = self._qp_outputs(fixed_terms, warm, solver, x0, x_ref, u_ref)
             function = ca.Function("fhocp_step_T", [x0, warm, *tail], outputs)
             self._fixed = _buffered(function, [self._x0, self._warm, *tail_args], results)
+            self.fixed_function = function  # (x0, warm[, x_ref, u_ref]) -> outputs
         self._maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._period_key = round(d.period * 1e12)
         # The intersample margin asks x_0 itself to lie in X' (recursive after the first
@@ -702,9 +703,16 @@ class SeparableMPC:
     problem per joint with nothing in common (``blocks``): the same minimiser, found by
     seven QPs of 10 variables instead of one of 70. That matters for the speed only: DAQP
     factorises the Hessian and the constraint rows of a dense QP at every call, O((N m)^3)
-    of work for N m = 70 on the seven-joint arm (2.5 ms in the loop) against 7 x 10^3.
-    ``LinearMPC`` per block; the interface is ``LinearMPC``'s (``solve`` returns the plans,
-    costs and predictions put together, and the time of all the parts).
+    of work for N m = 70 on the seven-joint arm against 7 x 10^3.
+
+    One ``LinearMPC`` per part; at the periodic first step T one CasADi function calls the
+    parts' QPs (their ``fixed_function``) in one evaluation, so the per-call overhead of
+    Python and CasADi is paid once, not per part. That function gives no solver status: a
+    part's solve counts as failed when its plan is not finite or breaks its constraints by
+    more than 1e-6 (DAQP, a dual active-set method, is primal infeasible until it
+    terminates). Another first step (the asynchronous MPC) solves the parts one by one with
+    their own statuses. ``solve`` returns the plans, costs and predictions put together and
+    the time of the whole.
     """
 
     def __init__(
@@ -714,16 +722,49 @@ class SeparableMPC:
         solver: str = "daqp",
         reference: bool = False,
     ) -> None:
-        self.design = design
+        self.design = d = design
         self.solver_name = solver
         self.tracking = reference
-        self.n, self.m = design.B_d.shape
+        self.n, self.m = n, m = design.B_d.shape
+        N = d.horizon
         self.parts = [
             (states, inputs, LinearMPC(sub_design(design, states, inputs), solver, reference))
             for states, inputs in parts
         ]
         self._first_maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._pinv: dict[int, np.ndarray] = {}
+        self._period_key = round(d.period * 1e12)
+        # The whole problem's vectors; each part reads and writes its entries of them.
+        self._x0, self._warm = np.zeros(n), np.zeros(N * m)
+        self.x_ref, self.u_ref = np.zeros((N + 1) * n), np.zeros(N * m)
+        self._U, self._states = np.zeros(N * m), np.zeros(N * n)
+        self._excess, self._cost = np.zeros(len(parts)), np.zeros(1)
+        x0, warm = ca.MX.sym("x0", n), ca.MX.sym("warm", N * m)
+        x_ref, u_ref = ca.MX.sym("x_ref", (N + 1) * n), ca.MX.sym("u_ref", N * m)
+        U, X = ca.MX.zeros(N * m), ca.MX.zeros(N * n)
+        excess, cost = [], 0
+        for states, inputs, mpc in self.parts:
+            u_at = _entries(inputs, m, N)
+            args = [x0[states.tolist()], warm[u_at]]
+            if reference:
+                args += [x_ref[_entries(states, n, N + 1)], u_ref[u_at]]
+            U_p, excess_p, X_p, cost_p = mpc.fixed_function(*args)
+            U[u_at] = U_p
+            X[_entries(states, n, N)] = X_p
+            excess.append(excess_p)
+            cost += cost_p
+        inputs = [x0, warm, x_ref, u_ref] if reference else [x0, warm]
+        args = (
+            [self._x0, self._warm, self.x_ref, self.u_ref] if reference else [self._x0, self._warm]
+        )
+        function = ca.Function("fhocp_parts_T", inputs, [U, ca.vertcat(*excess), X, cost])
+        results = (self._U, self._excess, self._states, self._cost)
+        self._buffer, self._evaluate = _buffered(function, args, results)
+        # x0 in X' (the intersample margin, as ``LinearMPC.solve`` checks it per part)
+        self._x0_box = None
+        if d.x_margin.size:
+            lo, hi = d.x_box(0)
+            self._x0_box = (lo - 1e-9, hi + 1e-9)
 
     def first_step_map(self, first_period: float) -> tuple[np.ndarray, np.ndarray]:
         """(A_0 (n, n), B_0 (n, m)) over the first interval, cached, read-only."""
@@ -747,23 +788,60 @@ class SeparableMPC:
         return self._pinv[key]
 
     def set_reference(self, x_ref: np.ndarray, u_ref: np.ndarray) -> None:
-        """The window for the next solve: x_ref (N + 1, n), u_ref (N, m), split per part."""
-        for states, inputs, mpc in self.parts:
-            mpc.set_reference(x_ref[:, states], u_ref[:, inputs])
+        """The window for the next solve: x_ref (N + 1, n) at k = 0..N, u_ref (N, m)."""
+        self.x_ref[:] = x_ref.ravel()
+        self.u_ref[:] = u_ref.ravel()
 
     def solve(self, x0: np.ndarray, first_period: float | None = None) -> MPCSolution:
         """Every part from its states of x0 (n,); SolverError if any part fails."""
-        N = self.design.horizon
-        plan, predicted = np.empty((N, self.m)), np.empty((N + 1, self.n))
-        cost = 0.0
+        d, n, m, N = self.design, self.n, self.m, self.design.horizon
+        period = d.period if first_period is None else first_period
         start = time.perf_counter()
-        for states, inputs, mpc in self.parts:
-            part = mpc.solve(x0[states], first_period)
-            plan[:, inputs] = part.plan
-            predicted[:, states] = part.predicted
-            cost += part.cost
+        if self._x0_box is not None and (
+            np.any(x0 < self._x0_box[0]) or np.any(x0 > self._x0_box[1])
+        ):
+            raise SolverError(
+                f"{self.solver_name}: infeasible (x0 outside X less the intersample margin "
+                f"{d.x_margin.max():.3g})"
+            )
+        if round(period * 1e12) == self._period_key:
+            self._x0[:] = x0
+            self._evaluate()
+            U = self._U.copy()
+            finite = U.dot(U) < np.inf or bool(np.all(np.isfinite(U)))
+            worst = float(self._excess.max())
+            if not finite or not worst <= 1e-6:
+                raise SolverError(
+                    f"{self.solver_name}: a part failed (plan finite: {finite}, constraint "
+                    f"excess {worst:.2e})"
+                )
+            cost, predicted = float(self._cost[0]), np.concatenate((x0, self._states))
+        else:  # one by one, each with its own status; the parts take the shared warm start
+            U, predicted, cost = np.empty(N * m), np.empty((N + 1) * n), 0.0
+            plan, states_all = U.reshape(N, m), predicted.reshape(N + 1, n)
+            ref, u_ref = self.x_ref.reshape(N + 1, n), self.u_ref.reshape(N, m)
+            warm = self._warm.reshape(N, m)
+            for states, inputs, mpc in self.parts:
+                mpc._warm[:] = warm[:, inputs].ravel()
+                if self.tracking:
+                    mpc.set_reference(ref[:, states], u_ref[:, inputs])
+                part = mpc.solve(x0[states], first_period)
+                plan[:, inputs] = part.plan
+                states_all[:, states] = part.predicted
+                cost += part.cost
         solve_us = (time.perf_counter() - start) * 1e6
-        return MPCSolution(plan=plan, cost=cost, solve_us=solve_us, predicted=predicted)
+        self._warm[:-m], self._warm[-m:] = U[m:], U[-m:]
+        return MPCSolution(
+            plan=U.reshape(N, m),
+            cost=cost,
+            solve_us=solve_us,
+            predicted=predicted.reshape(N + 1, n),
+        )
+
+
+def _entries(index: np.ndarray, width: int, rows: int) -> list[int]:
+    """Positions of the columns ``index`` in a (rows, width) array stored row by row."""
+    return [k * width + int(i) for k in range(rows) for i in index]
 
 
 def make_mpc(
