@@ -92,6 +92,8 @@ class InverseDynamics:
             np.array_equal(self.dofs, np.arange(self.nv)) and np.all(self.gains == 1)
         )
         self._u = np.zeros(S.shape[1])
+        ones = np.ones((self.nv, self.nv), dtype=bool)
+        self._triangles = (np.triu(ones), np.triu(ones, 1))
         # The arm's hot path (one motor per joint, unit gear, damping, no spring), in floats:
         # (joint, damping, index of its velocity in x) per joint, u_j = d_j qd_j + tau_j.
         self._float_terms = None
@@ -110,7 +112,9 @@ class InverseDynamics:
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M_hat(q) in motor units (nu, nv): the torque per unit v (a new array)."""
         M = pin.crba(self._model, self._data, q)
-        M = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
+        # crba fills the upper triangle: np.triu(M) + np.triu(M, 1).T, with the masks made once
+        upper, strict = self._triangles
+        M = np.where(upper, M, 0.0) + np.where(strict, M, 0.0).T
         return M[self.dofs] / self.gains[:, None]
 
     def commands(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:

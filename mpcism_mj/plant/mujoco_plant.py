@@ -63,6 +63,8 @@ class Plant:
         self._qfrc_applied = d.qfrc_applied
         self._fused = _fused_cart(disturbances.items, self)
         self._fused_arm = _fused_friction_noise(disturbances.items)
+        # beyond 3 joints one NumPy sum costs less than a Python loop over them (7: a third)
+        self._noise_steps = disturbances.items[1].steps if self._fused_arm and self.nq > 3 else None
         self._qfrc_constraint = d.qfrc_constraint
         self._step_index = 0
 
@@ -102,8 +104,11 @@ class Plant:
             mujoco.mj_step(self.model, self.data)
             record[i] = self._qfrc_constraint
             qpos = self._qpos
-            for j, step in enumerate(rows[i]):
-                qpos[j] += step
+            if self._noise_steps is not None:  # many joints: one array sum, the same sums
+                np.add(qpos, self._noise_steps[i], out=qpos)
+            else:
+                for j, step in enumerate(rows[i]):
+                    qpos[j] += step
             self._step_index = i + 1
             return
         for hook in self._before:
