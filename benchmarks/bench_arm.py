@@ -1,8 +1,10 @@
-"""Speed of the manipulator stack: a 10 s ``arm_tracking`` run against a bare mj_step loop.
+"""Speed of the manipulator stacks: 10 s runs against a bare mj_step loop, two arms.
 
-The run: models/planar_arm.xml at 1 ms physics (10,001 samples), inverse dynamics and the
-continuous ISM every step, MPC at 50 Hz with horizon 10 (501 in-loop solves). Measured in
-one process, the cases interleaved within each repeat:
+The runs: ``arm_tracking`` (models/planar_arm.xml, 2 joints) and ``panda_tracking``
+(models/panda.xml, the 7-joint Franka Panda, its servos turned into torque motors), each at
+1 ms physics (10,001 samples), inverse dynamics and the continuous ISM every step, MPC at
+50 Hz with horizon 10 (501 in-loop solves). Measured in one process, the two arms and their
+bare loops interleaved within each repeat, so that the ratios of one run compare:
 
 1. real-time factor of the loop (simulated s / wall s of ``simulate``'s loop);
 2. the MPC's in-loop solve times (median, p99 over every solve of every repeat);
@@ -10,9 +12,10 @@ one process, the cases interleaved within each repeat:
    model (the plant's: friction, damping and payload included), as a ratio;
 4. where a step's time goes: the per-step cost of the parts, each timed on its own.
 
-Targets (issue 9): real-time factor >= 20, MPC median <= 100 us, rollout <= 6x the bare loop.
+Targets: the planar arm (issue 9) real-time factor >= 20, MPC median <= 100 us, rollout
+<= 6x the bare loop; the 7-joint arm (issue 15) >= 10, <= 300 us, <= 8x.
 
-    python benchmarks/bench_arm.py [--repeats 7]
+    python benchmarks/bench_arm.py [--repeats 5]
 """
 
 from __future__ import annotations
@@ -29,6 +32,8 @@ from mpcism_mj.running.loop import simulate
 from mpcism_mj.schemes.common import reference_window
 
 OVERRIDES = ["sim.duration=10.0", "sim.progress=false"]
+# file -> (real-time factor >=, MPC median [us] <=, rollout / bare loop <=)
+TARGETS = {"arm_tracking": (20.0, 100.0, 6.0), "panda_tracking": (10.0, 300.0, 8.0)}
 
 
 def once(cfg: config_mod.Config) -> tuple[float, float, float, np.ndarray, int]:
@@ -52,7 +57,8 @@ def parts(cfg: config_mod.Config, steps: int = 5000) -> dict[str, float]:
     stack = build(cfg)
     ctrl = stack.controller
     x = np.array(stack.x0, dtype=float)
-    v = np.array([1.0, -2.0])
+    m = stack.plant.nu
+    v = np.linspace(1.0, -2.0, m)
     out = {}
     law = ctrl.law
     start = time.perf_counter()
@@ -61,11 +67,11 @@ def parts(cfg: config_mod.Config, steps: int = 5000) -> dict[str, float]:
     out["inverse dynamics (Pinocchio RNEA)"] = (time.perf_counter() - start) / steps * 1e6
     ism = ctrl.inner.ism
     ism.reset(x)
-    u_mpc = np.zeros(2)
+    u_mpc = np.zeros(m)
     start = time.perf_counter()
     for _ in range(steps):
         ism.update(x, u_mpc)
-    out["continuous ISM update (m = 2)"] = (time.perf_counter() - start) / steps * 1e6
+    out[f"continuous ISM update (m = {m})"] = (time.perf_counter() - start) / steps * 1e6
     m, d = stack.plant.model, stack.plant.data
     start = time.perf_counter()
     for _ in range(steps):
@@ -116,46 +122,64 @@ def _scheme_step(cfg: config_mod.Config, steps: int) -> dict[str, float]:
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--repeats", type=int, default=7)
+    parser.add_argument("--repeats", type=int, default=5)
     args = parser.parse_args()
-    cfg = config_mod.load("arm_tracking", OVERRIDES)
-    once(cfg)  # warm-up: imports, CasADi's first build
-    loops, sims, bares, solves = [], [], [], []
+    configs = {name: config_mod.load(name, OVERRIDES) for name in TARGETS}
+    for cfg in configs.values():
+        once(cfg)  # warm-up: imports, CasADi's first build
+    runs = {name: {"loop": [], "sim": [], "bare": [], "solve": []} for name in configs}
+    steps = {}
     for _ in range(args.repeats):
-        loop_s, sim_s, bare_s, solve_us, steps = once(cfg)
-        loops.append(loop_s)
-        sims.append(sim_s)
-        bares.append(bare_s)
-        solves.append(solve_us)
-    loops, bares = np.array(loops), np.array(bares)
-    ratios = loops / bares
-    rtf = np.array(sims) / loops
-    solve = np.concatenate(solves)
-    print(
-        f"arm_tracking, 10 s at 1 ms ({steps} steps), MPC every 20 ms, N = "
-        f"{cfg.mpc.horizon}; {args.repeats} repeats\n"
-    )
-    print(
-        f"1. real-time factor      median {np.median(rtf):6.1f}   min {rtf.min():6.1f}"
-        f"   (target >= 20)"
-    )
-    print(
-        f"2. MPC solve [us]        median {np.median(solve):6.1f}   p99 "
-        f"{np.percentile(solve, 99):6.1f}   ({solve.size} in-loop solves; target median "
-        f"<= 100)"
-    )
-    print(
-        f"3. rollout               loop {np.median(loops) * 1e3:6.1f} ms, bare mj_step loop "
-        f"{np.median(bares) * 1e3:5.1f} ms, ratio median {np.median(ratios):.2f}x, min "
-        f"{ratios.min():.2f}x   (target <= 6x)"
-    )
-    print(
-        f"   per step              loop {np.median(loops) / steps * 1e6:5.1f} us, bare "
-        f"{np.median(bares) / steps * 1e6:4.1f} us"
-    )
-    print("4. parts [us per step, each on its own]")
-    for name, us in parts(cfg).items():
-        print(f"   {name:<36} {us:6.2f}")
+        for name, cfg in configs.items():  # interleaved: the same machine state for both
+            loop_s, sim_s, bare_s, solve_us, steps[name] = once(cfg)
+            for key, value in zip(
+                ("loop", "sim", "bare", "solve"), (loop_s, sim_s, bare_s, solve_us), strict=True
+            ):
+                runs[name][key].append(value)
+    summary = {}
+    for name, cfg in configs.items():
+        r = runs[name]
+        loops, bares = np.array(r["loop"]), np.array(r["bare"])
+        ratios, rtf = loops / bares, np.array(r["sim"]) / loops
+        solve = np.concatenate(r["solve"])
+        rtf_t, solve_t, ratio_t = TARGETS[name]
+        n = steps[name]
+        summary[name] = (np.median(rtf), np.median(solve), np.median(ratios))
+        print(
+            f"{name}, 10 s at 1 ms ({n} steps), MPC every 20 ms, N = {cfg.mpc.horizon}, "
+            f"{configs[name].plant.model}; {args.repeats} repeats\n"
+        )
+        print(
+            f"1. real-time factor      median {np.median(rtf):6.1f}   min {rtf.min():6.1f}"
+            f"   (target >= {rtf_t:g})"
+        )
+        print(
+            f"2. MPC solve [us]        median {np.median(solve):6.1f}   p99 "
+            f"{np.percentile(solve, 99):6.1f}   ({solve.size} in-loop solves; target median "
+            f"<= {solve_t:g})"
+        )
+        print(
+            f"3. rollout               loop {np.median(loops) * 1e3:6.1f} ms, bare mj_step loop "
+            f"{np.median(bares) * 1e3:5.1f} ms, ratio median {np.median(ratios):.2f}x, min "
+            f"{ratios.min():.2f}x   (target <= {ratio_t:g}x)"
+        )
+        print(
+            f"   per step              loop {np.median(loops) / n * 1e6:5.1f} us, bare "
+            f"{np.median(bares) / n * 1e6:4.1f} us"
+        )
+        print("4. parts [us per step, each on its own]")
+        for part, us in parts(cfg).items():
+            print(f"   {part:<40} {us:7.2f}")
+        print()
+    names = list(configs)
+    print("Side by side (medians of this run)")
+    print(f"   {'':<26}" + "".join(f"{name:>18}" for name in names) + "   targets")
+    rows = [("real-time factor", 0, ">="), ("MPC solve median [us]", 1, "<=")]
+    rows.append(("rollout / bare mj_step", 2, "<="))
+    for label, k, sign in rows:
+        values = "".join(f"{summary[name][k]:18.2f}" for name in names)
+        targets = ", ".join(f"{sign} {TARGETS[name][k]:g}" for name in names)
+        print(f"   {label:<26}{values}   {targets}")
     return 0
 
 
