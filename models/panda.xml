@@ -19,7 +19,8 @@
      2, 4 and 6 to get Franka's angles. Site "tip" at the flange (0.107 m along link 7's
      axis) carries a payload (plant.payload_mass). Physics step 1 ms, Euler integrator
      (Menagerie uses "implicit": with Euler the modelled damping is integrated as the
-     nominal model has it, qddot = v exactly behind the inverse dynamics). -->
+     nominal model has it, qddot = v exactly behind the inverse dynamics). The camera "video"
+     frames the run's video from the side. -->
 <mujoco model="panda">
   <compiler angle="radian" autolimits="true"/>
   <option timestep="0.001" integrator="Euler" gravity="0 0 -9.81"/>
@@ -36,6 +37,7 @@
   </default>
   <worldbody>
     <light pos="0 -2 2.5" dir="0 1 -1"/>
+    <camera name="video" pos="0.15 -1.8 0.5" xyaxes="1 0 0 0 0 1"/>
     <body name="link0" childclass="panda">
       <inertial mass="0.629769" pos="-0.041018 -0.00014 0.049974"
                 fullinertia="0.00315 0.00388 0.004285 8.2904e-7 0.00015 8.2299e-6"/>

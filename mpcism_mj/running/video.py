@@ -214,9 +214,15 @@ class FrameRenderer:
 
 
 def _camera(model: mujoco.MjModel, data: mujoco.MjData) -> mujoco.MjvCamera:
-    """A fixed camera on the x-z plane (the arms' plane) from -y, the whole reach in view."""
+    """The model's camera named ``video`` if it has one (models/panda.xml); else a fixed
+    camera on the x-z plane (the planar arms' plane) from -y, the whole reach in view."""
     mujoco.mj_forward(model, data)
     camera = mujoco.MjvCamera()
+    own = mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_CAMERA, "video")
+    if own >= 0:
+        camera.type = mujoco.mjtCamera.mjCAMERA_FIXED
+        camera.fixedcamid = own
+        return camera
     camera.type = mujoco.mjtCamera.mjCAMERA_FREE
     reach = float(model.stat.extent)
     camera.lookat[:] = [0.0, 0.0, -0.1]
