@@ -128,6 +128,11 @@ def test_menagerie_servos_run_as_torque_motors_and_the_file_is_untouched(
     assert np.abs(applied).max() > 1.0 and np.abs(applied).max() <= 80.0
 
 
+def test_an_unknown_actuation_is_refused_listing_the_options():
+    with pytest.raises(ConfigError, match=r"plant\.actuation must be one of \['as_is', 'torque'\]"):
+        load_config("arm_tracking", ["plant.actuation='velocity'"])
+
+
 def test_a_servo_is_refused_without_the_conversion_naming_it(tmp_path):
     path = write(tmp_path, arm_xml())
     with pytest.raises(

@@ -12,11 +12,12 @@ schemes design their MPC and ISM on. On the plant qddot = v + eta, eta the match
 uncertainty (``mpcism_mj.control.inner_loop``).
 
 ``RigidBodyTerms`` evaluates M(q), g(q) and the Coriolis tensor Gamma(q) (c(q, qdot) =
-C(q, qdot) qdot, c_j = qdot' Gamma_j qdot) of an MjModel; ``BoxBounds`` samples them on a grid
-over the joint box. A sampled maximum is made a bound of the continuous maximum by adding the
+C(q, qdot) qdot, c_j = qdot' Gamma_j qdot) of an MjModel; ``sample_box`` samples them on a
+grid over the joint box (``joint_grid``; a joint they do not depend on, ``invariant_joints``,
+gets one point). A sampled maximum is made a bound of the continuous maximum by adding the
 largest change between neighbouring grid points along each joint (summed over the joints):
 a point of the box is within half a grid step of a sample along every joint. Shapes: nq = nv
-joints, nu = nv motors.
+joints, nu = nv motors. Pinocchio/MuJoCo parity: ``mpcism_mj.nominal.parity``.
 """
 
 from __future__ import annotations
@@ -304,21 +305,3 @@ def sample_box(model: mujoco.MjModel, grid: np.ndarray) -> BoxSamples:
 def quadratic_bound(gamma: np.ndarray, qd_max: np.ndarray) -> np.ndarray:
     """|c_j| <= sum_kl |Gamma_jkl| qd_max_k qd_max_l for |qdot| <= qd_max (nv,): (..., nv)."""
     return np.einsum("...jkl,k,l->...j", np.abs(gamma), qd_max, qd_max)
-
-
-def mass_matrix_gap(
-    nominal: NominalModel,
-    model: mujoco.MjModel,
-    q_bounds: np.ndarray,
-    samples: int = 8,
-    seed: int = 0,
-) -> float:
-    """Largest |M_pinocchio(q) - M_mujoco(q)| entry at random q in the box (nq, 2)."""
-    terms = RigidBodyTerms(model)
-    rng = np.random.default_rng(seed)
-    gap = 0.0
-    for _ in range(samples):
-        q = rng.uniform(q_bounds[:, 0], q_bounds[:, 1])
-        M_mj = terms.at(q)[0]
-        gap = max(gap, float(np.abs(nominal.mass_matrix(q) - M_mj).max()))
-    return gap
