@@ -14,7 +14,12 @@ import pytest
 from mpcism_mj.resources import shipped_names
 from mpcism_mj.running import campaign
 
-FILES = shipped_names("controllers", ".toml")
+# The 7-joint arm's builds sample its joint box (seconds each): its campaign is ``-m slow``, as
+# tests/test_panda.py's 10 seeds are.
+FILES = [
+    pytest.param(name, marks=pytest.mark.slow) if name.startswith("panda") else name
+    for name in shipped_names("controllers", ".toml")
+]
 # Each file's scenario, 10 seeds, 1 s (the transient from x(0) is where the constraints are
 # closest); the seeds vary the unmatched noise (and the network's draws).
 RUNS, DURATION = 10, 1.0
