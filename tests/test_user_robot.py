@@ -485,7 +485,7 @@ def test_the_parity_check_sees_a_body_that_weighs_otherwise(tmp_path):
         ),
     )
     mj = load_mujoco(path, "torque")
-    with pytest.raises(ConfigError, match=r"passive forces differs .* body 'link2' has gravcomp"):
+    with pytest.raises(ConfigError, match=r"passive forces differ .* body 'link2' has gravcomp"):
         parity.check(NominalModel(path, mj), mj, path, box)
 
 

@@ -117,8 +117,8 @@ def check(nominal, model: mujoco.MjModel, path: Path, x_bounds: np.ndarray) -> P
         else _passive_cause(nominal, model)
     )
     raise ConfigError(
-        f"{path}: Pinocchio's {names[first]} differs from MuJoCo's by {getattr(found, first):.3g}"
-        f" at sampled states{also}; {cause}"
+        f"{path}: Pinocchio's {names[first]} {'differs' if first == 'mass' else 'differ'} from "
+        f"MuJoCo's by {getattr(found, first):.3g} at sampled states{also}; {cause}"
     )
 
 
