@@ -175,6 +175,19 @@ def test_a_servo_with_no_torque_limit_is_refused_naming_it(tmp_path, capsys):
     )
 
 
+def test_a_motor_stays_a_motor_with_its_lag(tmp_path):
+    """Only servos are converted: a motor with activation dynamics (an actuator lag, the
+    truth's) keeps them, and one without a ctrlrange gets its forcerange."""
+    motors = (
+        '<general name="shoulder_motor" joint="shoulder" dyntype="filter" dynprm="0.01" '
+        'forcerange="-80 80"/>\n    <motor name="elbow_motor" joint="elbow" ctrlrange="-40 40"/>'
+    )
+    model = load_mujoco(write(tmp_path, arm_xml(motors)), "torque")
+    assert int(model.actuator_dyntype[0]) == int(mujoco.mjtDyn.mjDYN_FILTER)
+    assert model.actuator_dynprm[0, 0] == 0.01
+    np.testing.assert_array_equal(model.actuator_ctrlrange, [[-80.0, 80.0], [-40.0, 40.0]])
+
+
 def test_an_actuator_that_is_no_servo_is_refused_naming_it(tmp_path):
     muscle = POSITION.replace(
         '<position name="elbow_servo" joint="elbow" kp="200" kv="20" ctrlrange="-2.2 2.2"\n'

@@ -85,7 +85,6 @@ _SERVO_DYNAMICS = tuple(
         mujoco.mjtDyn.mjDYN_FILTEREXACT,
     )
 )
-_SERVO_BIAS = (int(mujoco.mjtBias.mjBIAS_NONE), int(mujoco.mjtBias.mjBIAS_AFFINE))
 
 
 def _actuator_name(model: mujoco.MjModel, a: int) -> str:
@@ -93,11 +92,10 @@ def _actuator_name(model: mujoco.MjModel, a: int) -> str:
 
 
 def _is_motor(model: mujoco.MjModel, a: int) -> bool:
-    return (
-        int(model.actuator_dyntype[a]) == int(mujoco.mjtDyn.mjDYN_NONE)
-        and int(model.actuator_gaintype[a]) == int(mujoco.mjtGain.mjGAIN_FIXED)
-        and int(model.actuator_biastype[a]) == int(mujoco.mjtBias.mjBIAS_NONE)
-    )
+    """A fixed gain and no bias: a torque motor (its activation dynamics, a lag, are kept)."""
+    return int(model.actuator_gaintype[a]) == int(mujoco.mjtGain.mjGAIN_FIXED) and int(
+        model.actuator_biastype[a]
+    ) == int(mujoco.mjtBias.mjBIAS_NONE)
 
 
 def torque_limit(model: mujoco.MjModel, a: int, path: Path) -> np.ndarray:
@@ -129,11 +127,12 @@ def torque_limit(model: mujoco.MjModel, a: int, path: Path) -> np.ndarray:
 def to_torque_motors(spec: mujoco.MjSpec, path: Path) -> mujoco.MjModel:
     """Compile ``spec`` with every joint servo turned into a torque motor (module docstring).
 
-    Accepted: actuators on a joint with a fixed gain, no bias or an affine one (``<position>``,
+    Converted: joint actuators with a fixed gain and an affine bias (``<position>``,
     ``<velocity>``, ``<intvelocity>``, affine ``<general>``) and activation dynamics none,
-    integrator or filter (a servo's setpoint filter: a torque motor has none). A motor stays
-    a motor (a ctrlrange is added from its torque limit when it has none). Anything else (a
-    muscle, a cylinder, a tendon or site transmission) is a ConfigError naming the actuator.
+    integrator or filter (a servo's setpoint filter: the torque motor has none). A motor
+    (fixed gain, no bias) stays as it is, its own activation dynamics (a lag) included; a
+    ctrlrange is added from its torque limit when it has none. Anything else (a muscle, a
+    damper, a cylinder, a tendon or site transmission) is a ConfigError naming the actuator.
     """
     model = spec.compile()  # the file's own actuators: their kinds and limits
     for a, actuator in enumerate(spec.actuators):
@@ -149,8 +148,8 @@ def to_torque_motors(spec: mujoco.MjSpec, path: Path) -> mujoco.MjModel:
                 actuator.ctrlrange = torque_limit(model, a, path) / model.actuator_gainprm[a, 0]
             continue
         servo = (
-            model.actuator_gaintype[a] == mujoco.mjtGain.mjGAIN_FIXED
-            and int(model.actuator_biastype[a]) in _SERVO_BIAS
+            int(model.actuator_gaintype[a]) == int(mujoco.mjtGain.mjGAIN_FIXED)
+            and int(model.actuator_biastype[a]) == int(mujoco.mjtBias.mjBIAS_AFFINE)
             and int(model.actuator_dyntype[a]) in _SERVO_DYNAMICS
         )
         if not servo:
