@@ -12,11 +12,12 @@ schemes design their MPC and ISM on. On the plant qddot = v + eta, eta the match
 uncertainty (``mpcism_mj.control.inner_loop``).
 
 ``RigidBodyTerms`` evaluates M(q), g(q) and the Coriolis tensor Gamma(q) (c(q, qdot) =
-C(q, qdot) qdot, c_j = qdot' Gamma_j qdot) of an MjModel; ``BoxBounds`` samples them on a grid
-over the joint box. A sampled maximum is made a bound of the continuous maximum by adding the
+C(q, qdot) qdot, c_j = qdot' Gamma_j qdot) of an MjModel; ``sample_box`` samples them on a
+grid over the joint box (``joint_grid``; a joint they do not depend on, ``invariant_joints``,
+gets one point). A sampled maximum is made a bound of the continuous maximum by adding the
 largest change between neighbouring grid points along each joint (summed over the joints):
 a point of the box is within half a grid step of a sample along every joint. Shapes: nq = nv
-joints, nu = nv motors.
+joints, nu = nv motors. Pinocchio/MuJoCo parity: ``mpcism_mj.nominal.parity``.
 """
 
 from __future__ import annotations
@@ -92,6 +93,8 @@ class InverseDynamics:
             np.array_equal(self.dofs, np.arange(self.nv)) and np.all(self.gains == 1)
         )
         self._u = np.zeros(S.shape[1])
+        ones = np.ones((self.nv, self.nv), dtype=bool)
+        self._triangles = (np.triu(ones), np.triu(ones, 1))
         # The arm's hot path (one motor per joint, unit gear, damping, no spring), in floats:
         # (joint, damping, index of its velocity in x) per joint, u_j = d_j qd_j + tau_j.
         self._float_terms = None
@@ -110,7 +113,9 @@ class InverseDynamics:
     def mass_matrix(self, q: np.ndarray) -> np.ndarray:
         """M_hat(q) in motor units (nu, nv): the torque per unit v (a new array)."""
         M = pin.crba(self._model, self._data, q)
-        M = np.triu(M) + np.triu(M, 1).T  # crba fills the upper triangle
+        # crba fills the upper triangle: np.triu(M) + np.triu(M, 1).T, with the masks made once
+        upper, strict = self._triangles
+        M = np.where(upper, M, 0.0) + np.where(strict, M, 0.0).T
         return M[self.dofs] / self.gains[:, None]
 
     def commands(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -155,20 +160,34 @@ class RigidBodyTerms:
     def __init__(self, model: mujoco.MjModel) -> None:
         self.model = model
         self.data = mujoco.MjData(model)
-        self.nv = model.nv
+        self.nv = nv = model.nv
         self._M = np.zeros((model.nv, model.nv))
         self._bias = np.zeros(model.nv)
+        self._qpos, self._qvel = self.data.qpos, self.data.qvel  # views, fetched once
+        # The velocities of the polarisation: 0, e_k, then e_k + e_l (k < l), and the index
+        # pairs (k, l) of the last ones.
+        eye = np.eye(nv)
+        self._pairs = [(k, j) for k in range(nv) for j in range(k + 1, nv)]
+        self._velocities = np.vstack(
+            [np.zeros((1, nv)), eye, *(eye[[k]] + eye[[j]] for k, j in self._pairs)]
+        )
+        self._biases = np.zeros((len(self._velocities), nv))
+        # (velocity, output row) per evaluation, views made once: the loop in ``at`` is
+        # 1 + nv (nv + 1) / 2 MuJoCo calls a point (29 for seven joints), its overhead counts.
+        self._evaluations = list(zip(list(self._velocities), list(self._biases), strict=True))
+        self._diagonal = np.arange(nv)
+        self._pair_index = np.array(self._pairs, dtype=int).reshape(-1, 2).T
 
     def _position(self, q: np.ndarray) -> None:
         m, d = self.model, self.data
-        d.qpos[:] = q
-        d.qvel[:] = 0.0
+        self._qpos[:] = q
+        self._qvel[:] = 0.0
         mujoco.mj_kinematics(m, d)
         mujoco.mj_comPos(m, d)
 
     def _bias_at(self, qd: np.ndarray) -> np.ndarray:
         m, d = self.model, self.data
-        d.qvel[:] = qd
+        self._qvel[:] = qd
         mujoco.mj_comVel(m, d)
         mujoco.mj_rne(m, d, 0, self._bias)
         return self._bias.copy()
@@ -179,22 +198,71 @@ class RigidBodyTerms:
         self._position(q)
         mujoco.mj_crb(m, d)
         mujoco.mj_fullM(m, d, self._M)
-        g = self._bias_at(np.zeros(nv))
-        eye = np.eye(nv)
-        single = [self._bias_at(eye[k]) - g for k in range(nv)]
+        qvel, biases = self._qvel, self._biases
+        com_vel, rne = mujoco.mj_comVel, mujoco.mj_rne
+        for qd, row in self._evaluations:
+            qvel[:] = qd
+            com_vel(m, d)
+            rne(m, d, 0, row)
+        g = biases[0].copy()
+        single = biases[1 : nv + 1] - g  # (nv, nv): c(e_k) per row k
         gamma = np.zeros((nv, nv, nv))
-        for k in range(nv):
-            gamma[:, k, k] = single[k]
-            for j in range(k + 1, nv):
-                both = self._bias_at(eye[k] + eye[j]) - g
-                gamma[:, k, j] = gamma[:, j, k] = 0.5 * (both - single[k] - single[j])
+        k_index = self._diagonal
+        gamma[:, k_index, k_index] = single.T
+        if self._pairs:
+            ks, js = self._pair_index
+            both = biases[nv + 1 :] - g  # c(e_k + e_l) per pair
+            # 0.5 ((both - single_k) - single_l): the polarisation, pair by pair
+            cross = 0.5 * (both - single[ks] - single[js])
+            gamma[:, ks, js] = cross.T
+            gamma[:, js, ks] = cross.T
         return self._M.copy(), g, gamma
 
 
-def joint_grid(q_bounds: np.ndarray, points: int) -> np.ndarray:
-    """The grid over the joint box q_bounds (nq, 2): (points,) * nq + (nq,) positions."""
-    axes = [np.linspace(lo, hi, points) for lo, hi in q_bounds]
+def joint_grid(
+    q_bounds: np.ndarray, points: int, invariant: np.ndarray | None = None
+) -> np.ndarray:
+    """The grid over the joint box q_bounds (nq, 2): (points,) * nq + (nq,) positions.
+
+    ``invariant`` (nq,) bool: joints on which M, g and Gamma do not depend
+    (``invariant_joints``) get one point (the box's centre) instead of ``points``: the
+    maxima over the box are the same, ``grid_bound`` adds no margin along them.
+    """
+    if invariant is None:
+        invariant = np.zeros(len(q_bounds), dtype=bool)
+    axes = [
+        np.array([0.5 * (lo + hi)]) if fixed else np.linspace(lo, hi, points)
+        for (lo, hi), fixed in zip(q_bounds, invariant, strict=True)
+    ]
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+def invariant_joints(model: mujoco.MjModel) -> np.ndarray:
+    """(nq,) bool: the joints M(q), g(q) and the Coriolis tensor do not depend on.
+
+    The first joint of a chain (its body hangs from the world through fixed bodies only) moves
+    the whole chain rigidly: a slide translates it, which changes neither its kinetic energy
+    nor its potential energy's gradient; a hinge turns it about a fixed axis, which changes
+    neither when the axis is parallel to gravity (or there is none). The Panda's first joint
+    (vertical, at the base) is one; the planar arms' shoulders (horizontal axes) are not.
+    """
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    gravity = np.array(model.opt.gravity, dtype=float)
+    if model.opt.disableflags & mujoco.mjtDisableBit.mjDSBL_GRAVITY:
+        gravity = np.zeros(3)
+    out = np.zeros(model.nq, dtype=bool)
+    for j in range(model.njnt):
+        b = int(model.jnt_bodyid[j])
+        if model.body_jntnum[b] != 1 or model.body_weldid[model.body_parentid[b]] != 0:
+            continue
+        if model.jnt_type[j] == mujoco.mjtJoint.mjJNT_SLIDE:
+            out[model.jnt_qposadr[j]] = True
+        elif model.jnt_type[j] == mujoco.mjtJoint.mjJNT_HINGE:
+            axis = data.xaxis[j]
+            parallel = np.linalg.norm(np.cross(axis, gravity)) <= 1e-12 * np.linalg.norm(gravity)
+            out[model.jnt_qposadr[j]] = bool(parallel)
+    return out
 
 
 def grid_bound(values: np.ndarray, nq: int) -> np.ndarray:
@@ -237,21 +305,3 @@ def sample_box(model: mujoco.MjModel, grid: np.ndarray) -> BoxSamples:
 def quadratic_bound(gamma: np.ndarray, qd_max: np.ndarray) -> np.ndarray:
     """|c_j| <= sum_kl |Gamma_jkl| qd_max_k qd_max_l for |qdot| <= qd_max (nv,): (..., nv)."""
     return np.einsum("...jkl,k,l->...j", np.abs(gamma), qd_max, qd_max)
-
-
-def mass_matrix_gap(
-    nominal: NominalModel,
-    model: mujoco.MjModel,
-    q_bounds: np.ndarray,
-    samples: int = 8,
-    seed: int = 0,
-) -> float:
-    """Largest |M_pinocchio(q) - M_mujoco(q)| entry at random q in the box (nq, 2)."""
-    terms = RigidBodyTerms(model)
-    rng = np.random.default_rng(seed)
-    gap = 0.0
-    for _ in range(samples):
-        q = rng.uniform(q_bounds[:, 0], q_bounds[:, 1])
-        M_mj = terms.at(q)[0]
-        gap = max(gap, float(np.abs(nominal.mass_matrix(q) - M_mj).max()))
-    return gap
