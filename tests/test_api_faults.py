@@ -162,6 +162,28 @@ def test_a_gl_backend_mujoco_refuses_at_import_leaves_mujoco_usable(tmp_path, mo
         assert os.environ["MUJOCO_GL"] == value
 
 
+def test_every_module_takes_mujoco_from_the_guard():
+    """A module that imports ``mujoco`` itself brings back D13 (an unusable MUJOCO_GL breaks
+    ``--help``): the slow test below sees it in a fresh interpreter, this one in the default
+    suite by reading the sources."""
+    import ast
+
+    package = Path(mpcism_mj.__file__).resolve().parent
+    direct = []
+    for path in sorted(package.rglob("*.py")):
+        if path.name == "_mujoco.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text(), str(path))):
+            names = []
+            if isinstance(node, ast.Import):
+                names = [alias.name for alias in node.names]
+            elif isinstance(node, ast.ImportFrom) and node.level == 0:
+                names = [node.module or ""]
+            if any(name == "mujoco" or name.startswith("mujoco.") for name in names):
+                direct.append(f"{path.relative_to(package)}:{node.lineno}")
+    assert direct == [], direct
+
+
 @pytest.mark.slow  # two fresh interpreters: about 10 s on a loaded 2-core machine
 def test_an_invalid_mujoco_gl_breaks_neither_help_nor_run(tmp_path):
     env = {"MUJOCO_GL": "foo"}

@@ -38,10 +38,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-import mujoco
 import numpy as np
 import scipy.optimize
 
+from mpcism_mj._mujoco import mujoco
 from mpcism_mj.config import Config
 from mpcism_mj.control.base import Controller, check_command
 from mpcism_mj.control.belief import Belief

@@ -28,10 +28,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import pinocchio as pin
 
+from mpcism_mj._mujoco import mujoco
 from mpcism_mj.errors import ConfigError
 
 ATOL = 1e-8  # relative to the quantity's scale (>= 1): round-off only on both sides

@@ -23,10 +23,10 @@ import xml.etree.ElementTree as ET
 from collections.abc import Iterator
 from pathlib import Path
 
-import mujoco
 import numpy as np
 import pinocchio as pin
 
+from mpcism_mj._mujoco import mujoco
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
 from mpcism_mj.plant.mjcf import actuation_matrix, load_mujoco
