@@ -85,6 +85,15 @@ def _parser() -> argparse.ArgumentParser:
         help="exit 3 when a true state or input constraint was violated",
     )  # fmt: skip
     run.add_argument(
+        "--figures",
+        default="png",
+        metavar="FORMATS",
+        help="the figures' formats, comma-separated: png, pdf, svg; or none (default png)",
+    )
+    run.add_argument(
+        "--dpi", type=float, default=120.0, help="resolution of the PNG figures (default 120)"
+    )
+    run.add_argument(
         "--fail-outside-assumption",
         action="store_true",
         help="exit 4 when the plant lay outside the design's [assume] bounds",
@@ -154,11 +163,17 @@ def _reproduce(args: argparse.Namespace) -> int:
 
 def _run(args: argparse.Namespace) -> int:
     from mpcism_mj import config as config_mod
-    from mpcism_mj.running import assumption, results
+    from mpcism_mj.running import assumption, plots, results
     from mpcism_mj.running import metrics as metrics_mod
     from mpcism_mj.running.build import build
     from mpcism_mj.running.loop import simulate
 
+    try:
+        figures = plots.parse_formats(args.figures)
+    except ValueError as exc:
+        raise ConfigError(str(exc)) from None
+    if not (0 < args.dpi <= 1200):
+        raise ConfigError(f"--dpi must be in (0, 1200], got {args.dpi:g}")
     cfg = config_mod.load(args.config, args.overrides)
     out = args.out or results.default_folder(cfg.name)
     results.check_target(out)
@@ -166,10 +181,11 @@ def _run(args: argparse.Namespace) -> int:
     with _run_warnings():
         result = simulate(stack, progress=_progress(args, cfg.sim.progress))
     metrics = metrics_mod.compute(stack, result)
-    folder = results.write(stack, result, metrics, out)
-    print(f"{cfg.name}: {cfg.sim.duration:g} s simulated, scheme {cfg.scheme}")
-    print(metrics_mod.format_table(metrics))
-    print(f"run folder: {folder}")
+    folder = results.write(stack, result, metrics, out, figures, args.dpi)
+    if not args.quiet:  # --quiet: nothing on stdout (the run folder has it all)
+        print(f"{cfg.name}: {cfg.sim.duration:g} s simulated, scheme {cfg.scheme}")
+        print(metrics_mod.format_table(metrics))
+        print(f"run folder: {folder}")
     status = metrics["status"]
     flags = metrics_mod.status_flags(status)
     if metrics_mod.ASSUMPTION_VIOLATED in flags:

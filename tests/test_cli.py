@@ -19,12 +19,18 @@ METRIC_KEYS = {
 TRACE_KEYS = {"t", "x", "x_nom", "u", "u_mpc", "u_ism", "sigma", "update"}
 
 
+@pytest.mark.slow
 def test_run_writes_the_run_folder(tmp_path, capsys):
     out = tmp_path / "run"
-    rc = main(["run", "cart_ism_mpc", "--out", str(out), "--quiet", "--set", "sim.duration=1.0"])
+    rc = main(["run", "cart_ism_mpc", "--out", str(out), "--set", "sim.duration=1.0"])
     assert rc == 0
     printed = capsys.readouterr().out
-    assert "x_rms" in printed and "n_mpc_solves" in printed and "mpc_solve_us" in printed
+    assert (
+        f"run folder: {out}" in printed
+        and "x_rms" in printed
+        and "n_mpc_solves" in printed
+        and "mpc_solve_us" in printed
+    )
     metrics = json.loads((out / "metrics.json").read_text())
     assert set(metrics) >= METRIC_KEYS
     assert set(metrics["mpc_solve_us"]) == {"median", "p99", "max"}
@@ -36,6 +42,43 @@ def test_run_writes_the_run_folder(tmp_path, capsys):
         assert trace["x"].shape == (2001, 2)
     for figure in ("states.png", "input.png", "updates.png", "sliding.png"):
         assert (out / figure).stat().st_size > 10_000
+
+
+@pytest.mark.slow
+def test_quiet_prints_nothing_and_figures_take_the_formats_asked(tmp_path, capsys):
+    out = tmp_path / "run"
+    argv = ["run", "cart_ism_mpc", "--out", str(out), "--quiet", "--set", "sim.duration=0.2"]
+    assert main([*argv, "--figures", "pdf,svg"]) == 0
+    assert capsys.readouterr().out == ""
+    figures = sorted(p.name for p in out.iterdir() if p.suffix in (".png", ".pdf", ".svg"))
+    names = ("input", "sliding", "states", "updates")
+    assert figures == sorted(f"{n}.{ext}" for n in names for ext in ("pdf", "svg"))
+    assert (out / "states.pdf").read_bytes().startswith(b"%PDF")
+    assert b"<svg" in (out / "states.svg").read_bytes()[:2000]
+    bare = tmp_path / "bare"
+    assert main([*argv[:3], str(bare), *argv[4:], "--figures", "none"]) == 0
+    assert {p.name for p in bare.iterdir()} == {"config.toml", "metrics.json", "trace.npz"}
+    low, high = tmp_path / "low", tmp_path / "high"
+    assert main([*argv[:3], str(low), *argv[4:], "--dpi", "40"]) == 0
+    assert main([*argv[:3], str(high), *argv[4:], "--dpi", "200"]) == 0
+    assert (high / "states.png").stat().st_size > 2 * (low / "states.png").stat().st_size
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--figures", "jpg"], "--figures: 'jpg' is not one of"),
+        (["--figures", "png,none"], "--figures"),
+        (["--dpi", "0"], "--dpi must be in (0, 1200]"),
+        (["--dpi", "nan"], "--dpi must be in (0, 1200]"),
+    ],
+)
+def test_bad_figure_options_are_one_line_exit_2(tmp_path, capsys, args, message):
+    out = tmp_path / "run"
+    assert main(["run", "cart_ism_mpc", "--out", str(out), *args]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and message in err, err
+    assert not out.exists()
 
 
 BROKEN_MJCF = "<mujoco><worldbody><body><joint type='slide'/></body></worldbody"
@@ -147,9 +190,10 @@ def test_console_script_exit_status_and_no_traceback(tmp_path):
     assert bad_cli.returncode == 2
 
 
+@pytest.mark.slow
 def test_multirate_run_folder_has_the_residual_monitor(tmp_path, capsys):
     out = tmp_path / "run"
-    rc = main(["run", "cart_multirate", "--out", str(out), "--quiet", "--set", "sim.duration=1.0"])
+    rc = main(["run", "cart_multirate", "--out", str(out), "--set", "sim.duration=1.0"])
     assert rc == 0
     printed = capsys.readouterr().out
     assert "residual_worst_ratio" in printed and "mpc_residual_periods_above" in printed
@@ -161,6 +205,7 @@ def test_multirate_run_folder_has_the_residual_monitor(tmp_path, capsys):
     assert (out / "sliding.png").stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_compare_writes_table_json_and_figure(tmp_path, capsys):
     out = tmp_path / "cmp"
     rc = main(["compare", "cart_multirate", "--out", str(out), "--set", "sim.duration=1.0"])

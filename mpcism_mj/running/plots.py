@@ -121,18 +121,50 @@ def sliding(trace: Trace, info: FigureInfo, path: Path | str) -> Path | None:
     return None if fig is None else _save(fig, path)
 
 
-def all_figures(trace: Trace, info: FigureInfo, folder: Path | str) -> list[Path]:
-    """Write ``states.png``, ``input.png`` and, when they apply, ``updates.png`` and
-    ``sliding.png`` into ``folder``; return the paths written."""
+FORMATS = ("png", "pdf", "svg")  # what ``--figures`` may ask for (matplotlib's backends)
+
+
+def all_figures(
+    trace: Trace,
+    info: FigureInfo,
+    folder: Path | str,
+    formats: tuple[str, ...] = ("png",),
+    dpi: float = DPI,
+) -> list[Path]:
+    """Write ``states``, ``input`` and, when they apply, ``updates`` and ``sliding`` into
+    ``folder``, once per format of ``formats`` (``FORMATS``; PDF and SVG are vector, ``dpi``
+    sets the raster images' resolution); return the paths written."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    written = [
-        states(trace, info, folder / "states.png"),
-        inputs(trace, info, folder / "input.png"),
-        updates(trace, info, folder / "updates.png"),
-        sliding(trace, info, folder / "sliding.png"),
-    ]
-    return [p for p in written if p is not None]
+    builders = (("states", _states_figure), ("input", _inputs_figure),
+                ("updates", _updates_figure), ("sliding", _sliding_figure))  # fmt: skip
+    written = []
+    for name, build in builders:
+        if not formats:
+            break
+        fig = build(trace, info)
+        if fig is None:
+            continue
+        try:
+            for fmt in formats:
+                path = folder / f"{name}.{fmt}"
+                fig.savefig(path, dpi=dpi)
+                written.append(path)
+        finally:
+            plt.close(fig)
+    return written
+
+
+def parse_formats(text: str) -> tuple[str, ...]:
+    """``--figures``: 'none', or formats separated by commas (``FORMATS``); a ValueError
+    naming the one not known."""
+    if text.strip() == "none":
+        return ()
+    formats = tuple(dict.fromkeys(f.strip().lower() for f in text.split(",")))
+    for fmt in formats:
+        if fmt not in FORMATS:
+            raise ValueError(f"--figures: '{fmt}' is not one of {[*FORMATS, 'none']}")
+    return formats
 
 
 # ---------------------------------------------------------------------------------------------

@@ -110,15 +110,24 @@ def write_json(path: Path, data: Any) -> None:
     path.write_text(json.dumps(_json_safe(data), indent=2) + "\n")
 
 
-def write_into(folder: Path, stack: Stack, result: Result, metrics: dict[str, Any]) -> None:
-    """The run folder's files (config, metrics, trace, figures) into an existing ``folder``."""
+def write_into(
+    folder: Path,
+    stack: Stack,
+    result: Result,
+    metrics: dict[str, Any],
+    figures: tuple[str, ...] = ("png",),
+    dpi: float = plots.DPI,
+) -> None:
+    """The run folder's files (config, metrics, trace, figures) into an existing ``folder``;
+    ``figures``: the formats of the figures (``plots.FORMATS``; empty: none), ``dpi`` the
+    resolution of the raster ones."""
     resolved = stack.config.to_dict()
     resolved["plant"]["model"] = _portable_model(stack.config.plant.model, stack.model_path)
     (folder / "config.toml").write_text(tomli_w.dumps(resolved))
     write_json(folder / "metrics.json", metrics)
     np.savez_compressed(folder / "trace.npz", **result.trace)
     if result.samples > 1:
-        plots.all_figures(result.trace, figure_info(stack), folder)
+        plots.all_figures(result.trace, figure_info(stack), folder, figures, dpi)
         video.write(folder, stack, result)  # None, with one line on stderr, without GL
 
 
@@ -153,8 +162,16 @@ def _portable_model(name: str, resolved: Path) -> str:
     return name if Path(name).suffix != ".xml" and Path(name).parent == Path(".") else str(resolved)
 
 
-def write(stack: Stack, result: Result, metrics: dict[str, Any], out: Path) -> Path:
-    """Write the run folder ``out`` atomically; return its path."""
+def write(
+    stack: Stack,
+    result: Result,
+    metrics: dict[str, Any],
+    out: Path,
+    figures: tuple[str, ...] = ("png",),
+    dpi: float = plots.DPI,
+) -> Path:
+    """Write the run folder ``out`` atomically (figures as for ``write_into``); return its
+    path."""
     with atomic_folder(out) as tmp:
-        write_into(tmp, stack, result, metrics)
+        write_into(tmp, stack, result, metrics, figures, dpi)
     return out.resolve()
