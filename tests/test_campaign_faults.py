@@ -148,6 +148,7 @@ def test_a_plan_larger_than_the_memory_available_is_refused(tmp_path, capsys, mo
         pytest.param("validation", signal.SIGHUP, marks=pytest.mark.slow),
     ],
 )
+@pytest.mark.slow
 def test_a_signal_before_the_first_run_stops_at_once(tmp_path, capsys, monkeypatch, stage, sig):
     from mpcism_mj.running import build
 
@@ -262,6 +263,7 @@ GARBAGE = b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n" * 4
         (b"", False, "no answer from a Dask scheduler within 0.5 s"),  # D5: silent
     ],
 )
+@pytest.mark.slow
 def test_a_server_that_is_not_a_dask_scheduler_is_one_line(
     tmp_path, capsys, server, reply, close, message
 ):
@@ -287,6 +289,7 @@ def test_a_server_that_is_not_a_dask_scheduler_is_one_line(
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_waiting_for_a_silent_server_stays_interruptible(tmp_path, capsys, server):
     pytest.importorskip("distributed")
     silent = server(b"", False)
@@ -312,6 +315,7 @@ def test_waiting_for_a_silent_server_stays_interruptible(tmp_path, capsys, serve
 # -- D6, D7: the run files on --resume ---------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_resume_runs_broken_run_files_again_and_says_so(finished, copy, capsys):
     runs = copy / "runs"
     whole = (runs / "0.json").read_bytes()
@@ -336,6 +340,7 @@ def test_resume_runs_broken_run_files_again_and_says_so(finished, copy, capsys):
     pd.testing.assert_frame_equal(deterministic(copy), deterministic(finished))
 
 
+@pytest.mark.slow
 def test_a_run_file_copied_over_another_runs_again(finished, copy, capsys):
     runs = copy / "runs"
     shutil.copy(runs / "1.json", runs / "2.json")  # two rows of run 1
@@ -373,6 +378,7 @@ def test_a_run_file_copied_over_another_runs_again(finished, copy, capsys):
         ),
     ],
 )
+@pytest.mark.slow
 def test_a_damaged_campaign_folder_is_refused_on_resume(copy, capsys, damage, message):
     damage(copy)
     before = sorted((p.name, p.stat().st_mtime_ns) for p in copy.rglob("*"))
@@ -384,6 +390,7 @@ def test_a_damaged_campaign_folder_is_refused_on_resume(copy, capsys, damage, me
 # -- D8: a changed configuration is refused on --resume ----------------------------------------
 
 
+@pytest.mark.slow
 def test_resume_refuses_a_plan_whose_configuration_changed(tmp_path, capsys):
     config = tmp_path / "mine.toml"
     model = tmp_path / "cart.xml"
@@ -459,6 +466,7 @@ HOSTILE = [
 
 @pytest.mark.filterwarnings("error::RuntimeWarning")  # a warning would be a line on stderr
 @pytest.mark.parametrize("values", HOSTILE)
+@pytest.mark.slow
 def test_the_report_draws_and_lists_diverged_runs_whatever_their_values(tmp_path, values):
     frame = pd.DataFrame(
         {
@@ -489,6 +497,43 @@ def test_the_report_draws_and_lists_diverged_runs_whatever_their_values(tmp_path
     assert "- run 4: error: X: `cmd 4`" in text
     assert (tmp_path / "histograms.png").stat().st_size > 5000
     assert not list(tmp_path.glob(".*"))
+
+
+BOTH = "constraint_violated+assumption_violated"
+
+
+def test_the_summary_splits_the_runs_by_the_assumption_and_lists_each_kind_of_violation():
+    """Within the assumption a violation breaks the guarantee; outside it, it is expected and
+    measured: summary.md counts the two groups apart and lists their violations apart."""
+    frame = pd.DataFrame(
+        {
+            "run": range(6),
+            "seed": range(6),
+            "status": ["ok", "constraint_violated", "assumption_violated", *[BOTH] * 2, "diverged"],
+            "within_assumption": [True, True, False, False, False, True],
+            "max_state_violation": [0.0, 0.02, 0.0, 0.3, 0.1, math.nan],
+        }
+    )
+    text = campaign_report.summary(
+        frame,
+        title="cart",
+        command="c",
+        varied=[],
+        commands={i: f"cmd {i}" for i in range(6)},
+        objective=None,
+        grid_keys=[],
+        figures=[],
+        search_log=None,
+    )
+    assert "| within the assumption | 3 | 1 | 1 |" in text
+    assert "| outside the assumption | 3 | 2 | 0 |" in text
+    broke, expected = text.split("Runs that broke the guarantee")[1].split(
+        "outside the assumption ("
+    )
+    assert "- run 1: constraint_violated" in broke and "- run 5: diverged" in broke
+    assert "run 3" not in broke and "run 4" not in broke
+    assert "- run 3: constraint_violated+assumption_violated" in expected
+    assert "- run 4: " in expected and "run 1:" not in expected
 
 
 def test_an_axis_shows_the_bulk_and_says_what_it_left_at_the_edge():
@@ -547,6 +592,7 @@ def no_temporaries(folder: Path) -> bool:
     return not [p for p in folder.rglob("*") if ".tmp" in p.name]
 
 
+@pytest.mark.slow
 def test_a_full_disk_during_the_runs_keeps_the_finished_ones(tmp_path, capsys, monkeypatch):
     out = tmp_path / "c"
     full = FullDisk(lambda p: p.parent.name == "runs", after=2)
@@ -571,6 +617,7 @@ def test_a_full_disk_during_the_runs_keeps_the_finished_ones(tmp_path, capsys, m
         ("runs.parquet", "5 of 5 runs on disk", True),
     ],
 )
+@pytest.mark.slow
 def test_a_full_disk_before_or_after_the_runs_is_one_line(
     tmp_path, capsys, monkeypatch, which, message, left
 ):
@@ -624,6 +671,7 @@ AMPLITUDE = ["--vary", "disturbance.matched_amplitude=uniform(0,1)"]
         ),
     ],
 )
+@pytest.mark.slow
 def test_search_and_tradeoff_need_numeric_metrics(tmp_path, capsys, args, message):
     argv = ["cart_ism_mpc", "--runs", "2", *SHORT, *args, "--out", str(tmp_path / "c")]
     assert message in one_line(capsys, argv, 2)
@@ -633,6 +681,7 @@ def test_search_and_tradeoff_need_numeric_metrics(tmp_path, capsys, args, messag
 # -- D20: a signal while the report is written -------------------------------------------------
 
 
+@pytest.mark.slow
 def test_a_signal_during_the_report_stops_and_resume_writes_it(tmp_path, capsys, monkeypatch):
     out = tmp_path / "c"
 
@@ -755,6 +804,7 @@ time.sleep(60)
 
 
 @pytest.mark.parametrize("how", ["pidfd", "poll"])
+@pytest.mark.slow
 def test_a_worker_ends_itself_when_its_campaign_is_gone(how):
     pipe = subprocess.PIPE
     stand_in = subprocess.Popen([sys.executable, "-c", "input()"], stdin=pipe)  # the campaign

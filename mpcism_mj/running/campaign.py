@@ -65,6 +65,7 @@ from mpcism_mj.running.campaign_plan import (
     planned_run,
     reproduce_command,
     resolve,
+    run_label,
     seeds,
     toml_value,
 )
@@ -329,10 +330,6 @@ def _need(*modules: str) -> None:
             raise ConfigError(f"campaign needs {name}: {backends.EXTRA}")
 
 
-def _values_text(run: PlannedRun) -> str:
-    return ", ".join(f"{k}={toml_value(v)}" for k, v in run.values.items())
-
-
 def _prepare(args: argparse.Namespace) -> Prepared:
     """Every check, in the order of their cost; ``ConfigError`` on the first bad input."""
     spec = Spec.make(
@@ -419,7 +416,7 @@ def _check_builds(
         try:
             stack = build(cfg)
         except ConfigError as exc:
-            raise ConfigError(f"run {runs[j].index} ({_values_text(runs[j])}): {exc}") from None
+            raise ConfigError(f"{run_label(runs[j])}: {exc}") from None
         units = list(stack.info.state_units)
         bounds[(cfg.plant, cfg.constraints)] = (stack.x_bounds, stack.info)
     for run, (where, x0_list, allow) in zip(hashed, x0s, strict=True):

@@ -451,6 +451,12 @@ def check_arguments(spec: Spec, base: Base) -> None:
             raise ConfigError(message if message.startswith(arg) else f"{arg}: {message}") from None
 
 
+def run_label(run: PlannedRun) -> str:
+    """'run 3 (mpc.N=12, sim.seed=4)', or 'run 3' for a run that varies nothing."""
+    values = ", ".join(f"{k}={toml_value(v)}" for k, v in run.values.items())
+    return f"run {run.index} ({values})" if values else f"run {run.index}"
+
+
 def resolve(base: Base, run: PlannedRun) -> tuple[PlannedRun, config_mod.Config]:
     """Load ``run``'s configuration as ``mpcism-mj run`` would (``ConfigError`` naming the run
     and its values); return the run with its ``config_hash`` and ``model_sha256``, and the
@@ -459,8 +465,7 @@ def resolve(base: Base, run: PlannedRun) -> tuple[PlannedRun, config_mod.Config]
         cfg = base.load(run.all_overrides())
         model = model_path(cfg.plant.model, relative_to=cfg.source.parent if cfg.source else None)
     except ConfigError as exc:
-        values = ", ".join(f"{k}={toml_value(v)}" for k, v in run.values.items())
-        raise ConfigError(f"run {run.index} ({values}): {exc}") from None
+        raise ConfigError(f"{run_label(run)}: {exc}") from None
     hashed = dataclasses.replace(
         run,
         config_hash=provenance.config_hash(cfg.to_dict()),

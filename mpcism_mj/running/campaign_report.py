@@ -211,6 +211,34 @@ def worst_so_far(frame: Any, column: str, largest: bool) -> list[tuple[int, floa
     return [(k, float(best[k - 1])) for k in marks]
 
 
+def _listed(rows: Any, commands: dict[int, str]) -> list[str]:
+    lines = [
+        f"- run {int(row['run'])}: {reason(row)}: `{commands[int(row['run'])]}`"
+        for _, row in rows.head(MAX_LISTED).iterrows()
+    ]
+    if len(rows) > MAX_LISTED:
+        lines.append(f"- ... and {len(rows) - MAX_LISTED} more")
+    return lines
+
+
+def assumption_split(frame: Any) -> list[str]:
+    """summary.md's table of the runs within and outside the design's assumption: the
+    guarantee covers the first group only, so their violations mean different things."""
+    out = outside(frame)
+    status = frame["status"].astype(str)
+    violated = status.str.contains("constraint_violated")
+    for column in ("max_state_violation", "max_input_violation"):
+        if column in frame:
+            violated |= frame[column].fillna(0) > 0
+    failed = status.str.startswith("diverged") | status.str.startswith("error")
+    rows = []
+    for name, group in (("within the assumption", ~out), ("outside the assumption", out)):
+        counted = (group, violated & group, failed & group)
+        rows.append([name, *(str(int(c.sum())) for c in counted)])
+    lines = ["### Within and outside the assumption", ""]
+    return lines + _md_table(["runs", "count", "constraint_violated", "diverged or error"], rows)
+
+
 def summary(
     frame: Any,
     *,
@@ -234,13 +262,17 @@ def summary(
     lines += ["", f"{c['runs']} runs.", "", "## Violations", ""]
     checks = [[k, str(v)] for k, v in c.items() if k not in ("runs", "ok")]
     lines += _md_table(["check", "runs"], checks)
+    lines += ["", *assumption_split(frame)]
     bad = violations(frame)
     if len(bad):
-        lines += ["", "Runs that violated a true constraint, diverged or errored:", ""]
-        for _, row in bad.head(MAX_LISTED).iterrows():
-            lines.append(f"- run {int(row['run'])}: {reason(row)}: `{commands[int(row['run'])]}`")
-        if len(bad) > MAX_LISTED:
-            lines.append(f"- ... and {len(bad) - MAX_LISTED} more")
+        head = "Runs that broke the guarantee (a true constraint violated within the assumption)"
+        lines += ["", f"{head}, diverged or errored:", ""]
+        lines += _listed(bad, commands)
+    expected = outside_violations(frame)
+    if len(expected):
+        head = "Runs that violated a true constraint outside the assumption (expected, measured"
+        lines += ["", f"{head}; `--fail-on-violation` does not fail on them):", ""]
+        lines += _listed(expected, commands)
     lines += ["", "## Percentiles of the scalar metrics", ""]
     header = ["metric", *(f"p{p}" for p in PERCENTILES), "n"]
     lines += _md_table(header, percentile_rows(frame, metric_columns(frame, varied)))
