@@ -122,6 +122,7 @@ def test_residual_bound_formula_on_the_cart(paper_stack):
 
 
 @pytest.mark.parametrize("seed", [0, 1, 2])
+@pytest.mark.slow
 def test_allocation_keeps_u_within_u_bar_and_the_mpc_feasible_on_the_paper_scenario(seed):
     _, result, m = run("cart_multirate", [f"sim.seed={seed}", *THRESHOLD])
     tr = result.trace
@@ -153,6 +154,7 @@ def test_an_infeasible_level_is_retried_with_less_ism(paper_stack):
     assert np.abs(solution.plan).max() <= 1.5 + 1e-9
 
 
+@pytest.mark.slow
 def test_monitor_flags_a_disturbance_beyond_the_design_bound():
     # The design assumes |w_m| <= 0.3 N, the plant has W_m sin(x2) with W_m = 1 N: far from the
     # origin U_ism = 0.5 N is taken as enough, the tightening has no saturation term, and the
@@ -165,6 +167,7 @@ def test_monitor_flags_a_disturbance_beyond_the_design_bound():
     assert honest["residual_steps_above"] == honest["mpc_residual_periods_above"] == 0
 
 
+@pytest.mark.slow
 def test_friction_variant_holds_its_derived_bound_and_the_constraints():
     _, _, m = run("cart_multirate_friction")
     assert m["residual_steps_above"] == m["mpc_residual_periods_above"] == 0
@@ -172,6 +175,7 @@ def test_friction_variant_holds_its_derived_bound_and_the_constraints():
     assert m["mpc_fallbacks"] == 0
 
 
+@pytest.mark.slow
 def test_monitor_flags_an_mpc_tightened_for_too_small_a_gamma():
     _, _, m = run("cart_multirate", ["mpc.gamma=0.001", *THRESHOLD])
     assert m["mpc_residual_periods_above"] >= 1

@@ -54,6 +54,7 @@ def clean_registries():
 # (a) the examples ---------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_custom_disturbance_example_ism_rejects_the_pulse(capsys):
     out = example("custom_disturbance")["main"]()
     assert "ISM makes the pulse's effect" in capsys.readouterr().out
@@ -76,6 +77,7 @@ def test_custom_disturbance_example_ism_rejects_the_pulse(capsys):
     assert on["x_rms"] == pytest.approx(out["ism_on_no_pulse"]["x_rms"], abs=3e-6)
 
 
+@pytest.mark.slow
 def test_custom_controller_example(capsys):
     out = example("custom_controller")["main"]()
     assert "u_tv [N/s]" in capsys.readouterr().out
@@ -96,6 +98,7 @@ def test_custom_controller_example(capsys):
 # (b) run's config argument ---------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_run_accepts_name_path_dict_and_config(tmp_path):
     path = tmp_path / "short.toml"
     path.write_text(tomli_w.dumps(SHORT))
@@ -218,6 +221,7 @@ def same_output(expected: str, printed: str) -> bool:
     return all(math.isclose(float(a), float(b), rel_tol=1e-3, abs_tol=1e-9) for a, b in pairs)
 
 
+@pytest.mark.slow
 def test_docs_blocks_run(tmp_path, clean_registries):
     done = run_docs(tmp_path)
     assert len(done) >= 15

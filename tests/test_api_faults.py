@@ -162,6 +162,7 @@ def test_a_gl_backend_mujoco_refuses_at_import_leaves_mujoco_usable(tmp_path, mo
         assert os.environ["MUJOCO_GL"] == value
 
 
+@pytest.mark.slow
 def test_every_module_takes_mujoco_from_the_guard():
     """A module that imports ``mujoco`` itself brings back D13 (an unusable MUJOCO_GL breaks
     ``--help``): the slow test below sees it in a fresh interpreter, this one in the default
@@ -254,6 +255,7 @@ def _console_script() -> str:
 
 
 @pytest.mark.parametrize("entry", ["module", "console_script"])
+@pytest.mark.slow
 def test_ctrl_c_during_the_imports_of_a_real_process(tmp_path, entry):
     """SIGINT once NumPy has loaded (``-X importtime`` reports each import as it ends), while
     SciPy, CasADi, MuJoCo and Pinocchio are still loading."""
@@ -410,6 +412,7 @@ def test_a_singular_g_b_message_never_suggests_the_g_that_failed():
         sliding_rows((), B)
 
 
+@pytest.mark.slow
 def test_a_g_scaled_by_a_power_of_two_runs_the_same_trajectory():
     """G = 2^-20 B' on the two carts (det G B = 2^-40 m1^-2 m2^-2: the determinant test
     refused it) is the same sliding surface: bit for bit the same run, Sigma scaled."""
@@ -535,6 +538,7 @@ def test_controller_objects_that_are_not_controllers_are_one_line():
         )
 
 
+@pytest.mark.slow
 def test_build_takes_what_run_takes(tmp_path):
 
     table = {"plant": {"model": "cart_spring_damper"}, "sim": {"duration": 0.05}}
@@ -629,6 +633,7 @@ def test_a_controller_writing_into_x_leaves_the_trace_as_measured():
 
 
 @pytest.mark.parametrize("name", ["cart_ism_mpc", "two_carts_ism_mpc"])
+@pytest.mark.slow
 def test_the_plants_recorder_writes_what_read_writes(name):
 
     plant = mpcism_mj.build(mpcism_mj.load_config(name, ["sim.duration=0.01"])).plant
@@ -707,6 +712,16 @@ def test_a_per_channel_message_for_one_channel_says_1_entry(
     argv = ["run", name, "--quiet", "--out", str(tmp_path / "r"), "--set", override]
     err = _one_line_exit_2(capsys, argv, message)
     assert "1 or 1" not in err
+
+
+def test_a_campaign_run_that_varies_nothing_is_named_without_empty_brackets(tmp_path, capsys):
+    argv = ["campaign", "cart_ism_mpc", "--runs", "2", "--quiet", "--out", str(tmp_path / "c")]
+    outside = "sim.x0[0] = 9 is outside the state bounds"
+    err = _one_line_exit_2(capsys, [*argv, "--set", "sim.x0=[9.0, 0.0]"], outside)
+    assert err.startswith("mpcism-mj: error: run 0: sim.x0[0]"), err
+    varied = [*argv, "--vary", "sim.x0[0]=uniform(8.5, 9.5)"]
+    err = _one_line_exit_2(capsys, varied, "is outside the state bounds")
+    assert re.match(r"mpcism-mj: error: run 0 \(sim\.x0\[0\]=[0-9.]+\): ", err), err
 
 
 @pytest.fixture(scope="module")
@@ -857,7 +872,6 @@ def test_a_run_with_osqp_prints_only_its_table(tmp_path):
         "mpcism_mj",
         "run",
         "cart_ism_mpc",
-        "--quiet",
         "--out",
         str(out),
         "--set",

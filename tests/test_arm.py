@@ -134,6 +134,7 @@ def test_the_scheme_sees_double_integrators_and_the_stack_the_true_torque_limits
     assert np.all(ctrl.design.eta_bound <= np.array([17.0, 30.0]))  # U_max covers eta
 
 
+@pytest.mark.slow
 def test_the_v_box_keeps_the_torque_limits_over_the_reachable_states():
     stack = build(load_config("arm_tracking", ["sim.duration=0.1"]))
     design = stack.controller.design
@@ -150,6 +151,7 @@ def test_the_v_box_keeps_the_torque_limits_over_the_reachable_states():
     assert worst > 0.7  # and the box is not absurdly small: measured 0.86
 
 
+@pytest.mark.slow
 def test_eta_bound_covers_the_matched_uncertainty_over_the_box():
     """eta = qddot - v of the true arm under the loop's own inverse dynamics, by MuJoCo's
     forward dynamics (not the design's grid of M_hat, n_hat): at random joint angles, the
@@ -207,6 +209,7 @@ def test_without_the_ism_the_derived_tightening_leaves_no_box():
         build(load_config("arm_tracking", ["ism.enabled=false"]))
 
 
+@pytest.mark.slow
 def test_the_ism_tracks_5x_better_than_the_mpc_without_it(three_stacks):
     ism, no_ism = three_stacks["ism"], three_stacks["no_ism"]
     # measured: 1.5 mrad against 47 mrad (32x)
@@ -215,6 +218,7 @@ def test_the_ism_tracks_5x_better_than_the_mpc_without_it(three_stacks):
         assert 5 * ism["tracking_rms_joints"][j] < no_ism["tracking_rms_joints"][j]
 
 
+@pytest.mark.slow
 def test_mpc_ism_beats_the_pd_baseline_and_what_it_costs_in_peak_torque(three_stacks):
     ism, pd = three_stacks["ism"], three_stacks["pd"]
     assert 10 * _joint_rms(ism) < _joint_rms(pd)  # measured 1.5 against 40 mrad
@@ -230,6 +234,7 @@ def test_mpc_ism_beats_the_pd_baseline_and_what_it_costs_in_peak_torque(three_st
     assert mr["peak_torque"][0] < 1.01 * pd["peak_torque"][0]
 
 
+@pytest.mark.slow
 def test_with_zero_mismatch_the_ism_leaves_the_nominal_behaviour_unchanged():
     exact = [
         "plant.payload_mass=0.0",
@@ -256,6 +261,7 @@ def _payload_run(mass: float) -> dict:
     return run("arm_tracking", overrides)[2]
 
 
+@pytest.mark.slow
 def test_a_payload_heavier_than_the_design_bound_is_reported_not_hidden():
     # At the design bound (0.5 kg) no period is flagged; at 8x it is (measured: 48 of 50
     # periods, worst ratio 2.28, against 0.24 at the bound and 0.21 without a payload).
@@ -313,6 +319,7 @@ def test_every_arm_file_holds_its_limits_over_10_seeds(name, seed):
     assert m["mpc_fallbacks"] == 0
 
 
+@pytest.mark.slow
 def test_a_run_is_a_function_of_its_seed():
     a = run("arm_tracking", ["sim.duration=0.5", "sim.seed=4"])[1].trace
     b = run("arm_tracking", ["sim.duration=0.5", "sim.seed=4"])[1].trace
@@ -347,10 +354,7 @@ def test_the_input_fields_are_torques_and_add_up():
 @pytest.mark.slow  # in CI (-m slow), out of the default suite for its time
 def test_the_run_prints_and_writes_the_arm_metrics(tmp_path, capsys):
     out = tmp_path / "run"
-    assert (
-        main(["run", "arm_tracking", "--out", str(out), "--quiet", "--set", "sim.duration=0.5"])
-        == 0
-    )
+    assert main(["run", "arm_tracking", "--out", str(out), "--set", "sim.duration=0.5"]) == 0
     printed = capsys.readouterr().out
     assert "tracking_rms_joints" in printed and "torque_saturation_steps" in printed
     m = json.loads((out / "metrics.json").read_text())
@@ -513,6 +517,7 @@ def test_inconsistent_inner_loop_settings_are_refused():
 # comparison and video
 
 
+@pytest.mark.slow
 def test_compare_runs_the_manipulator_stacks(tmp_path):
     rows = run_variants("arm_tracking", ["sim.duration=1.0"])
     assert [r.label for r in rows] == [label for label, _, _ in ARM_VARIANTS]
@@ -546,6 +551,7 @@ def test_the_video_replays_the_run_with_the_reference(tmp_path):
     assert subprocess.run([sys.executable, "-c", probe], env=env, check=False).returncode == 0
 
 
+@pytest.mark.slow
 def test_without_a_gl_context_the_video_is_skipped_in_one_line(tmp_path, capsys, monkeypatch):
     from mpcism_mj.running import video
 

@@ -36,6 +36,7 @@ def _multiple_shooting(design, x0, first_period):
     return np.atleast_1d(sol.value(U)), float(sol.value(cost + ca.bilin(d.P, X[:, N])))
 
 
+@pytest.mark.slow
 def test_plans_and_costs_equal_the_multiple_shooting_problem_for_any_first_step(design):
     mpc = LinearMPC(design, "daqp")
     rng = np.random.default_rng(11)

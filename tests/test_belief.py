@@ -50,6 +50,7 @@ def design_of(stack) -> dict:
 
 
 @pytest.mark.parametrize("name", FILES)
+@pytest.mark.slow
 def test_changing_every_truth_key_leaves_the_design_bit_identical(name):
     payload = 0.9 if name.startswith("arm") else 0.0  # the cart has no payload site
     truth = [t.format(payload=payload) for t in TRUTH]
@@ -74,6 +75,7 @@ def test_changing_the_belief_changes_the_design():
 @pytest.mark.parametrize(
     "overrides", [["plant.payload_mass=0.8"], ["disturbance.frictionloss=[1.5, 0.5]"]]
 )
+@pytest.mark.slow
 def test_a_payload_or_a_friction_above_its_bound_is_outside_the_assumption(overrides):
     _, _, m = run("arm_tracking", ["sim.duration=0.5", *overrides])
     assert m["status"] == "assumption_violated" and m["within_assumption"] is False
@@ -86,6 +88,7 @@ def test_a_payload_or_a_friction_above_its_bound_is_outside_the_assumption(overr
     assert min(report["eta"]["ratio"]) > 1.0
 
 
+@pytest.mark.slow
 def test_outside_the_assumption_is_one_line_and_exit_4_when_asked(tmp_path, capsys):
     base = ["run", "arm_tracking", "--quiet", "--set", "sim.duration=0.2", "--set",
             "video.kind='none'", "--set", "plant.payload_mass=0.8"]  # fmt: skip

@@ -106,6 +106,7 @@ def test_worker_reports_an_exception_as_its_row(tmp_path):
 # -- (a) local pool -------------------------------------------------------------------------
 
 
+@pytest.mark.slow
 def test_local_campaign_writes_the_table_summary_and_provenance(local):
     frame = pd.read_parquet(local / "runs.parquet")
     assert list(frame["run"]) == list(range(8)) and len(list((local / "runs").glob("*.json"))) == 8
@@ -151,6 +152,7 @@ def test_dask_cluster_gives_the_same_table(local, tmp_path):
     pd.testing.assert_frame_equal(deterministic(tmp_path / "d"), deterministic(local))
 
 
+@pytest.mark.slow
 def test_grid_crosses_the_runs_and_draws_the_trade_off(tmp_path):
     out = tmp_path / "grid"
     argv = ["cart_event_triggered", "--runs", "2", *SHORT, "--grid", "trigger.eps2=0.02,0.1",
@@ -211,6 +213,7 @@ def test_sigint_keeps_the_finished_runs_and_resume_runs_each_missing_one_once(tm
     pd.testing.assert_frame_equal(deterministic(out), deterministic(tmp_path / "whole"))
 
 
+@pytest.mark.slow
 def test_sigterm_stops_with_143_and_one_line(tmp_path, capsys):
     out = tmp_path / "term"
     killer = _signal_after_runs(out, signal.SIGTERM)
@@ -245,6 +248,7 @@ def test_sigterm_stops_with_143_and_one_line(tmp_path, capsys):
          "--search min:nonsense: no scalar metric 'nonsense'"),
     ],
 )  # fmt: skip
+@pytest.mark.slow
 def test_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, args, message):
     out = tmp_path / "never"
     assert run_campaign(["cart_ism_mpc", "--runs", "4", *SHORT, *args, "--out", str(out)]) == 2
@@ -254,6 +258,7 @@ def test_bad_input_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, ar
     assert not out.exists() and captured.out == ""
 
 
+@pytest.mark.slow
 def test_a_used_folder_needs_resume_and_the_same_plan(local, capsys):
     before = sorted(p.name for p in local.iterdir())
     assert run_campaign([*SMALL, "--out", str(local)]) == 2
@@ -267,6 +272,7 @@ def test_a_used_folder_needs_resume_and_the_same_plan(local, capsys):
 # -- (e) outside the design assumption: alarms, and --fail-on-violation ---------------------
 
 
+@pytest.mark.slow
 def test_monitor_alarms_reach_the_table_and_only_violations_fail(tmp_path, capsys):
     # the threshold allocation gives the far-from-origin level U_ism = 0.5 N, under the
     # plant's 1 N: with a design assuming 0.3 N the monitor must raise its alarms

@@ -8,6 +8,7 @@ from mpcism_mj import run
 TRACE_KEYS = ("t", "x", "x_nom", "u", "u_mpc", "u_ism", "sigma", "update")
 
 
+@pytest.mark.slow
 def test_paper_run_holds_constraints_and_counts_51_updates():
     _, result, m = run("cart_ism_mpc")
     assert m["status"] == "ok"
@@ -37,6 +38,7 @@ def test_constraints_hold_over_other_seeds(seed):
     assert m["mpc_fallbacks"] == 0
 
 
+@pytest.mark.slow
 def test_same_seed_gives_an_identical_trace():
     _, a, _ = run("cart_ism_mpc", ["sim.seed=5"])
     _, b, _ = run("cart_ism_mpc", ["sim.seed=5"])
@@ -46,6 +48,7 @@ def test_same_seed_gives_an_identical_trace():
     assert not np.array_equal(a.trace["x"], c.trace["x"])
 
 
+@pytest.mark.slow
 def test_friction_scenario_is_rejected_by_the_ism():
     _, _, with_ism = run("cart_ism_mpc", ["disturbance.kind='friction'"])
     _, _, without = run("cart_ism_mpc", ["disturbance.kind='friction'", "ism.enabled=false"])
@@ -64,6 +67,7 @@ def test_an_infeasible_start_falls_back_and_is_counted():
     assert m["state_violation_steps"] > 0 and m["max_state_violation"] > 0
 
 
+@pytest.mark.slow
 def test_residual_monitor_holds_on_the_paper_run_and_flags_a_slow_ism():
     # The nominal design's gamma assumes the ISM rejects w_m (only |w_u| <= 0.02 m/s
     # remains). At the physics rate that holds with margin; sampled every 10 ms the sign ISM
@@ -83,6 +87,7 @@ def test_residual_monitor_holds_on_the_paper_run_and_flags_a_slow_ism():
     assert robust["mpc_residual_worst_ratio"] < 1.0
 
 
+@pytest.mark.slow
 def test_without_ism_gamma_covers_the_matched_disturbance_and_is_not_loose():
     _, _, m = run("cart_ism_mpc", ["ism.enabled=false"])
     assert m["mpc_residual_periods_above"] == 0

@@ -53,6 +53,7 @@ def test_without_the_estimate_every_step_leaves_c_b_d_d(cart_nominal):
     np.testing.assert_allclose(s[off_reset], CB * D, rtol=1e-9)
 
 
+@pytest.mark.slow
 def test_mujoco_cart_constant_force_left_at_the_one_step_estimate_error():
     # On the MuJoCo cart the residual also holds the gap between its Euler step and the exact
     # map; the design bound is Delta_d = 2 e_int (no unmatched term, constant force). Claim:
@@ -67,6 +68,7 @@ def test_mujoco_cart_constant_force_left_at_the_one_step_estimate_error():
     assert m["residual_steps_above"] == 0
 
 
+@pytest.mark.slow
 def test_estimate_off_leaves_a_residual_at_least_100x_larger():
     stack, with_est, _ = run("cart_multirate", CONSTANT)
     _, without, m_off = run("cart_multirate", [*CONSTANT, "discrete_ism.estimate=false"])
@@ -80,6 +82,7 @@ def test_estimate_off_leaves_a_residual_at_least_100x_larger():
     assert m_off["residual_steps_above"] == 0  # and its own (larger) bound holds
 
 
+@pytest.mark.slow
 def test_discrete_ism_chatters_far_less_than_the_sign_ism_at_the_same_period():
     # Same U = ism.Umax = 1.5 N, same T_ism = 0.01 s, same seed and disturbance.
     discrete = run("cart_multirate", ["allocation.table=[]"])
@@ -102,6 +105,7 @@ def test_c_b_d_singular_is_a_config_error(cart_nominal):
         )  # C orthogonal to B_d
 
 
+@pytest.mark.slow
 def test_same_seed_same_multirate_trace_and_another_seed_another():
     _, a, _ = run("cart_multirate", ["sim.seed=4"])
     _, b, _ = run("cart_multirate", ["sim.seed=4"])

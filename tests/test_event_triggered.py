@@ -32,6 +32,7 @@ def _held(m):
     assert m["mpc_fallbacks"] == 0
 
 
+@pytest.mark.slow
 def test_periodic_mode_transmits_at_every_mpc_instant(periodic):
     _, result, m = periodic
     _held(m)
@@ -40,6 +41,7 @@ def test_periodic_mode_transmits_at_every_mpc_instant(periodic):
     np.testing.assert_array_equal(steps, np.arange(0, 20001, 400))  # t = 0, 0.2, ..., 10
 
 
+@pytest.mark.slow
 def test_periodic_mode_is_the_periodic_scheme(periodic):
     # Trigger off over an ideal network = Sec. 4's periodic MPC/ISM, sample for sample.
     _, reference, _ = run("cart_ism_mpc")
@@ -48,6 +50,7 @@ def test_periodic_mode_is_the_periodic_scheme(periodic):
         np.testing.assert_array_equal(result.trace[key], reference.trace[key])
 
 
+@pytest.mark.slow
 def test_triggered_mode_transmits_far_less_with_the_same_x_rms(periodic, triggered):
     _, _, off = periodic
     _, result, on = triggered
@@ -58,6 +61,7 @@ def test_triggered_mode_transmits_far_less_with_the_same_x_rms(periodic, trigger
     assert result.trace["update"].sum() == on["n_up"]
 
 
+@pytest.mark.slow
 def test_the_sensor_transmits_exactly_when_29_is_violated(triggered):
     _, result, _ = triggered
     tr = result.trace
@@ -122,6 +126,7 @@ def test_plan_and_auxiliary_law_hand_over_at_the_spec_instants(triggered):
         assert np.all(held == tr["u_mpc"][i])
 
 
+@pytest.mark.slow
 def test_without_disturbances_the_sensor_transmits_only_at_t0():
     for nominal_input in ("total", "mpc"):
         _, _, m = run(ET, ["disturbance.kind='none'", f"trigger.nominal_input='{nominal_input}'"])
@@ -130,6 +135,7 @@ def test_without_disturbances_the_sensor_transmits_only_at_t0():
         assert m["update_times"] == [0.0]
 
 
+@pytest.mark.slow
 def test_mpc_driven_copies_transmit_less_than_total_driven(triggered):
     # SPEC 4.4: 'mpc' copies follow what the ISM enforces; 'total' copies miss w_m.
     _, _, total = triggered
@@ -138,6 +144,7 @@ def test_mpc_driven_copies_transmit_less_than_total_driven(triggered):
     assert mpc["n_up"] < total["n_up"]
 
 
+@pytest.mark.slow
 def test_no_network_faults_same_seed_same_trace():
     _, a, ma = run(ET, ["sim.seed=4"])
     _, b, mb = run(ET, ["sim.seed=4"])
@@ -146,6 +153,7 @@ def test_no_network_faults_same_seed_same_trace():
     assert ma["update_times"] == mb["update_times"]
 
 
+@pytest.mark.slow
 def test_check_period_checks_only_on_its_grid():
     _, result, m = run(ET, ["trigger.check_period=0.01"])
     _held(m)
@@ -156,6 +164,7 @@ def test_check_period_checks_only_on_its_grid():
 
 @pytest.mark.parametrize("seed", range(5))
 @pytest.mark.parametrize("enabled", [True, False], ids=["triggered", "periodic"])
+@pytest.mark.slow
 def test_constraints_hold_under_20_percent_packet_loss(seed, enabled):
     _, _, m = run(
         ET,
@@ -197,6 +206,7 @@ def test_supervisor_fallback_shifts_only_when_calls_are_periodic(design):
     np.testing.assert_allclose(plans[False], np.repeat(aux[None, :], 3, axis=0))
 
 
+@pytest.mark.slow
 def test_without_a_terminal_set_the_sensor_transmits_before_the_plan_runs_out():
     # Found by the arm's guarantee grid: tracking (mpc.terminal = 'none') leaves the auxiliary
     # law after the horizon without a guarantee; with the trigger alone no state was sent for

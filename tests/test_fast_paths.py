@@ -96,6 +96,7 @@ def _drive_sensors(rng, fast: SmartSensor2, general: SmartSensor, steps: int) ->
 
 
 @pytest.mark.parametrize("case", range(12))
+@pytest.mark.slow
 def test_smart_sensor_2_is_the_general_sensor(case):
     """The general sensor's A_dt @ c + B_dt @ u and e @ e are the same sums of the same
     products as SmartSensor2's written-out floats, but BLAS fuses them: to ``ROUNDING``; the
@@ -137,6 +138,7 @@ def _general_twin(ism: DiscreteISM) -> DiscreteISM:
 
 @pytest.mark.parametrize("estimate", [True, False])
 @pytest.mark.parametrize("case", range(6))
+@pytest.mark.slow
 def test_discrete_ism_single_input_is_the_general_update(case, estimate):
     """The gain is C / CB on one path and LAPACK's 1 x 1 solve on the other (one rounding
     apart in some cases); C (x - x_hat) and the gain's product are sums the general path
@@ -177,6 +179,7 @@ def test_discrete_ism_single_input_is_the_general_update(case, estimate):
 
 
 @pytest.mark.parametrize("seed", [0, 11])
+@pytest.mark.slow
 def test_the_carts_fused_step_is_the_general_hooks(seed):
     """The paper's cart fuses W sin(v) and the unmatched noise into ``Plant.step``; the twin
     (the same build) runs the disturbances' hooks with their general NumPy branches (the

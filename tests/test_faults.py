@@ -94,6 +94,7 @@ def _wait_for_run(proc, seconds=120.0) -> list[str]:
     [signal.SIGTERM, pytest.param(signal.SIGHUP, marks=pytest.mark.slow),
      pytest.param(signal.SIGINT, marks=pytest.mark.slow)],
 )  # fmt: skip
+@pytest.mark.slow
 def test_a_signal_leaves_nothing_half_written_and_one_line(tmp_path, sig):
     proc = subprocess.Popen(
         [sys.executable, "-m", "mpcism_mj", "run", "cart_ism_mpc", "--out", str(tmp_path / "r"),
@@ -155,6 +156,7 @@ def test_hostile_files_are_one_line_exit_2(tmp_path, capsys, setup, message):
     assert not out.exists()
 
 
+@pytest.mark.slow
 def test_an_empty_r_is_the_identity_not_a_traceback(tmp_path):
     out = tmp_path / "r"
     assert main(["run", "cart_ism_mpc", "--out", str(out), "--quiet", "--set", "mpc.R=[]",
@@ -162,6 +164,7 @@ def test_an_empty_r_is_the_identity_not_a_traceback(tmp_path):
     assert json.loads((out / "metrics.json").read_text())["status"] == "ok"
 
 
+@pytest.mark.slow
 def test_out_dot_in_an_empty_folder_fills_it_and_keeps_it(tmp_path):
     folder = tmp_path / "here"
     folder.mkdir()

@@ -200,6 +200,7 @@ def _xfail(key: str, term: str, numbers: str):
 
 
 @pytest.mark.parametrize("key", ["cart", "two_carts", "arm"])
+@pytest.mark.slow
 def test_the_probed_step_is_mujocos_step_and_the_nominal_model(key):
     case = _case(key)
     loop = case.loop
@@ -223,6 +224,7 @@ def test_the_probed_step_is_mujocos_step_and_the_nominal_model(key):
 
 
 @pytest.mark.parametrize("key", ["cart", "two_carts", "arm", "arm_filtered"])
+@pytest.mark.slow
 def test_the_inputs_are_the_designs_own(key):
     # ism_residual evaluated on the arguments used here is the run's design, bit for bit
     case = _case(key)
@@ -450,6 +452,7 @@ def test_the_chattering_term_alone_on_the_cart_with_a_dominating_ism():
 
 
 @pytest.mark.parametrize("key", ["two_carts"])
+@pytest.mark.slow
 def test_the_chattering_term_bounds_the_simulated_worst(key):
     case = _case(key)
     found = _ism_worst(case)

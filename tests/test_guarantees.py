@@ -150,6 +150,7 @@ def plan(names, starts_per_file: int, duration: float, seed: int = 0):
     "name",
     [pytest.param(n, marks=pytest.mark.slow) if FILES[n] != "cart" else n for n in FILES],
 )  # the other plants' coarse grids run with -m slow (CI), for the default suite's time
+@pytest.mark.slow
 def test_guarantee_on_a_coarse_grid(name):
     rows = [one_run(job) for job in plan([name], starts_per_file=2, duration=2.0)]
     assert len(rows) >= 8
@@ -158,6 +159,7 @@ def test_guarantee_on_a_coarse_grid(name):
 
 @pytest.mark.parametrize("kind", ["aligned", "worst_margin"])
 @pytest.mark.parametrize("name", ["cart_multirate", "two_carts_multirate"])
+@pytest.mark.slow
 def test_the_multirate_design_refuses_what_it_cannot_guarantee(name, kind):
     with pytest.raises(ConfigError, match="no robust terminal set"):
         # the belief at the adversary's bound (the two-cart file assumes 0.3 N of W sin(v))
@@ -167,6 +169,7 @@ def test_the_multirate_design_refuses_what_it_cannot_guarantee(name, kind):
 
 
 @pytest.mark.parametrize("kind", ["aligned", "worst_margin", "paper", "friction", "constant"])
+@pytest.mark.slow
 def test_a_sign_is_refused_where_it_has_no_effect(kind):
     # the state-driven kinds ran twice with both signs, the same run each time
     with pytest.raises(ConfigError, match=rf"disturbance.sign = -1 has no effect on .*'{kind}'"):
@@ -225,6 +228,7 @@ def _gaps(A, B, period, x0s, us, points=601):
 
 
 @pytest.mark.parametrize("name", ["cart_ism_mpc", "two_carts_ism_mpc"])
+@pytest.mark.slow
 def test_the_intersample_margin_bounds_the_excursion_under_the_hold(name):
     from mpcism_mj.control.guarantees import intersample_margin
 
@@ -282,6 +286,7 @@ def test_intersample_false_keeps_the_design_at_the_sampling_instants():
     assert np.allclose(off.design.x_box(1)[1] - on.design.x_box(1)[1], on.design.x_margin)
 
 
+@pytest.mark.slow
 def test_without_the_intersample_margin_a_feasible_start_violates_between_the_samples():
     # Found by sampling the two-cart state box: the first FHOCP of the robust design without
     # the margin is feasible (every sampled prediction inside its box), yet the nominal motion

@@ -76,6 +76,7 @@ def arm():
     return build(config_mod.load("arm_tracking", ["sim.duration=0.5", "sim.progress=false"]))
 
 
+@pytest.mark.slow
 def test_reference_window_with_its_caches_is_the_original(arm):
     scheme = arm.controller.inner
     parts, mpc = scheme.parts, scheme.supervisor.mpc
@@ -166,6 +167,7 @@ def test_inverse_dynamics_in_floats_is_the_numpy_path(arm):
         np.testing.assert_array_equal(fast, general)
 
 
+@pytest.mark.slow
 def test_fused_and_hooked_plant_steps_are_the_same(arm):
     """The arm's plant with its friction and noise fused into the step, and the same plant
     (a second build, the same seed) through the hooks, with the noise in NumPy rows."""

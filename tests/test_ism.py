@@ -34,6 +34,7 @@ def test_sign_law_opposes_sigma(cart_nominal):
     assert ism.update(X0 - np.array([0.0, 0.01]), np.zeros(1))[0] == 1.0
 
 
+@pytest.mark.slow
 def test_ism_keeps_the_plant_on_the_nominal_trajectory():
     _, _, with_ism = run("cart_ism_mpc", ["sim.seed=3"])
     _, _, without = run("cart_ism_mpc", ["sim.seed=3", "ism.enabled=false"])
@@ -42,6 +43,7 @@ def test_ism_keeps_the_plant_on_the_nominal_trajectory():
 
 
 @pytest.mark.parametrize("variant", ["boundary", "filtered"])
+@pytest.mark.slow
 def test_smooth_variants_still_reject_the_matched_disturbance(variant):
     _, _, base = run("cart_ism_mpc", ["ism.enabled=false"])
     _, _, smooth = run("cart_ism_mpc", [f"ism.variant='{variant}'"])
@@ -49,6 +51,7 @@ def test_smooth_variants_still_reject_the_matched_disturbance(variant):
     assert smooth["max_state_violation"] == 0.0
 
 
+@pytest.mark.slow
 def test_a_negative_g_b_is_handled_by_the_sign_of_the_law():
     # G = -[1, 1]: G B = -1. The law acts on (G B)^-1 Sigma, so it must still reject w_m.
     _, _, base = run("cart_ism_mpc", ["ism.enabled=false"])

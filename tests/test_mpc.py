@@ -179,6 +179,7 @@ def test_the_monitor_checks_a_box_bound_per_component():
 @pytest.mark.parametrize(
     "extra", [[], ["mpc.intersample=false"], ["mpc.design='nominal'"], ["mpc.tighten=false"]]
 )
+@pytest.mark.slow
 def test_a_non_finite_start_is_refused_before_the_solver(extra, capfd):
     # With the intersample box (the default) NaN passed the x0 check (it compares false) and
     # without it nothing checked x0: CasADi then refused the ill-posed bounds, after printing

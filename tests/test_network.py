@@ -73,6 +73,7 @@ def test_the_network_stream_leaves_the_plants_disturbances_alone():
     np.testing.assert_array_equal(noise[0], noise[1])
 
 
+@pytest.mark.slow
 def test_delayed_plan_is_entered_at_the_element_that_covers_its_arrival():
     # 10 ms + 15 ms: every plan reaches the actuator 50 steps after its state was measured.
     stack, result, m = run(ET, ["network.state_delay=0.01", "network.plan_delay=0.015"])
@@ -96,6 +97,7 @@ def test_delayed_plan_is_entered_at_the_element_that_covers_its_arrival():
     assert np.all(tr["trigger_error"][flight] <= tr["threshold"][flight])
 
 
+@pytest.mark.slow
 def test_all_plans_lost_the_actuator_stays_on_the_auxiliary_law_and_the_sensor_retries():
     _, result, m = run(ET, ["network.plan_loss=1.0", "network.plan_delay=0.005"])
     tr = result.trace
@@ -111,6 +113,7 @@ def test_all_plans_lost_the_actuator_stays_on_the_auxiliary_law_and_the_sensor_r
     assert m["max_state_violation"] == 0.0
 
 
+@pytest.mark.slow
 def test_periodic_mode_skips_an_instant_while_a_state_is_in_flight():
     # Round trip 0.3 s > T = 0.2 s: every other MPC instant finds a packet in flight.
     _, _, m = run(ET, ["trigger.enabled=false", "network.state_delay=0.1",
@@ -120,6 +123,7 @@ def test_periodic_mode_skips_an_instant_while_a_state_is_in_flight():
     assert m["sensor_timeouts"] == 0
 
 
+@pytest.mark.slow
 def test_random_network_is_reproducible_from_the_seed():
     faults = ["network.state_loss=0.3", "network.plan_loss=0.3", "network.delay='uniform'",
               "network.state_delay_max=0.02", "network.plan_delay_max=0.02",

@@ -133,6 +133,7 @@ def _window(stack, t0: float):
     return stack.controller.reference_window(t0)
 
 
+@pytest.mark.slow
 def test_the_solution_keeps_its_bounds_and_its_dynamics(nmpc_ism, mpc):
     """From x(0) towards a target the torque box cannot reach in one horizon (the elbow
     asked to move 1 rad in 0.2 s): the plan is on the torque bound and inside it, every
@@ -165,6 +166,7 @@ def test_the_solution_keeps_its_bounds_and_its_dynamics(nmpc_ism, mpc):
     assert X.shape == (N + 1, n)
 
 
+@pytest.mark.slow
 def test_a_warm_start_from_the_shifted_solution_takes_fewer_iterations(nmpc_ism, mpc):
     """The second solve of the run (x(T) as the plant reached it, the window at T): from the
     first solution shifted by one period (and its multipliers) against the same problem

@@ -134,12 +134,14 @@ def cart_figures():
         plt.close(fig)
 
 
+@pytest.mark.slow
 def test_all_figures_writes_exactly_the_expected_files(written):
     paths, folder, expected = written
     assert {p.name for p in paths} == expected
     assert {p.name for p in folder.iterdir()} == expected
 
 
+@pytest.mark.slow
 def test_written_files_are_nontrivial_pngs(written):
     paths, _, _ = written
     for p in paths:
@@ -148,6 +150,7 @@ def test_written_files_are_nontrivial_pngs(written):
 
 
 @pytest.mark.parametrize(("name", "rows"), [("multirate_4x2", 1), ("cart_ism", 2)])
+@pytest.mark.slow
 def test_short_traces_do_not_crash(name, rows, tmp_path):
     trace, info, expected = case(name, rows)
     paths = plots.all_figures(trace, info, tmp_path)
@@ -156,6 +159,7 @@ def test_short_traces_do_not_crash(name, rows, tmp_path):
 
 
 @pytest.mark.parametrize("rows", [1, 2])
+@pytest.mark.slow
 def test_short_event_triggered_trace_does_not_crash(rows, tmp_path):
     """A trigger error of 0 everywhere leaves no positive sample for the log axis."""
     trace, info, _ = case("event_6x3_ref_no_ism", rows)
@@ -170,6 +174,7 @@ def test_no_ism_and_no_update_fields_give_no_figure(tmp_path):
     assert not list(tmp_path.iterdir())
 
 
+@pytest.mark.slow
 def test_states_figure_panels_units_title(cart_figures):
     figs, info = cart_figures
     fig = figs["_states_figure"]
@@ -182,6 +187,7 @@ def test_states_figure_panels_units_title(cart_figures):
 
 
 @pytest.mark.parametrize("builder", BUILDERS)
+@pytest.mark.slow
 def test_one_figure_legend_outside_every_data_area(cart_figures, builder):
     figs, info = cart_figures
     fig = figs[builder]
@@ -197,6 +203,7 @@ def test_one_figure_legend_outside_every_data_area(cart_figures, builder):
 
 
 @pytest.mark.parametrize("name", ["multirate_4x2", "event_6x3_ref_no_ism", "plain_8x4"])
+@pytest.mark.slow
 def test_panel_counts_follow_n_and_m(name):
     trace, info, _ = case(name, 50)
     n, m = trace["x"].shape[1], trace["u"].shape[1]

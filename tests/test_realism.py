@@ -98,6 +98,7 @@ def test_a_stage_that_changes_nothing_gives_the_ideal_trace_bit_for_bit():
 @pytest.mark.parametrize(
     ("name", "overrides"), [("cart_ism_mpc", ["ism.variant='boundary'"]), ("cart_multirate", [])]
 )
+@pytest.mark.slow
 def test_noise_raises_the_chattering_of_the_isms_that_are_continuous_in_sigma(name, overrides):
     # the boundary layer's linear part and the discrete ISM's d_hat pass the noise on
     ov = [SHORT, *overrides]
@@ -109,6 +110,7 @@ def test_noise_raises_the_chattering_of_the_isms_that_are_continuous_in_sigma(na
     ("variant", "low", "high"),
     [("boundary", 50.0, np.inf), ("filtered", 0.8, 1.2), ("sign", 0.0, 1.0)],
 )
+@pytest.mark.slow
 def test_in_sliding_mode_noise_raises_the_chattering_of_the_boundary_layer_only(variant, low, high):
     # near the origin, in sliding mode: the sampled sign law already alternates nearly every
     # step (noise makes its sign random: fewer switches), the filtered one is set by its filter
@@ -156,6 +158,7 @@ def test_the_controller_is_given_the_measured_state():
     assert not np.array_equal(seen, result.trace["x"])
 
 
+@pytest.mark.slow
 def test_on_the_arm_the_inverse_dynamics_of_the_trace_are_at_the_measured_state():
     _, result, _ = quiet("arm_tracking", ["sim.duration=0.1", "sensing.noise=0.001"])
     tr = result.trace
@@ -315,6 +318,7 @@ TRUTH = [
 
 
 @pytest.mark.parametrize("name", ["cart_ism_mpc", "arm_multirate"])
+@pytest.mark.slow
 def test_sensing_and_actuation_keys_leave_the_design_bit_identical(name):
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
@@ -337,6 +341,7 @@ def test_sensing_and_actuation_keys_leave_the_design_bit_identical(name):
         ([], ["assume.noise=0.001"], True),
     ],
 )
+@pytest.mark.slow
 def test_the_report_holds_the_sensors_error_bound_against_assume_noise(truth, assume, inside):
     _, _, m = quiet("cart_ism_mpc", [SHORT, *truth, *assume])
     row = m["assumption_report"]["noise"]
@@ -355,6 +360,7 @@ def test_the_report_holds_the_sensors_error_bound_against_assume_noise(truth, as
         (["actuation.lag=0.001"], 0.0009, False),
     ],
 )
+@pytest.mark.slow
 def test_the_report_holds_the_total_delay_against_assume_delay(truth, delay, inside):
     _, _, m = quiet("cart_ism_mpc", [SHORT, *truth, f"assume.delay={delay}"])
     row = m["assumption_report"]["delay"]

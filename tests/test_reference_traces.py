@@ -25,7 +25,17 @@ REFERENCE = Path(__file__).parent / "data" / "reference"
 INDEX = json.loads((REFERENCE / "versions.json").read_text())["references"]
 
 
-@pytest.fixture(scope="module", params=sorted(INDEX))
+# The cart's references stay in the default suite (about 3 s, the newest-releases CI step sees
+# them under the cross-version rule); the arms' and the two carts' are ``-m slow``.
+PARAMS = [
+    key
+    if key.removeprefix("shipped/").startswith("cart")
+    else pytest.param(key, marks=pytest.mark.slow)
+    for key in sorted(INDEX)
+]
+
+
+@pytest.fixture(scope="module", params=PARAMS)
 def pair(request):
     key = request.param
     entry = INDEX[key]

@@ -14,10 +14,10 @@ import pytest
 from mpcism_mj.resources import shipped_names
 from mpcism_mj.running import campaign
 
-# The 7-joint arm's builds sample its joint box (seconds each): its campaign is ``-m slow``, as
-# tests/test_panda.py's 10 seeds are.
+# The default suite keeps the main job's campaign (about 4 s); every other file's is ``-m slow``
+# (CI runs them all), the 7-joint arm's among them (its builds sample the joint box).
 FILES = [
-    pytest.param(name, marks=pytest.mark.slow) if name.startswith("panda") else name
+    name if name == "cart_ism_mpc" else pytest.param(name, marks=pytest.mark.slow)
     for name in shipped_names("controllers", ".toml")
 ]
 # Each file's scenario, 10 seeds, 1 s (the transient from x(0) is where the constraints are
@@ -50,6 +50,7 @@ def test_every_shipped_file_holds_its_constraints_over_a_seeded_campaign(tmp_pat
         assert (frame["torque_saturation_steps"] == 0).all()
 
 
+@pytest.mark.slow
 def test_a_disturbance_beyond_the_design_bound_is_reported_not_hidden(tmp_path):
     # cart_ism_mpc designed for W_m = 1 N (gamma counts it) facing a constant 1.5 N: the
     # monitor must flag periods whose residual exceeds the gamma they were tightened with.

@@ -26,6 +26,7 @@ def test_reproduce_table1_writes_both_runs_the_table_and_the_figures(tmp_path, c
             assert (out / row / figure).stat().st_size > 10_000
 
 
+@pytest.mark.slow
 def test_no_input_can_beat_the_x_rms_lower_bound(cart_nominal):
     # int (x1^2 + x1'^2) dt >= x1(0)^2 for x1' = x2: the bound sits near sqrt(2.2^2 / 10).
     bound = min_x_rms(cart_nominal.A, cart_nominal.B0, [-2.2, 1.7], 2.0, 10.0, 0.01)

@@ -22,6 +22,7 @@ def test_a_stack_runs_once():
         simulate(stack)
 
 
+@pytest.mark.slow
 def test_a_run_shorter_than_the_plot_window_still_writes_its_figures(tmp_path):
     out = tmp_path / "short"
     assert (
@@ -32,6 +33,7 @@ def test_a_run_shorter_than_the_plot_window_still_writes_its_figures(tmp_path):
 
 
 @pytest.mark.parametrize("scheme_file", ["cart_ism_mpc", "cart_multirate"])
+@pytest.mark.slow
 def test_no_tightening_wins_over_an_explicit_gamma_in_every_scheme(scheme_file):
     overrides = ["sim.duration=0.2", "mpc.tighten=false", "mpc.gamma=0.05"]
     _, _, m = run(scheme_file, overrides)
@@ -112,6 +114,7 @@ def test_reproduce_with_a_sweep_that_fails_late_writes_nothing(tmp_path, capsys)
     assert list(tmp_path.iterdir()) == []
 
 
+@pytest.mark.slow
 def test_a_path_model_is_saved_absolute_in_the_resolved_config(tmp_path):
     from tests.conftest import CART
 

@@ -194,6 +194,7 @@ def test_the_rpi_set_is_invariant_on_the_cart_by_its_facets(cart):
         assert (image.reshape(-1, 2) @ h.equations[:, :2].T + h.equations[:, 2]).max() > 1e-7
 
 
+@pytest.mark.slow
 def test_the_rpi_set_is_invariant_on_the_two_carts_by_lp(two):
     _, tube = two
     F = tube.rpi
@@ -316,6 +317,7 @@ def _lp_feasible(d, x0):
     return res.status == 0
 
 
+@pytest.mark.slow
 def test_the_region_of_attraction_is_the_lp_feasible_set(cart):
     stack, tube = cart
     grid = state_grid(stack.x_bounds, 11)
@@ -329,6 +331,7 @@ def test_the_region_of_attraction_is_the_lp_feasible_set(cart):
     assert free.fraction > region.feasible[::3].mean()
 
 
+@pytest.mark.slow
 def test_the_region_of_attraction_applies_to_the_ism_scheme_and_leaves_its_run_alone():
     from mpcism_mj.control.mpc import LinearMPC
     from mpcism_mj.running.loop import simulate
@@ -438,6 +441,7 @@ SIGNED = ("constant_sign", "switching")  # the kinds that read disturbance.sign
 
 
 @pytest.mark.parametrize("kind", KINDS)
+@pytest.mark.slow
 def test_the_tube_holds_on_the_cart_under_each_adversary(kind):
     x0 = feasible_starts("cart", kind, 1, seed=3)[0]
     signs = (1, -1) if kind in SIGNED else (1,)  # the other kinds choose their own directions
@@ -446,11 +450,13 @@ def test_the_tube_holds_on_the_cart_under_each_adversary(kind):
     assert max(r["tube_error_worst_ratio"] for r in rows) > 0.3  # the error does move in F
 
 
+@pytest.mark.slow
 def test_the_tube_holds_on_the_two_carts():
     x0 = feasible_starts("two", "worst_margin", 1, seed=3)[0]
     check([one_run("two", "worst_margin", 1, x0, 1.0)])
 
 
+@pytest.mark.slow
 def test_the_tube_runs_on_the_arm_tracking_its_reference():
     row = one_run("arm", "constant_sign", 1, None, 1.0)
     check([row])

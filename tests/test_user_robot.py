@@ -111,6 +111,7 @@ def torque_run(path, *extra: str):
     [(POSITION, 'integrator="Euler"'), (GENERAL, 'integrator="implicit"')],
     ids=["position-euler", "general-implicit"],
 )
+@pytest.mark.slow
 def test_menagerie_servos_run_as_torque_motors_and_the_file_is_untouched(
     tmp_path, actuators, option
 ):
@@ -235,6 +236,7 @@ def test_pinocchio_reads_no_actuator_so_the_file_gives_the_converted_models_dyna
 # the payload at a named site
 
 
+@pytest.mark.slow
 def test_the_payload_rides_on_the_named_site(tmp_path):
     path = write(tmp_path, arm_xml())
     at_tip = build(
@@ -307,6 +309,7 @@ def test_a_mesh_body_without_an_inertial_is_refused_naming_it(tmp_path):
 
 
 @pytest.mark.parametrize("integrator", ["implicit", "implicitfast"])
+@pytest.mark.slow
 def test_the_implicit_integrators_run_and_keep_the_limits(tmp_path, integrator):
     path = write(tmp_path, arm_xml(option=f'integrator="{integrator}"'))
     stack, _, m = torque_run(path)
@@ -348,6 +351,7 @@ TWO_CHAINS = """<mujoco model="two_chains">
 """
 
 
+@pytest.mark.slow
 def test_several_chains_on_the_world_body(tmp_path):
     """Pinocchio's parser reads the first chain of the world only: it is given the chains
     under one fixed body; the joints, their order and the dynamics are MuJoCo's."""
@@ -381,6 +385,7 @@ def test_several_chains_on_the_world_body(tmp_path):
     assert m["status"] == "ok" and stack.info.nv == 3
 
 
+@pytest.mark.slow
 def test_a_joint_without_a_range_takes_its_bound_from_the_file(tmp_path):
     text = arm_xml().replace('range="-2.2 2.2" armature="0.3"', 'armature="0.3"')
     path = write(tmp_path, text)
@@ -562,6 +567,7 @@ def test_a_root_joint_along_gravity_is_sampled_once():
     assert not invariant_joints(load_mujoco(model_path("planar_arm"))).any()
 
 
+@pytest.mark.slow
 def test_the_separable_mpc_finds_the_single_qps_minimiser():
     """Seven decoupled double integrators (the Panda behind the inverse dynamics), tracking
     windows at random states: the seven QPs' plan is the one QP's, to solver tolerance."""

@@ -28,6 +28,7 @@ def test_the_two_input_plant_holds_its_constraints_under_every_scheme(name, seed
     assert np.all(np.abs(tr["u_mpc"]).max(axis=0) > 0.05)
 
 
+@pytest.mark.slow
 def test_the_two_input_ism_rejects_friction_on_both_channels():
     # Without the ISM the robust design has no terminal set for this friction bound (the
     # whole 0.2 N is left to the MPC), so both runs use the nominal design here.
@@ -48,6 +49,7 @@ def test_a_singular_g_b_is_refused_naming_ism_g():
         build(load_config("two_carts_ism_mpc", ["ism.G=[0.0, 0.0, 1.0, 1.0]"]))
 
 
+@pytest.mark.slow
 def test_input_bounds_come_from_the_mjcf_and_may_only_be_tightened():
     stack = build(load_config("two_carts_ism_mpc", ["sim.duration=0.2"]))
     np.testing.assert_array_equal(stack.u_bounds, [[-3.0, 3.0], [-2.0, 2.0]])  # ctrlrange
@@ -85,6 +87,7 @@ def test_an_x0_outside_the_bounds_is_refused_unless_allowed(tmp_path, capsys):
     assert build(cfg).x0[0] == 3.5
 
 
+@pytest.mark.slow
 def test_a_violating_run_says_so_and_fails_only_when_asked(tmp_path, capsys):
     # From x0 = [2.9, 2.9] no input keeps x1 <= 3 (the MPC is infeasible and falls back).
     args = ["run", "cart_ism_mpc", "--quiet", "--set", "sim.x0=[2.9, 2.9]",
@@ -114,6 +117,7 @@ def test_zero_reference_tracking_metrics_are_the_state_norms():
     assert "x_ref" not in result.trace
 
 
+@pytest.mark.slow
 def test_the_mpc_tracks_a_setpoint_against_the_spring():
     _, result, m = run(
         "cart_ism_mpc",
@@ -129,6 +133,7 @@ def test_the_mpc_tracks_a_setpoint_against_the_spring():
     assert np.median(tr["u_mpc"][tail, 0]) == pytest.approx(0.33, abs=0.002)
 
 
+@pytest.mark.slow
 def test_the_mpc_tracks_a_sinusoid_with_the_constraints_held():
     ref = ["reference.kind='sinusoid'", "reference.amplitude=[0.3]", "reference.frequency=[0.2]",
            "mpc.terminal='none'", "sim.x0=[0.0, 0.0]"]  # fmt: skip
@@ -147,6 +152,7 @@ def test_a_reference_with_a_terminal_set_around_the_origin_is_refused():
         build(load_config("cart_ism_mpc", ["reference.kind='setpoint'", "reference.value=[1.0]"]))
 
 
+@pytest.mark.slow
 def test_per_channel_disturbance_values_are_checked():
     with pytest.raises(ConfigError, match=r"disturbance\.frictionloss must have 1 or 2 entries"):
         build(load_config("two_carts_ism_mpc", ["disturbance.frictionloss=[0.1, 0.2, 0.3]"]))
@@ -173,6 +179,7 @@ def test_the_loop_imports_no_scheme_module():
     assert "mpcism_mj.running.stack" in imported
 
 
+@pytest.mark.slow
 def test_no_progress_bar_when_stderr_is_not_a_terminal(tmp_path, capsys):
     assert main(["run", "cart_ism_mpc", "--out", str(tmp_path / "r"), "--set",
                  "sim.duration=1.0"]) == 0  # fmt: skip
