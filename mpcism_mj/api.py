@@ -49,8 +49,7 @@ def load_config(
     else:
         return config_mod.load(str(config), overrides, scheme=scheme)
     if scheme is not None:
-        raw = {k: v for k, v in raw.items() if config_mod.SCHEME_SECTIONS.get(k, scheme) == scheme}
-        raw["scheme"] = scheme
+        raw = config_mod.for_scheme(raw, scheme)
     raw = config_mod.apply_overrides(raw, overrides)
     return config_mod.from_dict(raw, name=name, source=source)
 

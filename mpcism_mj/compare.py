@@ -54,8 +54,9 @@ VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("discrete ISM, allocation", "multirate", ()),
 )
 
-# Manipulator stacks. The multirate and event-triggered rows take the file's own
-# [discrete_ism] / [allocation] / [trigger] sections if it has them, else these settings
+# Manipulator stacks. The multirate and event-triggered rows take the file's own settings
+# if it has a section the scheme declared ([discrete_ism], [allocation]; [trigger],
+# [network]: ``config.sections_of``), else these settings
 # (those of controllers/arm_multirate.toml and arm_event_triggered.toml, with U_ism =
 # ism.Umax per joint: an allocation table is per joint count).
 # The multirate design's gamma on the arm is stated, as in arm_multirate.toml: its derived
@@ -75,7 +76,6 @@ ARM_VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("NMPC/ISM", "nmpc", ("inner_loop.kind='none'",)),
 )
 TORQUE_WINDOW_S = 0.02  # [s] moving mean of the torques in the manipulator's figure
-_OWN_SECTIONS = {"multirate": ("discrete_ism", "allocation"), "event_triggered": ("trigger",)}
 
 COLUMNS = (
     ("x_rms", "x_RMS", "{:.4f}"),
@@ -144,7 +144,7 @@ def variants_for(
     raw = config_mod.read_toml(controller_path(name_or_path))
     out = []
     for label, scheme, extra in ARM_VARIANTS:
-        if any(section in raw for section in _OWN_SECTIONS.get(scheme, ())):
+        if any(section in raw for section in config_mod.sections_of(scheme)):
             extra = ()  # the file's own settings for this scheme
         out.append((label, scheme, extra))
     return tuple(out)

@@ -50,7 +50,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpcism_mj.config import Config
+from mpcism_mj.config import Config, NetworkConfig, TriggerConfig
 from mpcism_mj.control.base import Controller, MPCSupervisor
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.control.monitor import PeriodMonitor
@@ -618,7 +618,7 @@ class EventTriggeredController(Controller):
         return self.supervisor.solve_us
 
 
-@SCHEMES.add("event_triggered")
+@SCHEMES.add("event_triggered", sections={"trigger": TriggerConfig, "network": NetworkConfig})
 def build_event_triggered(config: Config, parts: Parts) -> EventTriggeredController:
     """Sec. 6 from the ``[trigger]`` and ``[network]`` sections.
 

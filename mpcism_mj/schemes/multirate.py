@@ -14,7 +14,7 @@ import math
 
 import numpy as np
 
-from mpcism_mj.config import Config
+from mpcism_mj.config import AllocationConfig, Config, DiscreteISMConfig
 from mpcism_mj.control.allocation import (
     AllocatedMPC,
     AllocationLevel,
@@ -281,7 +281,9 @@ def _levels(
     return [(0.0, cap)], "ism.Umax"
 
 
-@SCHEMES.add("multirate")
+@SCHEMES.add(
+    "multirate", sections={"discrete_ism": DiscreteISMConfig, "allocation": AllocationConfig}
+)
 def build_multirate(config: Config, parts: Parts) -> MultirateController:
     """Sec. 5: multirate MPC + bounded discrete ISM with dynamic allocation."""
     nominal, schedule = parts.nominal, parts.schedule

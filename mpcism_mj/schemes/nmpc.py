@@ -35,7 +35,7 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
-from mpcism_mj.config import Config, InnerLoopConfig
+from mpcism_mj.config import Config, InnerLoopConfig, NMPCConfig
 from mpcism_mj.control.base import Controller
 from mpcism_mj.control.inner_loop import check_actuators
 from mpcism_mj.control.ism import ContinuousISM
@@ -268,7 +268,7 @@ def torque_split(
     return np.column_stack([lo, hi])
 
 
-@SCHEMES.add("nmpc", drives_torques=True)
+@SCHEMES.add("nmpc", drives_torques=True, sections={"nmpc": NMPCConfig})
 def build_nmpc(config: Config, parts: Parts) -> NMPCController:
     """The nonlinear MPC on the nominal dynamics, the continuous ISM below it if enabled."""
     nominal = parts.nominal

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpcism_mj.config import Config
+from mpcism_mj.config import Config, TubeConfig
 from mpcism_mj.control.base import (
     Controller,
     MPCSupervisor,
@@ -159,7 +159,7 @@ def one_period_disturbance(parts: Parts, period: float) -> np.ndarray:
     )
 
 
-@SCHEMES.add("tube_mpc")
+@SCHEMES.add("tube_mpc", sections={"tube": TubeConfig})
 def build_tube_mpc(config: Config, parts: Parts) -> TubeController:
     """Tube MPC (docs/tube.md): [mpc] for the nominal FHOCP, [tube] for the error's set."""
     if config.mpc.gamma >= 0:
