@@ -61,6 +61,16 @@ class Registry(Generic[T]):
         self.get(name)
         return dict(self._traits.get(name, {}))
 
+    def declared(self, trait: str) -> dict[str, Any]:
+        """Name -> the value of ``trait``, for the entries that declared it, in the order
+        they registered (a later registration's conflict is then the later one's)."""
+        load_plugins()
+        return {
+            name: self._traits[name][trait]
+            for name in self._entries
+            if trait in self._traits.get(name, {})
+        }
+
     def get(self, name: str) -> T:
         """The entry ``name``; a ConfigError listing the registered names if there is none."""
         load_plugins()

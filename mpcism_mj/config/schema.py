@@ -164,9 +164,18 @@ def declared_sections() -> dict[str, Declared]:
     first in their order. A section is read by one scheme only; every field of its class has
     a default (a file that does not give the section runs with them). A registration that
     breaks these raises ValueError here, at the first configuration loaded after it."""
+    declared = SCHEMES.declared("sections")
+    for scheme, sections in declared.items():
+        if not isinstance(sections, dict):
+            raise ValueError(f"scheme '{scheme}': sections must be a dict, got {sections!r:.60}")
+    return dict(_checked(tuple((s, tuple(sections.items())) for s, sections in declared.items())))
+
+
+@functools.lru_cache(maxsize=16)  # a campaign loads every run's configuration
+def _checked(declared: tuple[tuple[str, tuple[tuple[str, Any], ...]], ...]) -> dict[str, Declared]:
     found: dict[str, Declared] = {}
-    for scheme in SCHEMES.names():
-        for section, cls in SCHEMES.traits(scheme).get("sections", {}).items():
+    for scheme, sections in declared:
+        for section, cls in sections:
             if section in found:
                 raise ValueError(
                     f"scheme '{scheme}' declares section [{section}], which scheme "
