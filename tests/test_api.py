@@ -203,7 +203,9 @@ def run_docs(folder: Path) -> list[tuple[str, str | None, str]]:
         for k, (code, expected) in enumerate(docs_blocks(DOCS.read_text())):
             printed = io.StringIO()
             with contextlib.redirect_stdout(printed):
-                exec(compile(code, f"docs/api.md python block {k + 1}", "exec"), namespace)
+                # as a script of its own: not under this file's ``from __future__`` imports
+                block = compile(code, f"docs/api.md python block {k + 1}", "exec", dont_inherit=True)
+                exec(block, namespace)
             done.append((code, expected, printed.getvalue()))
     finally:
         os.chdir(previous)
