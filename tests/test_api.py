@@ -204,7 +204,8 @@ def run_docs(folder: Path) -> list[tuple[str, str | None, str]]:
             printed = io.StringIO()
             with contextlib.redirect_stdout(printed):
                 # as a script of its own: not under this file's ``from __future__`` imports
-                block = compile(code, f"docs/api.md python block {k + 1}", "exec", dont_inherit=True)
+                name = f"docs/api.md python block {k + 1}"
+                block = compile(code, name, "exec", dont_inherit=True)
                 exec(block, namespace)
             done.append((code, expected, printed.getvalue()))
     finally:

@@ -10,8 +10,8 @@ when the file runs under another scheme. The shipped registrations are found thr
 from __future__ import annotations
 
 import ast
-import re
 import dataclasses
+import re
 import subprocess
 import sys
 from dataclasses import dataclass
