@@ -109,7 +109,7 @@ def _parser() -> argparse.ArgumentParser:
     rep.add_argument(
         "--sweeps", action="store_true", help="also seeds, ISM period and network sweeps"
     )
-    from mpcism_mj.running import campaign
+    from mpcism_mj.campaign import cli as campaign
 
     campaign.add_parser(sub)
     return parser
@@ -230,10 +230,14 @@ def main(argv: list[str] | None = None) -> int:
             previous[sig] = signal.signal(sig, _on_signal)
     try:
         args = _parser().parse_args(argv)
-        from mpcism_mj.running import campaign
+        from mpcism_mj.campaign import cli as campaign
 
-        handlers = {"compare": _compare, "reproduce": _reproduce, "run": _run,
-                    "campaign": campaign.main}  # fmt: skip
+        handlers = {
+            "compare": _compare,
+            "reproduce": _reproduce,
+            "run": _run,
+            "campaign": campaign.main,
+        }
         return handlers[args.command](args)
     except ConfigError as exc:
         print(f"mpcism-mj: error: {exc}", file=sys.stderr)

@@ -18,10 +18,10 @@ import pandas as pd
 import pytest
 
 import mpcism_mj
-from mpcism_mj.running import campaign
-from mpcism_mj.running.campaign_plan import Base, Spec, make_plan
-from mpcism_mj.running.campaign_report import is_timing
-from mpcism_mj.running.campaign_worker import run_one
+from mpcism_mj.campaign import cli as campaign
+from mpcism_mj.campaign.plan import Base, Spec, make_plan
+from mpcism_mj.campaign.report import is_timing
+from mpcism_mj.campaign.worker import run_one
 
 SHORT = ["--set", "sim.duration=0.5"]
 X0 = ["--vary", "sim.x0[0]=uniform(-2.2,-1.8)"]

@@ -22,17 +22,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from mpcism_mj.campaign import cli as campaign
+from mpcism_mj.campaign import figures as campaign_figures
+from mpcism_mj.campaign import plan as campaign_plan
+from mpcism_mj.campaign import preflight as campaign_preflight
+from mpcism_mj.campaign import report as campaign_report
+from mpcism_mj.campaign import worker as campaign_worker
+from mpcism_mj.campaign.report import is_timing
 from mpcism_mj.cli import main
 from mpcism_mj.resources import controller_path, model_path
-from mpcism_mj.running import (
-    campaign,
-    campaign_plan,
-    campaign_report,
-    campaign_worker,
-    provenance,
-    results,
-)
-from mpcism_mj.running.campaign_report import is_timing
+from mpcism_mj.running import provenance, results
 
 SHORT = ["--set", "sim.duration=0.2"]
 X0 = ["--vary", "sim.x0[0]=uniform(-2.2,-1.8)"]
@@ -154,9 +153,13 @@ def test_a_signal_before_the_first_run_stops_at_once(tmp_path, capsys, monkeypat
 
     started = threading.Event()
     if stage == "planning":
-        monkeypatch.setattr(campaign, "make_plan", flagging(started, campaign.make_plan))
+        monkeypatch.setattr(
+            campaign_preflight, "make_plan", flagging(started, campaign_preflight.make_plan)
+        )
     elif stage == "validation":
-        monkeypatch.setattr(campaign, "resolve", flagging(started, campaign.resolve))
+        monkeypatch.setattr(
+            campaign_preflight, "resolve", flagging(started, campaign_preflight.resolve)
+        )
     else:  # a build that takes long (a CasADi code generation, say)
         monkeypatch.setattr(build, "build", flagging(started, lambda cfg: time.sleep(30)))
     sender = Sender(started, sig, delay=0.1)
@@ -198,7 +201,7 @@ def test_a_signal_before_the_first_run_stops_at_once(tmp_path, capsys, monkeypat
     ],
 )
 def test_a_bad_scheduler_address_is_one_line(tmp_path, capsys, monkeypatch, args, message):
-    monkeypatch.setattr(campaign, "make_plan", None)  # refused before any planning
+    monkeypatch.setattr(campaign_preflight, "make_plan", None)  # refused before any planning
     line = one_line(capsys, ["cart_ism_mpc", "--runs", "2", *args, "--out", str(tmp_path / "c")], 2)
     assert message in line
     if "scheme" in message or "expected" in message:
@@ -479,9 +482,9 @@ def test_the_report_draws_and_lists_diverged_runs_whatever_their_values(tmp_path
             "max_state_violation": [0.0, 0.0, 1e17, 0.0, math.nan],
         }
     )
-    assert campaign_report.histograms(frame, tmp_path, "cart", ["m"]) == ["histograms.png"]
+    assert campaign_figures.histograms(frame, tmp_path, "cart", ["m"]) == ["histograms.png"]
     pair = ("x_rms", "min_state_margin")
-    assert campaign_report.tradeoff(frame, tmp_path, "cart", ["g"], pair, ["m"]) == "tradeoff.png"
+    assert campaign_figures.tradeoff(frame, tmp_path, "cart", ["g"], pair, ["m"]) == "tradeoff.png"
     text = campaign_report.summary(
         frame,
         title="cart",
@@ -537,14 +540,14 @@ def test_the_summary_splits_the_runs_by_the_assumption_and_lists_each_kind_of_vi
 
 
 def test_an_axis_shows_the_bulk_and_says_what_it_left_at_the_edge():
-    axis = campaign_report.AxisRange.of(np.array([0.6, 0.5, -1e17, 0.7, 0.55, math.nan]))
+    axis = campaign_figures.AxisRange.of(np.array([0.6, 0.5, -1e17, 0.7, 0.55, math.nan]))
     assert (axis.lo, axis.hi) == (0.5, 0.7) and axis.outside == 1 and axis.dropped == 1
     assert axis.note == "1 run outside [0.5, 0.7] drawn at the edge; 1 non-finite not drawn"
     assert list(axis.clip(np.array([-1e17, 0.6, math.inf]))) == [0.5, 0.6]
-    tight = campaign_report.AxisRange.of(np.array([-1e17, np.nextafter(-1e17, 0)]))
+    tight = campaign_figures.AxisRange.of(np.array([-1e17, np.nextafter(-1e17, 0)]))
     edges = np.linspace(tight.lo, tight.hi, 6)
     assert np.all(np.diff(edges) > 0) and tight.lo < -1e17 < tight.hi and tight.note == ""
-    assert campaign_report.AxisRange.of(np.array([math.nan, math.inf])) is None
+    assert campaign_figures.AxisRange.of(np.array([math.nan, math.inf])) is None
 
 
 # -- D10, D11: the campaign folder and the disk ------------------------------------------------
@@ -552,7 +555,7 @@ def test_an_axis_shows_the_bulk_and_says_what_it_left_at_the_edge():
 
 @pytest.mark.parametrize("kind", ["under_file", "too_long", "proc"])
 def test_an_unusable_out_is_refused_before_planning(tmp_path, capsys, monkeypatch, kind):
-    monkeypatch.setattr(campaign, "make_plan", None)  # checked before the plan is made
+    monkeypatch.setattr(campaign_preflight, "make_plan", None)  # checked before the plan is made
     (tmp_path / "file").write_text("x")
     out = {
         "under_file": tmp_path / "file" / "c",
@@ -692,12 +695,12 @@ def test_a_signal_during_the_report_stops_and_resume_writes_it(tmp_path, capsys,
         os.kill(os.getpid(), signal.SIGINT)
         time.sleep(30)  # a report that takes long: the signal must cut it short
 
-    monkeypatch.setattr(campaign_report, "histograms", slow_histograms)
+    monkeypatch.setattr(campaign_figures, "histograms", slow_histograms)
     line = one_line(capsys, [*FIVE, "--out", str(out)], 130)
     assert time.perf_counter() - sent[0] < 2.0
     assert line == (
         f"mpcism-mj: campaign interrupted by SIGINT while writing its report: 5 of 5 runs on "
-        f"disk in {out}; write it with: {campaign.canonical_command(spec_of(FIVE))} "
+        f"disk in {out}; write it with: {campaign_plan.canonical_command(spec_of(FIVE))} "
         f"--out {out} --resume"
     )
     assert json.loads((out / "campaign.json").read_text())["state"] == "interrupted"
@@ -794,7 +797,7 @@ def _alive(pids: set[int]) -> set[int]:
 
 WATCHER = """
 import os, sys, time
-from mpcism_mj.running.campaign_worker import die_with
+from mpcism_mj.campaign.worker import die_with
 if sys.argv[2] == "poll":
     del os.pidfd_open  # the fallback of a system without pidfd
 die_with(int(sys.argv[1]))

@@ -11,8 +11,8 @@ import argparse
 import pandas as pd
 import pytest
 
+from mpcism_mj.campaign import cli as campaign
 from mpcism_mj.resources import shipped_names
-from mpcism_mj.running import campaign
 
 # The default suite keeps the main job's campaign (about 4 s); every other file's is ``-m slow``
 # (CI runs them all), the 7-joint arm's among them (its builds sample the joint box).

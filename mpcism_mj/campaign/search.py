@@ -28,8 +28,8 @@ from typing import Any
 
 import numpy as np
 
+from mpcism_mj.campaign.plan import Base, PlannedRun, Spec, planned_run, resolve, seeds
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.running.campaign_plan import Base, PlannedRun, Spec, planned_run, resolve, seeds
 
 SIGMA0 = 0.3  # initial CMA-ES step, in box widths
 STALL_GENERATIONS = 10  # restart when the worst case found has not improved for this many
@@ -136,11 +136,16 @@ def search(
                 with random_state.active():
                     es.tell(candidates, fs)
             runs += batch
-            log.append({
-                "generation": len(log), "first_run": batch[0].index, "last_run": batch[-1].index,
-                "popsize": len(candidates), "sigma": float(es.sigma),
-                "best": (-best if objective.largest else best) if math.isfinite(best) else None,
-            })  # fmt: skip
+            log.append(
+                {
+                    "generation": len(log),
+                    "first_run": batch[0].index,
+                    "last_run": batch[-1].index,
+                    "popsize": len(candidates),
+                    "sigma": float(es.sigma),
+                    "best": (-best if objective.largest else best) if math.isfinite(best) else None,
+                }
+            )
             if es.stop() or stalled >= STALL_GENERATIONS:
                 break
         stalled = 0

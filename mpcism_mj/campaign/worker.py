@@ -32,6 +32,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 MAX_MESSAGE = 300  # characters of an error message kept in the status
+PROVENANCE = "provenance."  # the prefix of the row's provenance keys: kept in the run file
 WATCH_S = 1.0  # how often a pool worker without pidfd looks for its campaign process [s]
 
 
@@ -105,7 +106,7 @@ def run_one(
     try:
         cfg = api.load_config(config_name, [f"sim.seed={seed}", *overrides])
         # the configuration this worker ran, also when its build or simulation fails
-        row["provenance.config_hash"] = provenance.config_hash(cfg.to_dict())
+        row[f"{PROVENANCE}config_hash"] = provenance.config_hash(cfg.to_dict())
         with warnings.catch_warnings():  # MPC fallbacks warn; the metrics count them
             warnings.simplefilter("ignore")
             _, result, metrics = api.run(cfg)
@@ -120,8 +121,9 @@ def run_one(
 
 def init_worker(campaign_pid: int | None = None) -> None:
     """A pool process: Ctrl-C goes to the campaign (which stops the pool), not to the runs;
-    one BLAS thread (small matrices, SPEC 6); the package imported once, here; and it ends
-    itself when the campaign process ``campaign_pid`` is gone (``die_with``)."""
+    one BLAS thread (small matrices, ``docs/campaigns.md``); the package imported once,
+    here; and it ends itself when the campaign process ``campaign_pid`` is gone
+    (``die_with``)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     threadpool_limits(limits=1, user_api="blas")
     if campaign_pid is not None:
@@ -162,4 +164,12 @@ def die_with(pid: int) -> threading.Thread:
     return thread
 
 
-__all__ = ["die_with", "flatten", "init_worker", "run_one", "write_atomic"]
+__all__ = [
+    "PROVENANCE",
+    "die_with",
+    "flatten",
+    "init_worker",
+    "one_line",
+    "run_one",
+    "write_atomic",
+]

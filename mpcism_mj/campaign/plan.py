@@ -11,7 +11,7 @@ slowest) crossed with the N runs; run index = g N + i for grid point g. **Decisi
 seeds and drawn values are the same at every grid point (common random numbers), so the
 difference between two grid points is the grid value's, not the sample's.
 
-Keys: any dotted config key, with ``[i]`` element indices for list keys
+Keys (``arguments.Key``): any dotted config key, with ``[i]`` element indices for list keys
 (``sim.x0[0]``, ``mpc.Q[1][1]``): the element is replaced in the resolved config's list (the
 file's value with the ``--set`` overrides applied) and the whole list is set.
 
@@ -28,9 +28,7 @@ import dataclasses
 import itertools
 import math
 import os
-import re
 import shlex
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -38,13 +36,11 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj import config as config_mod
+from mpcism_mj.campaign.arguments import Dist, GridAxis, Key, toml_value
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.resources import controller_path, model_path, shipped_names
 from mpcism_mj.running import provenance
 
-_KEY = re.compile(r"^([A-Za-z_]\w*(?:\.[A-Za-z_]\w*)*)((?:\[\d+\])*)$")
-_DIST = re.compile(r"^\s*(uniform|normal|choice)\s*\((.*)\)\s*$", re.DOTALL)
-DIST_FORMS = "uniform(a,b), normal(mu,sigma) or choice(v1,v2,...)"
 SEED_KEY = "sim.seed"
 MAX_RUNS = 100_000  # runs of one campaign, --runs times the grid points
 # memory one planned run takes while the campaign runs: its plan entry, its JSON for
@@ -83,165 +79,6 @@ def check_size(runs: int, points: int) -> None:
             f"{BYTES_PER_RUN} bytes a run, more than the {memory / 1e9:.2g} GB of memory "
             f"available; plan fewer runs"
         )
-
-
-def split_top(text: str) -> list[str]:
-    """Split at the commas outside brackets and quotes: ``1,[2,3],"a,b"`` -> 3 items."""
-    items, depth, quote, start = [], 0, "", 0
-    for j, ch in enumerate(text):
-        if quote:
-            quote = "" if ch == quote else quote
-        elif ch in "\"'":
-            quote = ch
-        elif ch in "[{(":
-            depth += 1
-        elif ch in "]})":
-            depth -= 1
-        elif ch == "," and depth == 0:
-            items.append(text[start:j].strip())
-            start = j + 1
-    items.append(text[start:].strip())
-    return items
-
-
-def parse_value(arg: str, text: str) -> Any:
-    """A TOML value (a bare word is a string, as for ``--set``)."""
-    try:
-        return tomllib.loads(f"v = {text}")["v"]
-    except tomllib.TOMLDecodeError:
-        if text and text.replace("_", "").replace("-", "").isalnum():
-            return text
-        raise ConfigError(f"{arg}: '{text}' is not a TOML value") from None
-
-
-def toml_value(value: Any) -> str:
-    """``value`` as a TOML literal that parses back to the same value (floats exactly)."""
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int | np.integer):
-        return str(int(value))
-    if isinstance(value, float | np.floating):
-        return repr(float(value))
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, list | tuple):
-        return "[" + ",".join(toml_value(v) for v in value) + "]"
-    raise TypeError(f"no TOML literal for {value!r}")
-
-
-@dataclass(frozen=True)
-class Key:
-    """A dotted config key with optional list-element indices: ``sim.x0[0]``."""
-
-    text: str
-    dotted: str
-    indices: tuple[int, ...] = ()
-
-    @classmethod
-    def parse(cls, arg: str, text: str) -> Key:
-        match = _KEY.match(text.strip())
-        if not match:
-            raise ConfigError(f"{arg}: '{text}' is not a dotted key such as sim.x0 or sim.x0[0]")
-        indices = tuple(int(j) for j in re.findall(r"\[(\d+)\]", match.group(2)))
-        return cls(text.strip(), match.group(1), indices)
-
-    def overlaps(self, other: Key) -> bool:
-        """Same key, or one is an element of the other."""
-        if self.dotted != other.dotted:
-            return False
-        k = min(len(self.indices), len(other.indices))
-        return self.indices[:k] == other.indices[:k]
-
-
-@dataclass(frozen=True)
-class Dist:
-    """``--vary KEY=DIST``: uniform(a,b), normal(mu,sigma) or choice(v1,v2,...)."""
-
-    arg: str
-    key: Key
-    kind: str
-    params: tuple[float, ...] = ()  # (a, b) | (mu, sigma)
-    options: tuple[Any, ...] = ()  # choice
-
-    @classmethod
-    def parse(cls, text: str) -> Dist:
-        arg = f"--vary {text}"
-        key_text, sep, dist = text.partition("=")
-        if not sep:
-            raise ConfigError(f"{arg}: expected KEY=DIST with DIST one of {DIST_FORMS}")
-        key = Key.parse(arg, key_text)
-        match = _DIST.match(dist)
-        if not match:
-            raise ConfigError(f"{arg}: '{dist.strip()}' is not {DIST_FORMS}")
-        kind, inside = match.group(1), match.group(2)
-        items = split_top(inside)
-        if kind == "choice":
-            if not inside.strip() or any(not item for item in items):
-                raise ConfigError(f"{arg}: choice needs one or more values, choice(v1,v2,...)")
-            return cls(arg, key, kind, options=tuple(parse_value(arg, v) for v in items))
-        if len(items) != 2:
-            names = "a,b" if kind == "uniform" else "mu,sigma"
-            raise ConfigError(f"{arg}: {kind} takes two numbers, {kind}({names}), got {dist}")
-        try:
-            p = tuple(float(v) for v in items)
-        except ValueError:
-            raise ConfigError(f"{arg}: {kind} takes two numbers, got {dist.strip()}") from None
-        if not all(math.isfinite(v) for v in p):
-            raise ConfigError(f"{arg}: {kind} takes finite numbers, got {dist.strip()}")
-        if kind == "uniform" and not p[0] < p[1]:
-            raise ConfigError(f"{arg}: uniform(a,b) needs a < b, got a = {p[0]:g}, b = {p[1]:g}")
-        if kind == "normal" and not p[1] > 0:
-            raise ConfigError(f"{arg}: normal(mu,sigma) needs sigma > 0, got {p[1]:g}")
-        return cls(arg, key, kind, params=p)
-
-    def draw(self, rng: np.random.Generator) -> Any:
-        """One value from ``rng`` (one generator call whatever the kind)."""
-        if self.kind == "uniform":
-            return float(rng.uniform(*self.params))
-        if self.kind == "normal":
-            return float(rng.normal(*self.params))
-        return self.options[int(rng.integers(len(self.options)))]
-
-    def samples(self) -> list[Any]:
-        """Values that check the argument on its own: both ends, the mean, every option."""
-        if self.kind == "uniform":
-            return list(self.params)
-        if self.kind == "normal":
-            return [self.params[0]]
-        return list(self.options)
-
-    def from_unit(self, z: float) -> Any:
-        """The value at z in [0, 1] of the search box: [a, b] for uniform, mu +- 3 sigma for
-        normal, the options as k equal cells (categorical) for choice."""
-        z = min(max(float(z), 0.0), 1.0)
-        if self.kind == "uniform":
-            a, b = self.params
-            return float(a + z * (b - a))
-        if self.kind == "normal":
-            mu, sigma = self.params
-            return float(mu - 3 * sigma + z * 6 * sigma)
-        return self.options[min(int(z * len(self.options)), len(self.options) - 1)]
-
-
-@dataclass(frozen=True)
-class GridAxis:
-    """``--grid KEY=V1,V2,...``: one axis of the full factorial."""
-
-    arg: str
-    key: Key
-    values: tuple[Any, ...]
-
-    @classmethod
-    def parse(cls, text: str) -> GridAxis:
-        arg = f"--grid {text}"
-        key_text, sep, values = text.partition("=")
-        if not sep or not values.strip():
-            raise ConfigError(f"{arg}: expected KEY=V1,V2,...")
-        items = split_top(values)
-        if any(not item for item in items):
-            raise ConfigError(f"{arg}: an empty value in '{values}'")
-        parsed = tuple(parse_value(arg, v) for v in items)
-        return cls(arg, Key.parse(arg, key_text), parsed)
 
 
 @dataclass(frozen=True)
@@ -299,9 +136,16 @@ class Spec:
             if axes:
                 raise ConfigError("--search cannot be combined with --grid")
         return cls(
-            config=config_name(config), runs=runs, seed=seed, vary=tuple(vary), grid=tuple(grid),
-            sets=tuple(sets), search=search, dists=dists, axes=axes,
-        )  # fmt: skip
+            config=config_name(config),
+            runs=runs,
+            seed=seed,
+            vary=tuple(vary),
+            grid=tuple(grid),
+            sets=tuple(sets),
+            search=search,
+            dists=dists,
+            axes=axes,
+        )
 
     @property
     def varied_keys(self) -> list[str]:
@@ -318,9 +162,14 @@ class Spec:
 
     def to_dict(self) -> dict[str, Any]:
         return {
-            "config": self.config, "runs": self.runs, "seed": self.seed, "vary": list(self.vary),
-            "grid": list(self.grid), "set": list(self.sets), "search": self.search,
-        }  # fmt: skip
+            "config": self.config,
+            "runs": self.runs,
+            "seed": self.seed,
+            "vary": list(self.vary),
+            "grid": list(self.grid),
+            "set": list(self.sets),
+            "search": self.search,
+        }
 
 
 def config_name(text: str) -> str:
@@ -480,17 +329,26 @@ def reproduce_command(config: str, run: PlannedRun) -> str:
     return f"mpcism-mj run {shlex.quote(config)} {sets}"
 
 
+def canonical_command(spec: Spec) -> str:
+    """The command that makes this plan (backend and output options left out)."""
+    words = ["mpcism-mj", "campaign", spec.config, "--runs", str(spec.runs)]
+    words += ["--seed", str(spec.seed)]
+    for flag, items in (("--set", spec.sets), ("--grid", spec.grid), ("--vary", spec.vary)):
+        for item in items:
+            words += [flag, item]
+    if spec.search:
+        words += ["--search", spec.search]
+    return shlex.join(words)
+
+
 __all__ = [
     "BYTES_PER_RUN",
-    "DIST_FORMS",
     "MAX_RUNS",
     "Base",
-    "Dist",
-    "GridAxis",
-    "Key",
     "PlannedRun",
     "Spec",
     "available_memory",
+    "canonical_command",
     "check_arguments",
     "check_size",
     "make_plan",
@@ -498,5 +356,4 @@ __all__ = [
     "reproduce_command",
     "resolve",
     "seeds",
-    "toml_value",
 ]

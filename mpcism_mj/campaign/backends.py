@@ -8,7 +8,7 @@ which one ran it (every run is deterministic for its overrides and seed).
   it (``spawn`` elsewhere); the fork server imports the package once and every worker is
   forked from it, so a worker's import cost is paid once per campaign, not once per run.
   Each worker watches the campaign process and ends with it, even after a SIGKILL
-  (``campaign_worker.die_with``).
+  (``worker.die_with``).
 - Dask: ``tcp://HOST:PORT`` only (``tls://`` needs certificates this command does not take,
   ``inproc://`` is a cluster inside this process). Before ``distributed.Client`` the address
   is checked in three steps, all within ``--scheduler-timeout`` and all interruptible: a TCP
@@ -34,8 +34,8 @@ from dataclasses import dataclass, field
 from typing import Any
 from urllib.parse import urlsplit
 
+from mpcism_mj.campaign.worker import init_worker
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.running.campaign_worker import init_worker
 
 EXTRA = "pip install 'mpcism-mj[campaign]'"
 SCHEMES = ("tcp",)  # the Dask protocols --scheduler takes
@@ -111,7 +111,7 @@ def local(workers: int | None) -> Backend:
     methods = multiprocessing.get_all_start_methods()
     context = multiprocessing.get_context("forkserver" if "forkserver" in methods else "spawn")
     if context.get_start_method() == "forkserver":
-        context.set_forkserver_preload(["mpcism_mj.running.campaign_worker", "mpcism_mj.api"])
+        context.set_forkserver_preload(["mpcism_mj.campaign.worker", "mpcism_mj.api"])
     executor = cf.ProcessPoolExecutor(
         workers, mp_context=context, initializer=init_worker, initargs=(os.getpid(),)
     )
