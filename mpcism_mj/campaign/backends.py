@@ -94,6 +94,7 @@ class Backend:
             self.executor.shutdown(wait=False)
 
     def close(self) -> None:
+        """Release the executor (a local pool: after its running runs) and the client."""
         if isinstance(self.executor, cf.ProcessPoolExecutor):
             self.executor.shutdown(wait=True, cancel_futures=True)
         else:

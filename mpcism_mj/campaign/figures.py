@@ -30,6 +30,7 @@ def _units(state_units: list[str]) -> str:
 
 
 def labels(state_units: list[str]) -> dict[str, str]:
+    """Axis labels of the headline metrics, with the state's units (``state_units``)."""
     u = _units(state_units)
     return {
         "x_rms": f"x_RMS per run [{u}]",

@@ -154,13 +154,16 @@ class Spec:
 
     @property
     def grid_points(self) -> list[tuple[Any, ...]]:
+        """The grid's points, first grid argument slowest (one empty point without --grid)."""
         return list(itertools.product(*(a.values for a in self.axes)))
 
     @property
     def total(self) -> int:
+        """Runs in all: ``--runs`` times the grid points."""
         return self.runs * math.prod(len(a.values) for a in self.axes)
 
     def to_dict(self) -> dict[str, Any]:
+        """The arguments as ``campaign.json`` stores them (``--resume`` compares them)."""
         return {
             "config": self.config,
             "runs": self.runs,
@@ -195,6 +198,7 @@ class PlannedRun:
     model_sha256: str | None = None
 
     def to_dict(self) -> dict[str, Any]:
+        """The plan entry as ``campaign.json`` stores it."""
         out = {"run": self.index, "seed": self.seed, "values": self.values}
         out["overrides"] = list(self.overrides)
         if self.config_hash is not None:
@@ -203,6 +207,7 @@ class PlannedRun:
         return out
 
     def all_overrides(self) -> list[str]:
+        """``sim.seed=<seed>`` and the run's overrides: its ``--set`` texts."""
         return [f"{SEED_KEY}={self.seed}", *self.overrides]
 
 
@@ -239,6 +244,7 @@ class Base:
         return [f"{k}={toml_value(v)}" for k, v in whole.items()]
 
     def lookup(self, key: Key, arg: str) -> Any:
+        """The resolved list that ``key`` indexes (``ConfigError`` naming ``arg`` if none)."""
         table: Any = self.resolved
         for part in key.dotted.split("."):
             if not isinstance(table, dict) or part not in table:

@@ -27,10 +27,12 @@ MAX_LISTED = 20
 
 
 def is_timing(column: str) -> bool:
+    """Whether ``column`` differs from one execution to the next (``TIMING``)."""
     return column in TIMING or column.startswith("mpc_solve_us.")
 
 
 def json_safe(value: Any) -> Any:
+    """``value`` with NumPy scalars as Python ones and non-finite floats as None (strict JSON)."""
     if isinstance(value, dict):
         return {k: json_safe(v) for k, v in value.items()}
     if isinstance(value, list | tuple):
@@ -75,6 +77,7 @@ def write_table(frame: Any, folder: Path) -> None:
 
 
 def metric_columns(frame: Any, varied: list[str]) -> list[str]:
+    """The numeric columns of ``frame`` that are metrics, not the plan's (run, seed, varied)."""
     skip = {"run", "seed", "status", *varied}
     return [c for c in frame.columns if c not in skip and _numeric(frame[c])]
 
@@ -121,6 +124,7 @@ FINE = {"ok", "constraint_violated", "assumption_violated"}  # statuses a finish
 
 
 def reason(row: Any) -> str:
+    """Why a row is listed: its status and its positive violations (``'ok, ... 0.02'``)."""
     status = str(row["status"])
     parts = [status]
     for column in ("max_state_violation", "max_input_violation"):
@@ -170,6 +174,7 @@ def _fmt(value: Any) -> str:
 
 
 def percentile_rows(frame: Any, columns: list[str]) -> list[list[str]]:
+    """summary.md's rows: per column, the ``PERCENTILES`` of its finite values and their n."""
     rows = []
     for column in columns:
         values = frame[column].to_numpy(dtype=float)
@@ -190,6 +195,7 @@ def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
 
 
 def worst(frame: Any, column: str, largest: bool, k: int = 5) -> Any:
+    """The ``k`` rows of ``frame`` with the largest (or smallest) finite ``column``."""
     if column not in frame:
         return frame.iloc[0:0]
     valid = frame[np.isfinite(frame[column].to_numpy(dtype=float))]

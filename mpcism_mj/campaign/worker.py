@@ -51,6 +51,7 @@ def flatten(metrics: dict[str, Any], prefix: str = "") -> dict[str, Any]:
 
 
 def one_line(exc: BaseException) -> str:
+    """``'<type>: <first line of the message>'``, at most ``MAX_MESSAGE`` characters."""
     lines = str(exc).strip().splitlines()
     text = f"{type(exc).__name__}: {lines[0] if lines else ''}".rstrip(": ")
     return text[:MAX_MESSAGE]
