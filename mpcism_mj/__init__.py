@@ -15,6 +15,8 @@ from __future__ import annotations
 import importlib
 from typing import TYPE_CHECKING, Any
 
+from mpcism_mj._version import __version__ as __version__
+
 if TYPE_CHECKING:
     from mpcism_mj.api import build, load_config, run, simulate
     from mpcism_mj.config import Config
@@ -59,4 +61,3 @@ __all__ = [
     "ControllerError", "Disturbance", "MatchedForce", "Result", "SimpleController",
     "SolverError", "build", "load_config", "run", "simulate",
 ]  # fmt: skip
-__version__ = "0.2.0"

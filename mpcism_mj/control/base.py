@@ -17,6 +17,12 @@ never ``getattr``). The loop (``mpcism_mj.running.loop``) calls, in order:
   ``design_metrics()``: what the controller was designed with (K, P, radii; empty for a
   controller without an MPC); ``solve_us``: the MPC solve times [us] (empty without one).
 
+The run's metrics (``mpcism_mj.running.metrics``) then ask, without reaching inside:
+
+* ``mpc_design()``: the MPC design the controller has (its ``supervisor``'s), or None;
+* ``run_metrics(trace)``: the controller's own metrics of the finished run's trace (the
+  manipulator's inner loop reports its joint tracking and torques), {} by default.
+
 ``SimpleController`` is the short way for a user's own law ``u = law(t, x)``.
 """
 
@@ -24,12 +30,15 @@ from __future__ import annotations
 
 import warnings
 from abc import ABC, abstractmethod
-from typing import Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
 from mpcism_mj.errors import ControllerError, SolverError
 from mpcism_mj.nominal.linear import zoh
+
+if TYPE_CHECKING:
+    from mpcism_mj.control.mpc import MPCDesign, MPCSolution
 
 
 class Controller(ABC):
@@ -40,6 +49,9 @@ class Controller(ABC):
     #: True for a controller that commands a manipulator's joint torques itself, without the
     #: inverse-dynamics loop (the nonlinear MPC): the run reports the manipulator's metrics.
     drives_joint_torques: bool = False
+    #: the MPC supervisor of an MPC-based controller (None: no MPC); its MPC's design is
+    #: ``mpc_design()``
+    supervisor: MPCSupervisor | None = None
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start a run from x0 (n,); keep ``trace`` to record into."""
@@ -56,6 +68,15 @@ class Controller(ABC):
         return {}
 
     def design_metrics(self) -> dict[str, Any]:
+        return {}
+
+    def mpc_design(self) -> MPCDesign | None:
+        """The MPC design of an MPC-based controller (its supervisor's), None without one."""
+        return self.supervisor.mpc.design if self.supervisor is not None else None
+
+    def run_metrics(self, trace: dict[str, np.ndarray]) -> dict[str, Any]:
+        """The controller's own JSON-able metrics of a finished run, from its ``trace`` (the
+        run's, with the applied ``u`` and ``x_ref``: ``Result.trace``); {} by default."""
         return {}
 
     @property
@@ -148,6 +169,26 @@ def check_controller(controller: Any, source: str) -> int:
     return int(m)
 
 
+class SupervisedMPC(Protocol):
+    """What ``MPCSupervisor`` drives: an MPC with a design and a solve (``LinearMPC``,
+    ``AllocatedMPC``, ``NonlinearMPC``).
+
+    ``design``: its ``MPCDesign`` (horizon N, ``K`` (m, n), ``A_d`` (n, n), ``B_d`` (n, m),
+    ``clip_input``); ``tracking``: whether it takes a reference window, then ``x_ref``
+    ((N + 1) n,) and ``u_ref`` (N m,) hold the one of the next solve.
+    """
+
+    design: MPCDesign
+    tracking: bool
+    x_ref: np.ndarray
+    u_ref: np.ndarray
+
+    def solve(self, x0: np.ndarray, first_period: float | None = None) -> MPCSolution:
+        """The FHOCP at the state x0 (n,): a solution with ``plan`` (N, m) and ``solve_us``;
+        raises ``SolverError`` when it fails."""
+        ...
+
+
 class MPCSupervisor:
     """Calls the MPC and falls back when it fails: the previous plan shifted, then -K x.
 
@@ -157,7 +198,7 @@ class MPCSupervisor:
     u_ref - K (x - x_ref). Counts solves, fallbacks (by reason) and solve times; warns once.
     """
 
-    def __init__(self, mpc, shift_plans: bool = True) -> None:
+    def __init__(self, mpc: SupervisedMPC, shift_plans: bool = True) -> None:
         self.mpc = mpc
         self.shift_plans = shift_plans
         self.n_solves = 0
@@ -196,7 +237,7 @@ class MPCSupervisor:
         """The safe law's input (m,) at the state x (n,): the auxiliary law, clipped to the
         MPC's input box (a nonlinear MPC's supervisor maps it through the inverse dynamics)."""
         d = self.mpc.design
-        if getattr(self.mpc, "tracking", False):
+        if self.mpc.tracking:
             n, m = d.A_d.shape[0], d.B_d.shape[1]
             return d.clip_input(self.mpc.u_ref[:m] - d.K @ (x - self.mpc.x_ref[:n]))
         return d.clip_input(-d.K @ x)

@@ -9,10 +9,13 @@ holds the reference, u_ref = B^+ (x_ref' - A x_ref) (least squares), so that a s
 of the cart against its spring costs no input offset.
 
 A reference enters the QP as parameters (a window of N + 1 states and N inputs), never by
-rebuilding the problem (``mpcism_mj.control.mpc.LinearMPC``).
+rebuilding the problem (``mpcism_mj.control.mpc.LinearMPC``): ``ReferenceWindow`` forms that
+window at each MPC instant.
 """
 
 from __future__ import annotations
+
+from typing import Any
 
 import numpy as np
 
@@ -39,8 +42,8 @@ class Reference:
         self.kind = section.kind
         self.nq, self.n = nq, n
         self.start, self.duration = section.start, section.duration
-        # Per (MPC, first interval): what ``schemes.common.reference_window`` reuses.
-        self.window_cache: dict = {}
+        # Per (MPC, first interval): its ``ReferenceWindow`` (``window``).
+        self.window_cache: dict[tuple[Any, float], ReferenceWindow] = {}
         k = self.kind
         if k == "none":
             self.is_zero = True
@@ -83,7 +86,7 @@ class Reference:
         """The constant piece ``states`` returns, bit for bit, at every time in [t_first,
         t_last] [s] (0: the value before the motion, or the only one; 1: the one after it), or
         None when the reference may change there. A window of MPC instants that lies in one
-        piece can reuse what was computed from it (``schemes.common.reference_window``)."""
+        piece can reuse what was computed from it (``ReferenceWindow``)."""
         k = self.kind
         if self.is_zero or k == "setpoint":
             return 0
@@ -159,9 +162,97 @@ class Reference:
         residual = self.rates(t) - self.states(t) @ A.T
         return residual @ np.linalg.pinv(B).T
 
+    def window(self, mpc: Any, first_period: float, dt: float) -> ReferenceWindow:
+        """The ``ReferenceWindow`` of ``mpc`` with the first interval ``first_period`` [s] on
+        the physics step ``dt`` [s], made once and kept in ``window_cache``."""
+        key = (mpc, first_period)
+        window = self.window_cache.get(key)
+        if window is None:
+            window = self.window_cache[key] = ReferenceWindow(self, mpc, first_period, dt)
+        return window
+
     def peak_speed(self, t: np.ndarray) -> np.ndarray:
         """max |v_ref| over the times t, per position (nq,)."""
         return np.abs(self.states(t)[:, self.nq :]).max(axis=0) if t.size else np.zeros(self.nq)
+
+
+class ReferenceWindow:
+    """The reference over one MPC's horizon from an MPC instant: x_ref (N + 1, n), u_ref (N, m).
+
+    x_ref is the reference at t0, t0 + first, t0 + first + T, ..., t0 + first + (N - 1) T;
+    the input reference is the one the QP's own (zero-order-hold) model needs to go from r_k
+    to r_{k+1}: v_k = B_k^+ (r_{k+1} - A_k r_k), least squares. Exact for a reference the
+    nominal model can follow, and the steady input for a setpoint (against the cart's
+    spring, for instance); the continuous u_ref = B^+ (r' - A r) would leave a sampling error
+    that the cost then trades against the input.
+
+    ``mpc``: the ``LinearMPC`` (its ``design``, ``first_step_map``, ``input_inverse``);
+    ``first_period`` [s]: the first interval; ``dt`` [s]: the physics step. The time offsets
+    and the maps are computed once, here; the whole window is kept when it lies in one
+    constant piece of the reference (``Reference.held``: the same r, hence the same v). Where
+    it moves, instants on the physics grid (t0 = i dt) that come at a steady stride (the
+    periodic schemes) take r from a block of the next ``BLOCK`` such windows evaluated in one
+    call: the reference is evaluated entry by entry, so each window holds the values a call
+    of its own gives. Kept windows and blocks are returned read-only.
+    """
+
+    BLOCK = 32  # windows evaluated in one call at a steady stride
+
+    def __init__(self, reference: Reference, mpc: Any, first_period: float, dt: float) -> None:
+        d = mpc.design
+        N, T = d.horizon, d.period
+        self.reference = reference
+        self.dt = dt
+        self.horizon = N
+        self.m = d.B_d.shape[1]
+        self.offsets = np.concatenate([[0.0], first_period + T * np.arange(N)])  # (N + 1,) [s]
+        self.last = float(self.offsets[-1])
+        self.A0 = mpc.first_step_map(first_period)[0]  # (n, n) the first interval's
+        self.B0_inv = mpc.input_inverse(first_period)  # (m, n)
+        self.A_T = d.A_d.T  # (n, n) one period's, transposed
+        self.B_inv_T = mpc.input_inverse().T  # (n, m)
+        self.pieces: dict[int, tuple[np.ndarray, np.ndarray]] = {}  # held piece -> window
+        self.previous: int | None = None  # the last instant's physics step i
+        self.stride = 0  # steps between the last two instants
+        self.block_start = 0  # the block's first step i
+        self.block_stride = 0  # its stride
+        self.block: np.ndarray | None = None  # (BLOCK, N + 1, n) its windows' r
+
+    def at(self, t0: float) -> tuple[np.ndarray, np.ndarray]:
+        """x_ref (N + 1, n) and u_ref (N, m) for the MPC instant t0 [s]."""
+        ref, N = self.reference, self.horizon
+        # The first and last of times = t0 + offsets, in floats (the same sums)
+        piece = ref.held(t0 + 0.0, t0 + self.last)
+        if piece is not None and piece in self.pieces:
+            return self.pieces[piece]
+        dt = self.dt
+        i = round(t0 / dt)
+        r = None
+        if i * dt == t0:
+            step = i - self.previous if self.previous is not None else 0
+            last_stride = self.stride
+            self.previous, self.stride = i, step
+            block, start, stride = self.block, self.block_start, self.block_stride
+            if block is not None and i >= start and (i - start) % stride == 0:
+                j = (i - start) // stride
+                r = block[j] if j < len(block) else None
+            if r is None and step > 0 and step == last_stride:  # a steady stride: the next ones
+                starts = (i + step * np.arange(self.BLOCK)) * dt  # i dt, as the schemes form t0
+                times = (starts[:, None] + self.offsets).ravel()
+                block = ref.states(times).reshape(self.BLOCK, N + 1, -1)
+                block.flags.writeable = False
+                self.block_start, self.block_stride, self.block = i, step, block
+                r = block[0]
+        if r is None:
+            r = ref.states(t0 + self.offsets)
+        v = np.empty((N, self.m))
+        v[0] = self.B0_inv @ (r[1] - self.A0 @ r[0])
+        if N > 1:
+            v[1:] = (r[2:] - r[1:-1] @ self.A_T) @ self.B_inv_T
+        if piece is not None:
+            r.flags.writeable = v.flags.writeable = False
+            self.pieces[piece] = (r, v)
+        return r, v
 
 
 def check_reference(

@@ -8,7 +8,8 @@ Limits: the MJCF's ``actuator_ctrlrange`` and ``jnt_range`` are the defaults of 
 input and position bounds; the controller file may tighten them, never loosen them.
 Velocity bounds come from the file. Build-time numerics (matrix exponentials, DARE, LPs on
 2x2 to 10x10 matrices) run with one BLAS thread: on these 2-core machines OpenBLAS's
-threads make a 2x2 ``expm`` cost 8 ms instead of 15 us (SPEC 6).
+threads make a 2x2 ``expm`` cost 8 ms instead of 15 us (the README's Speed section,
+``benchmarks/bench_cart.py`` section 6).
 """
 
 from __future__ import annotations
@@ -22,9 +23,11 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from mpcism_mj.config import Config
-from mpcism_mj.control import inner_loop
+from mpcism_mj.control import inner_loop_design
 from mpcism_mj.control.base import Controller, SimpleController, check_controller
 from mpcism_mj.control.belief import belief, design_bounds
+from mpcism_mj.control.inner_loop import ComputedTorquePD, InverseDynamicsLoop
+from mpcism_mj.control.parts import Parts
 from mpcism_mj.control.reference import Reference, check_reference
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal import NominalModel, parity
@@ -37,7 +40,6 @@ from mpcism_mj.registry import SCHEMES
 from mpcism_mj.resources import model_path
 from mpcism_mj.running.rates import make_schedule
 from mpcism_mj.running.stack import Stack
-from mpcism_mj.schemes.common import Parts
 
 # Beyond this many trace samples (about 1 GB of trace for the cart) a run is refused.
 MAX_SAMPLES = 20_000_000
@@ -186,7 +188,7 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     info = model_info(mj, path)
     n, m = info.n, info.nu
     if config.inner_loop.kind == "inverse_dynamics":  # manipulator (issue 9): fail fast
-        inner_loop.check_actuators(info, path)
+        inner_loop_design.check_actuators(info, path)
     # --- nonlinear MPC (issue 17): a scheme that drives the torques itself has no inner loop
     drives_torques = controller is None and SCHEMES.traits(config.scheme).get("drives_torques")
     if drives_torques and config.inner_loop.kind != "none":
@@ -213,7 +215,7 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     try:
         nominal = NominalModel(path, mj)  # before the plant's own changes to the model
     except ConfigError as exc:  # manipulator (issue 9): Pinocchio's parser errors span lines
-        raise ConfigError(inner_loop.one_line(str(exc))) from None
+        raise ConfigError(inner_loop_design.one_line(str(exc))) from None
     parity.check(nominal, mj, path, x_bounds)  # every plant: the nominal must be the plant's
     if np.any(nominal.springref != 0):
         raise ConfigError(
@@ -250,26 +252,35 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     inner = None
     if config.inner_loop.kind == "inverse_dynamics":
         with _design_arithmetic(config):
-            inner = inner_loop.design(
-                config,
-                path,
-                info,
-                nominal,
-                x_bounds,
-                u_bounds,
-                reference,
-                design_w,
-                schedule,
-                assumed,
+            inner = inner_loop_design.design(
+                config=config,
+                path=path,
+                info=info,
+                nominal=nominal,
+                x_bounds=x_bounds,
+                u_bounds=u_bounds,
+                reference=reference,
+                torque_bounds=design_w,
+                schedule=schedule,
+                belief=assumed,
             )
         design_nominal, design_u, design_w = inner.model, inner.v_bounds, inner.bounds
     # --- end manipulator inner loop
     parts = Parts(
-        path=path, info=info, schedule=schedule, nominal=design_nominal, Q=Q, R=R,
-        x_bounds=x_bounds, u_bounds=design_u, disturbance=design_w, reference=reference,
-    )  # fmt: skip
+        path=path,
+        info=info,
+        schedule=schedule,
+        nominal=design_nominal,
+        Q=Q,
+        R=R,
+        x_bounds=x_bounds,
+        u_bounds=design_u,
+        disturbance=design_w,
+        reference=reference,
+    )
     if controller is None and inner is not None and inner.outer == "pd":  # manipulator
-        controller = inner.pd(reference)
+        # the computed-torque PD baseline on the double integrators (no MPC, no ISM)
+        controller = ComputedTorquePD(reference, inner.pd_kp, inner.pd_kd)
     elif controller is None:
         if not design_nominal.is_linear and not drives_torques:
             raise ConfigError(_nonlinear_refusal(config, info, path))
@@ -282,13 +293,25 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
         inputs = f"{controller.m} input" + ("s" if controller.m != 1 else "")
         raise ConfigError(f"controller: it has {inputs}, {path.name} has {m}")
     if inner is not None:  # manipulator: v from the controller, torques to the plant
-        controller = inner.wrap(controller)
+        controller = InverseDynamicsLoop(controller, inner)
     return Stack(
-        config=config, plant=plant, controller=controller, schedule=schedule, x0=x0,
-        x_bounds=x_bounds, u_bounds=u_bounds, info=info, reference=reference, nominal=nominal,
-        model_path=path, belief=assumed, design_bounds=design_w, inner=inner,
-        sensing=sensor, actuation=actuator,
-    )  # fmt: skip
+        config=config,
+        plant=plant,
+        controller=controller,
+        schedule=schedule,
+        x0=x0,
+        x_bounds=x_bounds,
+        u_bounds=u_bounds,
+        info=info,
+        reference=reference,
+        nominal=nominal,
+        model_path=path,
+        belief=assumed,
+        design_bounds=design_w,
+        inner=inner,
+        sensing=sensor,
+        actuation=actuator,
+    )
 
 
 # The sections that make the plant: the design never reads them (control/belief.py).
@@ -380,7 +403,7 @@ def _nonlinear_refusal(config: Config, info: ModelInfo, path: Path) -> str:
         f"plant.model: {path.name} has a nonlinear nominal model; the QP MPC of scheme "
         f"'{config.scheme}' needs a linear one"
     )
-    if inner_loop.fully_actuated(info):
+    if inner_loop_design.fully_actuated(info):
         return (
             f"{why}; set inner_loop.kind = 'inverse_dynamics' (one motor per joint: the "
             f"inverse dynamics make it joint double integrators)"

@@ -11,7 +11,7 @@ from typing import Any
 
 import numpy as np
 
-from mpcism_mj.control import inner_loop
+from mpcism_mj.control.inner_loop import box_excess
 from mpcism_mj.running import assumption, provenance
 from mpcism_mj.running.loop import Result
 from mpcism_mj.running.stack import Stack
@@ -40,13 +40,9 @@ def _rms(values: np.ndarray) -> float:
     return float(np.sqrt(np.mean(np.sum(values.reshape(len(values), -1) ** 2, axis=1))))
 
 
-def box_excess(values: np.ndarray, bounds: np.ndarray) -> np.ndarray:
-    """(rows, k) excess over the box [lo, hi] per entry, <= 0 inside."""
-    return np.maximum(values - bounds[:, 1], bounds[:, 0] - values)
-
-
 def compute(stack: Stack, result: Result) -> dict[str, Any]:
-    """The run's metrics as a flat, JSON-able dict (see SPEC 5, run folder).
+    """The run's metrics as a flat, JSON-able dict (docs/api.md, "The metrics"; the README's
+    run folder).
 
     ``status`` is the run's ('ok', 'diverged ...') unless a true constraint was violated:
     then 'constraint_violated'; a run whose truth lay outside the design's assumption adds
@@ -107,9 +103,9 @@ def _compute(stack: Stack, result: Result) -> dict[str, Any]:
     if stack.actuation is not None:
         out.update(stack.actuation.metrics(tr, result.sim_s))
     # --- end sensing and actuation
-    # --- manipulator metrics (issue 9, docs/manipulator.md): only for a run with an inner loop
-    out.update(inner_loop.metrics(stack, result))
-    # --- end manipulator metrics
+    # The controller's own (the manipulator's joint metrics with an inner loop or the
+    # nonlinear MPC, docs/manipulator.md)
+    out.update(stack.controller.run_metrics(tr))
     out.update(assumption.report(stack, result, out))
     if out["within_assumption"] is False and not status.startswith("diverged"):
         out["status"] = "+".join([*([status] if status != "ok" else []), ASSUMPTION_VIOLATED])
@@ -176,10 +172,17 @@ OPTIONAL_KEYS = (
 
 # --- manipulator metrics (issue 9): printed only for a run with an inner loop
 ARM_KEYS = (
-    "tracking_rms_joints", "max_tracking_error_joints", "max_joint_limit_violation",
-    "max_velocity_violation", "torque_saturation_steps", "max_torque_demand_ratio",
-    "peak_torque", "inner_loop_v_max", "inner_loop_eta_bound", "eta_max",
-)  # fmt: skip
+    "tracking_rms_joints",
+    "max_tracking_error_joints",
+    "max_joint_limit_violation",
+    "max_velocity_violation",
+    "torque_saturation_steps",
+    "max_torque_demand_ratio",
+    "peak_torque",
+    "inner_loop_v_max",
+    "inner_loop_eta_bound",
+    "eta_max",
+)
 # --- end manipulator metrics
 
 

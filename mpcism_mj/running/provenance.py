@@ -59,9 +59,7 @@ def versions() -> dict[str, str]:
 def git_commit() -> dict[str, Any] | None:
     """HEAD of the git checkout the package runs from, and whether tracked files differ from
     it; None for an installed wheel (no checkout) or without git. Cached per process."""
-    import mpcism_mj
-
-    where = Path(mpcism_mj.__file__).resolve().parent.parent
+    where = Path(__file__).resolve().parents[2]  # mpcism_mj/running/provenance.py -> root
     if not (where / ".git").exists():
         return None
     try:

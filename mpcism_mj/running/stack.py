@@ -4,13 +4,14 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from mpcism_mj.config import Config
 from mpcism_mj.control.base import Controller
 from mpcism_mj.control.belief import Belief
-from mpcism_mj.control.inner_loop import InnerLoopDesign
+from mpcism_mj.control.inner_loop_design import InnerLoopDesign
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.plant.actuation import Actuator
 from mpcism_mj.plant.disturbances import Bounds
@@ -18,6 +19,9 @@ from mpcism_mj.plant.mjcf import ModelInfo
 from mpcism_mj.plant.mujoco_plant import Plant
 from mpcism_mj.plant.sensing import Sensor
 from mpcism_mj.running.rates import Schedule
+
+if TYPE_CHECKING:
+    from mpcism_mj.control.mpc import MPCDesign
 
 
 @dataclass
@@ -43,7 +47,7 @@ class Stack:
     ran: bool = False  # set by loop.simulate: a stack runs once
 
     @property
-    def design(self):
-        """The MPC design of an MPC-based controller (None for a controller without one)."""
-        sup = getattr(self.controller, "supervisor", None)
-        return sup.mpc.design if sup is not None else None
+    def design(self) -> MPCDesign | None:
+        """The MPC design of an MPC-based controller (None for a controller without one):
+        ``Controller.mpc_design``."""
+        return self.controller.mpc_design()

@@ -1,14 +1,14 @@
-"""What every MPC/ISM scheme builds the same way: the parts, gamma, the MPC and the ISM.
+"""What every MPC/ISM scheme builds the same way: gamma, the MPC and the ISM.
 
-``Parts`` is built once per run from the common sections (``mpcism_mj.running.build``);
-a scheme's builder (registered in ``mpcism_mj.schemes``) turns it into a controller.
+A scheme's builder (registered in ``mpcism_mj.schemes``) turns the run's ``Parts``
+(``mpcism_mj.control.parts``, built by ``mpcism_mj.running.build``; re-exported here) into
+a controller.
 """
 
 from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 
@@ -22,38 +22,8 @@ from mpcism_mj.control.guarantees import (
 )
 from mpcism_mj.control.ism import ContinuousISM, sliding_rows
 from mpcism_mj.control.mpc import LinearMPC, design_mpc, make_mpc, residual_bound
-from mpcism_mj.control.reference import Reference
+from mpcism_mj.control.parts import Parts
 from mpcism_mj.errors import ConfigError, how_many
-from mpcism_mj.nominal import NominalModel
-from mpcism_mj.plant.disturbances import Bounds
-from mpcism_mj.plant.mjcf import ModelInfo
-from mpcism_mj.running.rates import Schedule
-
-
-@dataclass(frozen=True)
-class Parts:
-    """What every scheme shares, built from the common sections before the controller."""
-
-    path: Path  # the MJCF file
-    info: ModelInfo  # limits, names and units from the MJCF
-    schedule: Schedule
-    nominal: NominalModel
-    Q: np.ndarray  # (n, n) MPC state weight
-    R: np.ndarray  # (m, m) MPC input weight
-    x_bounds: np.ndarray  # (n, 2) true state bounds [lo, hi]
-    u_bounds: np.ndarray  # (m, 2) true input bounds [lo, hi]
-    disturbance: Bounds  # what the disturbances promise, per channel
-    reference: Reference
-
-    @property
-    def x_max(self) -> np.ndarray:
-        """(n,) largest |x_j| inside the box."""
-        return np.max(np.abs(self.x_bounds), axis=1)
-
-    @property
-    def u_bar(self) -> np.ndarray:
-        """(m,) largest |u_j| inside the box."""
-        return np.max(np.abs(self.u_bounds), axis=1)
 
 
 def ism_umax(config: Config, m: int) -> np.ndarray:
@@ -111,15 +81,35 @@ def ism_guarantee(config: Config, parts: Parts, period: float) -> ISMResidual | 
     m = nominal.nu
     dt = parts.schedule.dt
     if not config.ism.enabled:
-        args = (nominal.A, nominal.B0, bounds.matched, bounds.unmatched, nominal.nq, period, dt,
-                parts.x_max, parts.u_bar)  # fmt: skip
-        return _OpenLoop(open_loop_residual(*args), open_loop_bound(*args))
+        args = dict(
+            A=nominal.A,
+            B=nominal.B0,
+            W=bounds.matched,
+            w_u=bounds.unmatched,
+            nq=nominal.nq,
+            period=period,
+            physics_dt=dt,
+            x_max=parts.x_max,
+            u_bar=parts.u_bar,
+        )
+        return _OpenLoop(open_loop_residual(**args), open_loop_bound(**args))
     G = sliding_rows(np.array(config.ism.G, dtype=float), nominal.B0)
     return ism_residual(
-        nominal.A, nominal.B0, G, ism_umax(config, m), bounds.matched, bounds.unmatched,
-        nominal.nq, period, parts.schedule.ism_period, dt, parts.x_max, parts.u_bar,
-        config.ism.variant, config.ism.delta,
-    )  # fmt: skip
+        A=nominal.A,
+        B=nominal.B0,
+        G=G,
+        Umax=ism_umax(config, m),
+        W=bounds.matched,
+        w_u=bounds.unmatched,
+        nq=nominal.nq,
+        period=period,
+        ism_period=parts.schedule.ism_period,
+        physics_dt=dt,
+        x_max=parts.x_max,
+        u_bar=parts.u_bar,
+        variant=config.ism.variant,
+        delta=config.ism.delta,
+    )
 
 
 @dataclass(frozen=True)
@@ -233,16 +223,32 @@ def mpc_and_ism(
     gamma = design_gamma(config, parts, schedule.mpc_period)
     # The continuous ISM's bound grows with the time since the MPC instant: gamma is its sup.
     design = design_mpc(
-        nominal.A, nominal.B0, schedule.mpc_period, parts.Q, parts.R, config.mpc.horizon,
-        u_bounds, parts.x_bounds, gamma, config.mpc.terminal, robust=robust,
-        aux_steps=aux_steps if robust else 0, gamma_sup=gamma if intersample(config) else None,
-    )  # fmt: skip
+        A_c=nominal.A,
+        B_c=nominal.B0,
+        period=schedule.mpc_period,
+        Q=parts.Q,
+        R=parts.R,
+        horizon=config.mpc.horizon,
+        u_bounds=u_bounds,
+        x_bounds=parts.x_bounds,
+        gamma=gamma,
+        terminal=config.mpc.terminal,
+        robust=robust,
+        aux_steps=aux_steps if robust else 0,
+        gamma_sup=gamma if intersample(config) else None,
+    )
     ism = None
     if config.ism.enabled:
         ism = ContinuousISM(
-            nominal.A, nominal.B0, np.array(config.ism.G, dtype=float), Umax,
-            schedule.ism_period, config.ism.variant, config.ism.delta, config.ism.filter_tau,
-        )  # fmt: skip
+            A=nominal.A,
+            B=nominal.B0,
+            G=np.array(config.ism.G, dtype=float),
+            Umax=Umax,
+            period=schedule.ism_period,
+            variant=config.ism.variant,
+            delta=config.ism.delta,
+            filter_tau=config.ism.filter_tau,
+        )
     mpc = make_mpc(design, config.mpc.solver, reference=not parts.reference.is_zero)
     return mpc, ism
 
@@ -250,62 +256,7 @@ def mpc_and_ism(
 def reference_window(
     parts: Parts, mpc: LinearMPC, t0: float, first_period: float
 ) -> tuple[np.ndarray, np.ndarray]:
-    """x_ref at t0, t0 + first, t0 + first + T, ... (N + 1, n) and u_ref (N, m).
-
-    The input reference is the one the QP's own (zero-order-hold) model needs to go from
-    r_k to r_{k+1}: v_k = B_k^+ (r_{k+1} - A_k r_k), least squares. Exact for a reference
-    the nominal model can follow, and the steady input for a setpoint (against the cart's
-    spring, for instance); the continuous u_ref = B^+ (r' - A r) would leave a sampling
-    error that the cost then trades against the input.
-
-    Called at every MPC instant: the time offsets and the maps are cached per (MPC, first
-    interval) on the reference, and so is the whole window when it lies in one constant
-    piece of the reference (``Reference.held``: the same r, hence the same v). Where it
-    moves, instants on the physics grid (t0 = i dt) that come at a steady stride (the
-    periodic schemes) take r from a block of the next 32 such windows evaluated in one call:
-    the reference is evaluated entry by entry, so each window holds the values a call of its
-    own gives. Cached windows and blocks are returned read-only.
-    """
-    ref = parts.reference
-    key = (mpc, first_period)
-    entry = ref.window_cache.get(key)
-    if entry is None:
-        d = mpc.design
-        N, T = d.horizon, d.period
-        offsets = np.concatenate([[0.0], first_period + T * np.arange(N)])
-        A0 = mpc.first_step_map(first_period)[0]
-        maps = (A0, mpc.input_inverse(first_period), d.A_d.T, mpc.input_inverse().T)
-        grid = [None, 0, 0, 0, None]  # last i and stride; the block's first i, stride, values
-        entry = (offsets, float(offsets[-1]), maps, N, d.B_d.shape[1], {}, grid)
-        ref.window_cache[key] = entry
-    offsets, last, (A0, B0_inv, A_T, B_inv_T), N, m, pieces, grid = entry
-    # The first and last of times = t0 + offsets, in floats (the same sums)
-    piece = ref.held(t0 + 0.0, t0 + last)
-    if piece is not None and piece in pieces:
-        return pieces[piece]
-    dt = parts.schedule.dt
-    i = round(t0 / dt)
-    r = None
-    if i * dt == t0:
-        previous, last_stride, start, stride, block = grid
-        step = i - previous if previous is not None else 0
-        grid[:2] = i, step
-        if block is not None and i >= start and (i - start) % stride == 0:
-            j = (i - start) // stride
-            r = block[j] if j < len(block) else None
-        if r is None and step > 0 and step == last_stride:  # a steady stride: the next 32
-            starts = (i + step * np.arange(32)) * dt  # i dt, as the schemes form t0
-            block = ref.states((starts[:, None] + offsets).ravel()).reshape(32, N + 1, -1)
-            block.flags.writeable = False
-            grid[2:] = i, step, block
-            r = block[0]
-    if r is None:
-        r = ref.states(t0 + offsets)
-    v = np.empty((N, m))
-    v[0] = B0_inv @ (r[1] - A0 @ r[0])
-    if N > 1:
-        v[1:] = (r[2:] - r[1:-1] @ A_T) @ B_inv_T
-    if piece is not None:
-        r.flags.writeable = v.flags.writeable = False
-        pieces[piece] = (r, v)
-    return r, v
+    """x_ref at t0, t0 + first, t0 + first + T, ... (N + 1, n) and u_ref (N, m) for ``mpc``
+    at the MPC instant t0 [s] with the first interval ``first_period`` [s]: the run's
+    ``control.reference.ReferenceWindow`` (made once per MPC and first interval)."""
+    return parts.reference.window(mpc, first_period, parts.schedule.dt).at(t0)

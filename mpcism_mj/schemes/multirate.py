@@ -32,11 +32,11 @@ from mpcism_mj.control.belief import per_channel
 from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
 from mpcism_mj.control.monitor import TOLERANCE, PeriodMonitor, ratio
 from mpcism_mj.control.mpc import MPCDesign, design_mpc, make_mpc
+from mpcism_mj.control.parts import Parts
 from mpcism_mj.errors import ConfigError, how_many
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.running.rates import Schedule
 from mpcism_mj.schemes.common import (
-    Parts,
     check_terminal,
     intersample,
     ism_umax,
@@ -93,6 +93,8 @@ class MultirateController(Controller):
     ``residual`` (observed |d - d_hat| per ISM step, recorded at the step it is observed and
     held over the ISM period; 0 before the first), ``residual_bound`` (its design bound),
     ``u_ism_bound`` (rows, m) (U_ism, held over the MPC period).
+
+    ``first_level``: the allocation level selected at x0 (its design is ``design_metrics``).
     """
 
     def __init__(
@@ -103,6 +105,7 @@ class MultirateController(Controller):
         n: int,
         residual: ResidualBound,
         parts: Parts | None = None,
+        first_level: int = 0,
     ) -> None:
         self.supervisor = MPCSupervisor(mpc)
         self.mpc = mpc
@@ -123,6 +126,9 @@ class MultirateController(Controller):
         self._u = np.zeros(m)
         self._gamma = 0.0
         self._scalar = m == 1
+        self._first_level = first_level
+        # one input: the upper input bound [N], as a float for the per-instant clip
+        self._u_hi = float(parts.u_bounds[0, 1]) if parts is not None else math.inf
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start from x0 (n,); adds this scheme's fields to ``trace``."""
@@ -328,8 +334,13 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
         mpc = make_mpc(design, config.mpc.solver, reference=not parts.reference.is_zero)
         levels.append(AllocationLevel(threshold, U_ism, gamma, design, mpc))
     allocated = AllocatedMPC(levels, config.allocation.rule)
-    controller = MultirateController(allocated, ism, schedule, nominal.n, residual, parts)
-    controller._u_hi = float(parts.u_bounds[0, 1])
     x0 = np.array(config.sim.x0, dtype=float) if config.sim.x0 else np.zeros(nominal.n)
-    controller._first_level = allocated.level_of(x0)
-    return controller
+    return MultirateController(
+        allocated,
+        ism,
+        schedule,
+        nominal.n,
+        residual,
+        parts,
+        first_level=allocated.level_of(x0),
+    )

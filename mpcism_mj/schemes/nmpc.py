@@ -37,10 +37,11 @@ import pinocchio as pin
 
 from mpcism_mj.config import Config, InnerLoopConfig
 from mpcism_mj.control.base import Controller
-from mpcism_mj.control.inner_loop import check_actuators
+from mpcism_mj.control.inner_loop import check_actuators, joint_metrics
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.control.monitor import PeriodMonitor
 from mpcism_mj.control.nmpc import NMPCSupervisor, NonlinearMPC, design_nmpc
+from mpcism_mj.control.parts import Parts
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.inverse_dynamics import (
     DoubleIntegrator,
@@ -54,7 +55,7 @@ from mpcism_mj.nominal.pinocchio_model import NominalModel
 from mpcism_mj.nominal.symbolic import SymbolicDynamics, rk4
 from mpcism_mj.plant.mjcf import load_mujoco
 from mpcism_mj.registry import SCHEMES
-from mpcism_mj.schemes.common import Parts, ism_umax
+from mpcism_mj.schemes.common import ism_umax
 
 
 class NMPCController(Controller):
@@ -236,6 +237,11 @@ class NMPCController(Controller):
             "K": d.K.tolist(),
             "P": d.P.tolist(),
         }
+
+    def run_metrics(self, trace: dict[str, np.ndarray]) -> dict[str, Any]:
+        """The manipulator's metrics (``control.inner_loop.joint_metrics``): it drives the
+        joint torques itself."""
+        return joint_metrics(trace, self.parts.x_bounds, self.nq)
 
     @property
     def solve_us(self) -> list[float]:

@@ -29,12 +29,13 @@ from mpcism_mj.control.base import (
 from mpcism_mj.control.guarantees import open_loop_bound
 from mpcism_mj.control.monitor import PeriodMonitor, ratio
 from mpcism_mj.control.mpc import LinearMPC, dlqr
+from mpcism_mj.control.parts import Parts
 from mpcism_mj.control.region import Region, region_of_attraction
 from mpcism_mj.control.tube import TubeDesign, design_tube
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
 from mpcism_mj.registry import SCHEMES
-from mpcism_mj.schemes.common import Parts, check_terminal, reference_window
+from mpcism_mj.schemes.common import check_terminal, reference_window
 
 TOLERANCE = 1e-9  # round-off allowed on the error's box check
 
