@@ -47,7 +47,8 @@ class Controller(ABC):
     #: inputs (m): set by the subclass (``build`` refuses a controller without it)
     m: int
     #: True for a controller that commands a manipulator's joint torques itself, without the
-    #: inverse-dynamics loop (the nonlinear MPC): the run reports the manipulator's metrics.
+    #: inverse-dynamics loop (the nonlinear MPC, which reports the manipulator's metrics in
+    #: its ``run_metrics``).
     drives_joint_torques: bool = False
     #: the MPC supervisor of an MPC-based controller (None: no MPC); its MPC's design is
     #: ``mpc_design()``
