@@ -89,7 +89,7 @@ def test_no_module_below_the_top_imports_the_package_itself():
         for node in ast.walk(ast.parse(path.read_text())):
             if isinstance(node, ast.Import) and any(a.name == "mpcism_mj" for a in node.names):
                 offenders.append(str(path))
-            if isinstance(node, ast.ImportFrom) and node.module == "mpcism_mj":
-                if any(a.name.startswith("_") and a.name != "_mujoco" for a in node.names):
-                    offenders.append(str(path))
+            private = isinstance(node, ast.ImportFrom) and node.module == "mpcism_mj"
+            if private and any(a.name.startswith("_") for a in node.names):
+                offenders.append(str(path))
     assert offenders == []

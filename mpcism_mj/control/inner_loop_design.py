@@ -1,11 +1,9 @@
 """The manipulator's inner-loop design: eta's bound over the box, the v box, the U_max checks.
 
-Ferrara, Incremona & Magni (2013), docs/manipulator.md. The scheme's controller is designed on
-the decoupled double integrators qddot = v (``mpcism_mj.nominal.inverse_dynamics.
-DoubleIntegrator``); the inverse dynamics (``mpcism_mj.control.inner_loop``, the runtime)
-turn v (m,) [rad/s^2] into the motor torques tau = M_hat(q) v + n_hat(q, qdot). On the plant,
-M(q) qddot + n(q, qdot) + D qdot + f = tau (M, n with the payload, D the extra damping, f the
-joint friction, all unknown to the model), so
+Ferrara, Incremona & Magni (2013), docs/manipulator.md. The scheme is designed on the double
+integrators qddot = v; the runtime (``mpcism_mj.control.inner_loop``) applies the torques
+tau = M_hat(q) v + n_hat(q, qdot). On the plant, M(q) qddot + n(q, qdot) + D qdot + f = tau
+(M, n with the payload, D the extra damping, f the joint friction, unknown to the model), so
 
     qddot = v + eta,   eta = -M(q)^-1 (dM(q) v + dn(q, qdot) + D qdot + f),
 
