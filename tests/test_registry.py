@@ -182,7 +182,9 @@ def test_the_registry_imports_nothing_of_the_package_but_its_errors():
     loaded = subprocess.run(
         [sys.executable, "-c", probe], capture_output=True, text=True, check=True, cwd=ROOT
     ).stdout
-    assert loaded.strip() == "['mpcism_mj', 'mpcism_mj.errors', 'mpcism_mj.registry']"
+    # the package's __init__ (lazy) brings its version only
+    expected = ["mpcism_mj", "mpcism_mj._version", "mpcism_mj.errors", "mpcism_mj.registry"]
+    assert loaded.strip() == str(expected)
 
 
 def test_a_third_party_package_registers_through_the_entry_point_group(tmp_path, monkeypatch):
