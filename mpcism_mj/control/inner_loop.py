@@ -61,7 +61,7 @@ from mpcism_mj.nominal.pinocchio_model import NominalModel
 from mpcism_mj.plant.disturbances import Bounds
 from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco
 from mpcism_mj.plant.mujoco_plant import add_payload
-from mpcism_mj.running.rates import Schedule
+from mpcism_mj.rates import Schedule
 
 
 @dataclass(frozen=True)

@@ -1,1 +1,1 @@
-"""Running a stack: rates, build, loop, metrics, results and figures."""
+"""Running a stack: build, loop, metrics, results and figures (the schedule is ``mpcism_mj.rates``)."""

@@ -33,9 +33,9 @@ from mpcism_mj.plant.disturbances import Disturbance, WorstMargin, _per_channel,
 from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco, model_info
 from mpcism_mj.plant.mujoco_plant import Plant, add_payload
 from mpcism_mj.plant.sensing import Sensor
+from mpcism_mj.rates import make_schedule
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.resources import model_path
-from mpcism_mj.running.rates import make_schedule
 from mpcism_mj.running.stack import Stack
 from mpcism_mj.schemes.common import Parts
 

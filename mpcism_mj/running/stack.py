@@ -17,7 +17,7 @@ from mpcism_mj.plant.disturbances import Bounds
 from mpcism_mj.plant.mjcf import ModelInfo
 from mpcism_mj.plant.mujoco_plant import Plant
 from mpcism_mj.plant.sensing import Sensor
-from mpcism_mj.running.rates import Schedule
+from mpcism_mj.rates import Schedule
 
 
 @dataclass

@@ -27,7 +27,7 @@ from mpcism_mj.errors import ConfigError, how_many
 from mpcism_mj.nominal import NominalModel
 from mpcism_mj.plant.disturbances import Bounds
 from mpcism_mj.plant.mjcf import ModelInfo
-from mpcism_mj.running.rates import Schedule
+from mpcism_mj.rates import Schedule
 
 
 @dataclass(frozen=True)

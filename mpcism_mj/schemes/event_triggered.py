@@ -57,8 +57,8 @@ from mpcism_mj.control.monitor import PeriodMonitor
 from mpcism_mj.control.mpc import LinearMPC
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
+from mpcism_mj.rates import Schedule, ratio
 from mpcism_mj.registry import SCHEMES
-from mpcism_mj.running.rates import Schedule, ratio
 from mpcism_mj.schemes.common import (
     Parts,
     attach_guarantee,

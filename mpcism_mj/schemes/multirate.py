@@ -33,8 +33,8 @@ from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
 from mpcism_mj.control.monitor import TOLERANCE, PeriodMonitor, ratio
 from mpcism_mj.control.mpc import MPCDesign, design_mpc, make_mpc
 from mpcism_mj.errors import ConfigError, how_many
+from mpcism_mj.rates import Schedule
 from mpcism_mj.registry import SCHEMES
-from mpcism_mj.running.rates import Schedule
 from mpcism_mj.schemes.common import (
     Parts,
     check_terminal,

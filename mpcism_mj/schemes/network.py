@@ -16,7 +16,7 @@ from typing import Any
 
 import numpy as np
 
-from mpcism_mj.running.rates import ratio
+from mpcism_mj.rates import ratio
 
 NEVER = sys.maxsize  # "no packet in flight"
 

@@ -24,8 +24,8 @@ from mpcism_mj.control.base import (
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.control.monitor import PeriodMonitor
 from mpcism_mj.control.mpc import LinearMPC
+from mpcism_mj.rates import Schedule
 from mpcism_mj.registry import SCHEMES
-from mpcism_mj.running.rates import Schedule
 from mpcism_mj.schemes.common import (
     Parts,
     attach_guarantee,
