@@ -1,9 +1,10 @@
+import dataclasses
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from mpcism_mj.control.mpc import MPCDesign, design_mpc
+from mpcism_mj.control.mpc import MPCDesign, MPCProblem, design_mpc
 from mpcism_mj.nominal import NominalModel
 from mpcism_mj.resources import model_path
 
@@ -23,6 +24,20 @@ def cart_nominal() -> NominalModel:
 @pytest.fixture(scope="module")
 def design(cart_nominal) -> MPCDesign:
     """The paper's FHOCP: T = 0.2 s, Q = I, R = 1, N = 3, u_bar_MPC = 1, |x| <= 3, gamma 0.004."""
-    return design_mpc(
-        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, U_BOX, X_BOX, 0.004,
-    )  # fmt: skip
+    return design_mpc(paper_problem(cart_nominal))
+
+
+def paper_problem(cart_nominal, **changes) -> MPCProblem:
+    """The paper's FHOCP's inputs (the ``design`` fixture's), with ``changes`` to fields."""
+    problem = MPCProblem(
+        A_c=cart_nominal.A,
+        B_c=cart_nominal.B0,
+        period=0.2,
+        Q=np.eye(2),
+        R=np.eye(1),
+        horizon=3,
+        u_bounds=U_BOX,
+        x_bounds=X_BOX,
+        gamma=0.004,
+    )
+    return dataclasses.replace(problem, **changes)

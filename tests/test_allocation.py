@@ -67,6 +67,7 @@ def _worst_ball(maps: np.ndarray, n: int, radius: float) -> float:
 @pytest.mark.usefixtures("one_blas_thread")
 def test_residual_bound_formula_on_the_cart(paper_stack):
     from mpcism_mj.control.allocation import derived_delta, residual_design
+    from mpcism_mj.control.guarantees import ResidualProblem
 
     nominal, dt = paper_stack.nominal, paper_stack.schedule.dt
     x_max = np.array([3.0, 3.0])
@@ -77,10 +78,18 @@ def test_residual_bound_formula_on_the_cart(paper_stack):
     assert derived_delta("constant", 0.5, nominal.A, nominal.B0, 1, x_max, 2.0, 0.01) == 0.0
 
     def design(**kw):
+        problem = ResidualProblem(
+            A=nominal.A, B=nominal.B0, W=1.0, w_u=0.02, nq=1, physics_dt=dt, x_max=x_max, u_bar=2.0
+        )
         return residual_design(
-            nominal.A, nominal.B0, np.array([0.0, 1.0]), 1, 0.01, 20, 1.0, delta_m, 0.02, True,
-            dt, x_max, 2.0, **kw,
-        )  # fmt: skip
+            problem,
+            C=np.array([0.0, 1.0]),
+            ism_period=0.01,
+            mpc_every_ism=20,
+            delta_m=delta_m,
+            estimate=True,
+            **kw,
+        )
 
     rb = design()
     # U_ism >= W: only the estimate error and the unmatched part remain, whatever U_ism

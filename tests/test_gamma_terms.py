@@ -33,7 +33,7 @@ import pytest
 from threadpoolctl import threadpool_limits
 
 from mpcism_mj import build, load_config
-from mpcism_mj.control.guarantees import ISMResidual, ism_residual
+from mpcism_mj.control.guarantees import ISMResidual, ResidualProblem, ism_residual
 from mpcism_mj.control.ism import ContinuousISM, sliding_rows
 from mpcism_mj.resources import model_path
 from mpcism_mj.schemes.common import ism_umax
@@ -63,6 +63,7 @@ CASES = {
     "arm_filtered": ("arm_tracking", []),
 }
 MODELS = {"cart_ism_mpc": "cart_spring_damper", "two_carts_ism_mpc": "two_carts"}
+PROBLEM_FIELDS = [f.name for f in dataclasses.fields(ResidualProblem)]
 
 
 @dataclass
@@ -82,7 +83,9 @@ class Case:
     change: np.ndarray | None  # the declared bound of w_m's change per physics step
 
     def analytic(self, **changes) -> ISMResidual:
-        return ism_residual(**{**self.args, **changes})
+        args = {**self.args, **changes}
+        problem = ResidualProblem(**{k: args.pop(k) for k in PROBLEM_FIELDS})
+        return ism_residual(problem, **args)
 
     def terms(self) -> dict[str, np.ndarray | float]:
         """Each term of gamma: the reported scalars, or for a box per component, isolated

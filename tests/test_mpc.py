@@ -5,9 +5,15 @@ import itertools
 import numpy as np
 import pytest
 
-from mpcism_mj.control.mpc import LinearMPC, design_mpc, maximal_admissible_set, tightening_radii
+from mpcism_mj.control.mpc import (
+    LinearMPC,
+    MPCProblem,
+    design_mpc,
+    maximal_admissible_set,
+    tightening_radii,
+)
 from mpcism_mj.errors import SolverError
-from tests.conftest import U_BOX, X0, X_BOX
+from tests.conftest import X0, paper_problem
 
 
 def test_dare_and_lqr_reproduce_33_34(design):
@@ -72,10 +78,7 @@ def test_shorter_first_step_changes_the_plan(design):
 
 
 def _ellipsoid_design(cart_nominal, horizon):
-    return design_mpc(
-        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), horizon, U_BOX, X_BOX, 0.004,
-        terminal="ellipsoid",
-    )  # fmt: skip
+    return design_mpc(paper_problem(cart_nominal, horizon=horizon, terminal="ellipsoid"))
 
 
 def test_ellipsoid_19_makes_the_papers_problem_infeasible_at_x0(cart_nominal):
@@ -102,18 +105,13 @@ def test_polytope_terminal_set_contains_the_ellipsoid(design):
 
 
 def test_without_a_terminal_set_the_qp_has_only_the_stage_constraints(cart_nominal):
-    design = design_mpc(
-        cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, U_BOX, X_BOX, 0.004,
-        terminal="none",
-    )  # fmt: skip
+    design = design_mpc(paper_problem(cart_nominal, terminal="none"))
     assert design.terminal_H.shape == (0, 2)
     # From x = [2.5, 0.3] the terminal polytope (|K x_3| <= 1) cannot be reached in three
     # steps, but the tightened boxes alone can be kept: infeasible with, feasible without.
     x = np.array([2.5, 0.3])
     with pytest.raises(SolverError):
-        LinearMPC(design_mpc(
-            cart_nominal.A, cart_nominal.B0, 0.2, np.eye(2), np.eye(1), 3, U_BOX, X_BOX, 0.004,
-        )).solve(x)  # fmt: skip
+        LinearMPC(design_mpc(paper_problem(cart_nominal))).solve(x)
     solution = LinearMPC(design, "daqp").solve(x)
     for k in range(1, 4):
         assert (np.abs(solution.predicted[k]) <= design.x_box(k)[1] + 1e-9).all()
@@ -140,8 +138,19 @@ def test_box_radii_propagate_each_component_through_the_map():
 def test_the_box_design_keeps_its_margins_per_component():
     A, B = _double_integrator()
     gamma = np.array([2e-3, 0.05])  # a few mrad on the angle, a velocity band
-    design = design_mpc(A, B, 0.02, np.diag([1e4, 10.0]), np.eye(1), 10, [[-20.0, 20.0]],
-                        [[-1.6, 1.6], [-2.0, 2.0]], gamma, robust=True)  # fmt: skip
+    problem = MPCProblem(
+        A_c=A,
+        B_c=B,
+        period=0.02,
+        Q=np.diag([1e4, 10.0]),
+        R=np.eye(1),
+        horizon=10,
+        u_bounds=[[-20.0, 20.0]],
+        x_bounds=[[-1.6, 1.6], [-2.0, 2.0]],
+        gamma=gamma,
+        robust=True,
+    )
+    design = design_mpc(problem)
     assert design.box and design.radii.shape == (11, 2)
     # the angle's bound moves by its own share, not by the velocity's: a ball would take
     # r_10 >= 10 |gamma| = 0.5 from both

@@ -10,7 +10,7 @@ from threadpoolctl import threadpool_limits
 from mpcism_mj import config as config_mod
 from mpcism_mj import run
 from mpcism_mj.cli import main
-from mpcism_mj.control.mpc import residual_bound
+from mpcism_mj.control.guarantees import residual_bound
 from mpcism_mj.running.build import build
 from mpcism_mj.running.loop import simulate
 

@@ -17,7 +17,14 @@ import pytest
 
 from mpcism_mj import ConfigError, build, load_config, run
 from mpcism_mj.cli import main
-from mpcism_mj.control.mpc import LinearMPC, SeparableMPC, blocks, design_mpc, make_mpc
+from mpcism_mj.control.mpc import (
+    LinearMPC,
+    MPCProblem,
+    SeparableMPC,
+    blocks,
+    design_mpc,
+    make_mpc,
+)
 from mpcism_mj.errors import SolverError
 from mpcism_mj.nominal import NominalModel, parity
 from mpcism_mj.nominal.inverse_dynamics import DoubleIntegrator, invariant_joints
@@ -577,7 +584,19 @@ def test_the_separable_mpc_finds_the_single_qps_minimiser():
     x_box = np.vstack([np.tile([-0.3, 0.3], (7, 1)), np.tile([-0.8, 0.8], (7, 1))])
     u_box = np.tile([-4.0, 4.0], (7, 1))
     gamma = np.full(14, 1e-3)
-    design = design_mpc(model.A, model.B0, 0.02, Q, np.eye(7), 10, u_box, x_box, gamma, "none")
+    problem = MPCProblem(
+        A_c=model.A,
+        B_c=model.B0,
+        period=0.02,
+        Q=Q,
+        R=np.eye(7),
+        horizon=10,
+        u_bounds=u_box,
+        x_bounds=x_box,
+        gamma=gamma,
+        terminal="none",
+    )
+    design = design_mpc(problem)
     assert len(blocks(design)) == 7
     separable = make_mpc(design, "daqp", reference=True)
     single = LinearMPC(design, "daqp", reference=True)

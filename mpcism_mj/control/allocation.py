@@ -58,7 +58,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
-from mpcism_mj.control.mpc import LinearMPC, MPCDesign, MPCSolution, residual_bound
+from mpcism_mj.control.guarantees import ResidualProblem, residual_bound
+from mpcism_mj.control.mpc import LinearMPC, MPCDesign, MPCSolution
 from mpcism_mj.errors import SolverError
 from mpcism_mj.nominal.linear import zoh
 
@@ -148,27 +149,26 @@ def _dot(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def residual_design(
-    A_c: np.ndarray,
-    B_c: np.ndarray,
+    problem: ResidualProblem,
+    *,
     C: np.ndarray,
-    nq: int,
     ism_period: float,
     mpc_every_ism: int,
-    W: np.ndarray,
     delta_m: np.ndarray,
-    unmatched: np.ndarray,
     estimate: bool,
-    physics_dt: float,
-    x_max: np.ndarray,
-    u_bar: np.ndarray,
     ism: bool = True,
     jumps: int = 0,
     jump: np.ndarray | None = None,
 ) -> ResidualBound:
-    """Evaluate the norms of the residual-bound formula for the nominal (A_c (n, n), B_c (n, m)),
-    sliding rows C (m, n), ISM period tau [s], M = T / tau, matched bounds W (m,), changes
-    delta_m (m,), unmatched bounds (nq,), physics step dt [s], state box half-widths x_max
-    (n,) and input bounds u_bar (m,) (the largest |u_j|)."""
+    """Evaluate the norms of the residual-bound formula (module docstring) for ``problem``
+    (``control.guarantees.ResidualProblem``: the nominal (A (n, n), B (n, m)), the matched
+    bounds W (m,) and unmatched ones w_u (nq,), physics step dt [s], state box half-widths
+    x_max (n,) and input bounds u_bar (m,), the largest |u_j|), with the sliding rows C (m, n),
+    ISM period tau [s], M = T / tau ISM steps per MPC period and changes delta_m (m,).
+    ``estimate``: the discrete ISM's disturbance estimate is on; ``ism`` False: no ISM at all;
+    ``jumps``: at most that many reversals of w_m a period, each a change of ``jump`` (m,)."""
+    A_c, B_c, nq, W, unmatched = problem.A, problem.B, problem.nq, problem.W, problem.w_u
+    physics_dt, x_max, u_bar = problem.physics_dt, problem.x_max, problem.u_bar
     n, m = B_c.shape
     C = np.atleast_2d(np.asarray(C, dtype=float))
     W, delta_m = np.atleast_1d(np.asarray(W, float)), np.atleast_1d(np.asarray(delta_m, float))
@@ -195,18 +195,30 @@ def residual_design(
     accel = float(np.linalg.norm(np.abs(A_c) @ rate))
     g_T = np.array([residual_bound(A_c, np.abs(B_c[:, j]), period) for j in range(m)])
     g_tau = np.array([residual_bound(A_c, np.abs(B_c[:, j]), ism_period) for j in range(m)])
-    lip_tau = max(float(np.linalg.norm(scipy.linalg.expm(A_c * s), 2))
-                  for s in np.linspace(0.0, ism_period, 11))  # fmt: skip
+    lip_tau = max(
+        float(np.linalg.norm(scipy.linalg.expm(A_c * s), 2))
+        for s in np.linspace(0.0, ism_period, 11)
+    )
     return ResidualBound(
-        ism=ism, estimate=estimate, W=W, delta_m=delta_m, b=float(np.linalg.norm(B_d)),
-        gamma_u=residual_bound(A_c, rate_u, ism_period), pi_norm=float(np.linalg.norm(Pi, 2)),
-        pb_norm=float(np.linalg.norm(P_B, 2)), growth=growth, g_T=g_T,
+        ism=ism,
+        estimate=estimate,
+        W=W,
+        delta_m=delta_m,
+        b=float(np.linalg.norm(B_d)),
+        gamma_u=residual_bound(A_c, rate_u, ism_period),
+        pi_norm=float(np.linalg.norm(Pi, 2)),
+        pb_norm=float(np.linalg.norm(P_B, 2)),
+        growth=growth,
+        g_T=g_T,
         gamma_u_T=residual_bound(A_c, rate_u, period),
-        e_int=0.5 * ism_period * physics_dt * accel, e_int_T=0.5 * period * physics_dt * accel,
-        powers=np.array(powers), jumps=int(jumps),
+        e_int=0.5 * ism_period * physics_dt * accel,
+        e_int_T=0.5 * period * physics_dt * accel,
+        powers=np.array(powers),
+        jumps=int(jumps),
         jump=np.zeros(m) if jump is None else np.asarray(jump, dtype=float),
-        lip_tau=lip_tau, g_tau=g_tau,
-    )  # fmt: skip
+        lip_tau=lip_tau,
+        g_tau=g_tau,
+    )
 
 
 def derived_delta(

@@ -1,5 +1,11 @@
 """What the robust design needs to hold by construction (``docs/guarantees.md``).
 
+* ``residual_bound``: the one-step bound of a residual with bounded rates, the gap it opens
+  between the nominal x' = A x and the plant over one period.
+* ``ResidualProblem``: what every residual bound here is taken over (the nominal model, the
+  disturbance bounds, the integrator's step and the boxes); ``ism_residual``,
+  ``open_loop_residual``, ``open_loop_bound`` and the discrete ISM's
+  ``control.allocation.residual_design`` each take one.
 * ``ism_residual``: the one-period bound gamma of the residual the continuous ISM leaves,
   for any sliding rows G (m, n) with G B invertible. In sliding mode the equivalent
   control is u_eq = -w_m - (G B)^-1 G B_perp w_u (Sigma' = 0), so the closed loop is
@@ -35,8 +41,8 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
-from mpcism_mj.control.mpc import residual_bound
 from mpcism_mj.errors import ConfigError
+from mpcism_mj.nominal.linear import zoh
 
 
 @dataclass(frozen=True)
@@ -92,31 +98,62 @@ def sliding_margin(
     return Umax - (W + c), c
 
 
+def residual_bound(A_c: np.ndarray, rate_bound: np.ndarray, period: float) -> float:
+    """One-step bound gamma on the nominal-vs-plant gap caused over ``period`` [s].
+
+    A residual w(t) with |w_j(t)| <= rate_bound[j] (n,) entering x' = A x + w (A_c (n, n))
+    moves the state after T by |int_0^T e^{A s} w ds| <= sum_j rate_bound[j]
+    int_0^T |e^{A s} e_j| ds (Euclidean norm; exact for one non-zero rate, valid for several).
+    """
+    if not np.any(rate_bound):
+        return 0.0
+    s = np.linspace(0.0, period, 201)
+    columns = np.array([np.linalg.norm(scipy.linalg.expm(A_c * si), axis=0) for si in s])
+    return float(np.trapezoid(columns, s, axis=0) @ np.abs(rate_bound))
+
+
+@dataclass(frozen=True, kw_only=True)
+class ResidualProblem:
+    """What a residual bound is taken over, whatever the ISM (or none) that acts on it.
+
+    The nominal x' = A x + B u (A (n, n), B (n, m)) with nq positions; the disturbance
+    bounds W (m,) matched [input units] and w_u (nq,) unmatched, on the position
+    derivatives; the plant's physics step ``physics_dt`` [s] (its first-order integrator's
+    error); x_max (n,) and u_bar (m,) the largest |x_j|, |u_j| in the boxes. Passed as is,
+    never converted: the bounds are computed from exactly these values.
+    """
+
+    A: np.ndarray
+    B: np.ndarray
+    W: np.ndarray
+    w_u: np.ndarray
+    nq: int
+    physics_dt: float
+    x_max: np.ndarray
+    u_bar: np.ndarray
+
+
 def ism_residual(
-    A: np.ndarray,
-    B: np.ndarray,
+    problem: ResidualProblem,
+    period: float,
+    *,
     G: np.ndarray,
     Umax: np.ndarray,
-    W: np.ndarray,
-    w_u: np.ndarray,
-    nq: int,
-    period: float,
     ism_period: float,
-    physics_dt: float,
-    x_max: np.ndarray,
-    u_bar: np.ndarray,
     variant: str = "sign",
     delta: float = 0.01,
 ) -> ISMResidual:
     """gamma over one MPC period ``period`` [s] for the continuous ISM (module docstring).
 
-    A (n, n), B (n, m), G (m, n); Umax, W (m,) [input units]; w_u (nq,) unmatched bounds on
-    the position derivatives; ``ism_period``, ``physics_dt`` [s]; x_max (n,), u_bar (m,) the
-    largest |x_j|, |u_j| in the boxes (for the integration term). ``variant``: 'sign', or
+    ``problem``: the nominal model, the disturbance bounds and the boxes (``ResidualProblem``);
+    G (m, n) the sliding rows, Umax (m,) the ISM's gain [input units], ``ism_period`` [s]
+    (the integration term uses the problem's x_max, u_bar). ``variant``: 'sign', or
     'boundary' (|z| <= delta + tau (U + W + c) instead); 'filtered' is not covered: its
     chattering term is taken as the boundary layer's with delta = U_max * filter lag, which
     the residual monitor checks on the run.
     """
+    A, B, W, w_u, nq = problem.A, problem.B, problem.W, problem.w_u, problem.nq
+    physics_dt, x_max, u_bar = problem.physics_dt, problem.x_max, problem.u_bar
     n = B.shape[0]
     GB_inv = np.linalg.inv(G @ B)
     E_u = np.zeros((n, nq))
@@ -142,47 +179,54 @@ def ism_residual(
     # Per component: the same terms with |.| entrywise instead of the Euclidean norm.
     entries = _integral_of_entries(grid, np.eye(n))
     by_parts_entries = np.abs(B) + _integral_of_entries(grid, A @ B)
-    bound = (entries @ rate + by_parts_entries @ z_bar
-             + 0.5 * period * physics_dt * (np.abs(A) @ v))  # fmt: skip
+    bound = entries @ rate + by_parts_entries @ z_bar + 0.5 * period * physics_dt * (np.abs(A) @ v)
     return ISMResidual(
-        gamma=gamma, unmatched=unmatched_part, deficit=deficit_part, chattering=chattering,
-        integration=integration, dominates=bool(np.all(margin >= 0)), margin=margin,
-        reinjected=c, bound=bound,
-    )  # fmt: skip
+        gamma=gamma,
+        unmatched=unmatched_part,
+        deficit=deficit_part,
+        chattering=chattering,
+        integration=integration,
+        dominates=bool(np.all(margin >= 0)),
+        margin=margin,
+        reinjected=c,
+        bound=bound,
+    )
 
 
-def open_loop_residual(
-    A: np.ndarray, B: np.ndarray, W: np.ndarray, w_u: np.ndarray, nq: int, period: float,
-    physics_dt: float, x_max: np.ndarray, u_bar: np.ndarray,
-) -> float:  # fmt: skip
-    """gamma without an ISM: the whole matched W through B and w_u, plus the integrator."""
-    rate, v = _open_loop_rates(A, B, W, w_u, nq, x_max, u_bar)
-    integration = 0.5 * period * physics_dt * float(np.linalg.norm(np.abs(A) @ v))
+def open_loop_residual(problem: ResidualProblem, period: float) -> float:
+    """gamma over ``period`` [s] without an ISM: the whole matched W through B and w_u, plus
+    the integrator (``problem``: ``ResidualProblem``)."""
+    A = problem.A
+    rate, v = _open_loop_rates(problem)
+    integration = 0.5 * period * problem.physics_dt * float(np.linalg.norm(np.abs(A) @ v))
     return residual_bound(A, rate, period) + integration
 
 
-def open_loop_bound(
-    A: np.ndarray, B: np.ndarray, W: np.ndarray, w_u: np.ndarray, nq: int, period: float,
-    physics_dt: float, x_max: np.ndarray, u_bar: np.ndarray,
-) -> np.ndarray:  # fmt: skip
+def open_loop_bound(problem: ResidualProblem, period: float) -> np.ndarray:
     """``open_loop_residual`` per state component (n,)."""
-    rate, v = _open_loop_rates(A, B, W, w_u, nq, x_max, u_bar)
+    A = problem.A
+    rate, v = _open_loop_rates(problem)
     entries = _integral_of_entries(_exp_grid(A, period), np.eye(A.shape[0]))
-    return entries @ rate + 0.5 * period * physics_dt * (np.abs(A) @ v)
+    return entries @ rate + 0.5 * period * problem.physics_dt * (np.abs(A) @ v)
 
 
-def _open_loop_rates(A, B, W, w_u, nq, x_max, u_bar) -> tuple[np.ndarray, np.ndarray]:
+def _open_loop_rates(problem: ResidualProblem) -> tuple[np.ndarray, np.ndarray]:
     """The residual's rate bound (n,) without an ISM, and the bound v (n,) of |x'|."""
+    A, B, W = problem.A, problem.B, problem.W
     rate = np.zeros(A.shape[0])
-    rate[:nq] = w_u
+    rate[: problem.nq] = problem.w_u
     rate += np.abs(B) @ W
-    return rate, np.abs(A) @ x_max + np.abs(B) @ (u_bar + W)
+    return rate, np.abs(A) @ problem.x_max + np.abs(B) @ (problem.u_bar + W)
 
 
 def intersample_margin(
-    A: np.ndarray, B: np.ndarray, period: float, x_max: np.ndarray, u_bar: np.ndarray,
+    A: np.ndarray,
+    B: np.ndarray,
+    period: float,
+    x_max: np.ndarray,
+    u_bar: np.ndarray,
     points: int = 201,
-) -> np.ndarray:  # fmt: skip
+) -> np.ndarray:
     """mu (n,): how far the nominal x' = A x + B u under a held u may leave, between the two
     ends of one period, the segment joining its end values, from any |x(0)| <= x_max (n,)
     with |u| <= u_bar (m,).
@@ -193,8 +237,6 @@ def intersample_margin(
     d lies below its larger grid value plus (delta^2 / 8) sup |x''|, x'' = A^2 x + A B u and
     |x(tau)| <= max_tau |e^{A tau}| x_max + |Gamma(tau)| u_bar: that term is added.
     """
-    from mpcism_mj.nominal.linear import zoh
-
     x_max = np.asarray(x_max, dtype=float)
     u_bar = np.asarray(u_bar, dtype=float)
     n = A.shape[0]
@@ -222,9 +264,12 @@ def _support(rows: np.ndarray, rho: float | np.ndarray) -> np.ndarray:
 
 
 def robust_admissible_set(
-    A_K: np.ndarray, H: np.ndarray, h: np.ndarray, rho: float | np.ndarray,
+    A_K: np.ndarray,
+    H: np.ndarray,
+    h: np.ndarray,
+    rho: float | np.ndarray,
     max_steps: int = 200,
-) -> tuple[np.ndarray, np.ndarray]:  # fmt: skip
+) -> tuple[np.ndarray, np.ndarray]:
     """X_f = Y (-) D, Y the maximal robust positively invariant set of z+ = A_K z + d,
     d in D, inside {H z <= h} (Kolmanovsky and Gilbert 1998); D the ball |d| <= rho (rho a
     scalar) or the box |d_i| <= rho_i (rho an (n,), ``mpc.tightening = 'box'``).

@@ -45,7 +45,7 @@ from mpcism_mj._mujoco import mujoco
 from mpcism_mj.config import Config
 from mpcism_mj.control.base import Controller, check_command
 from mpcism_mj.control.belief import Belief
-from mpcism_mj.control.mpc import residual_bound
+from mpcism_mj.control.guarantees import residual_bound
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.errors import ConfigError, how_many
 from mpcism_mj.nominal.inverse_dynamics import (

@@ -1,4 +1,5 @@
-"""The region of attraction of an MPC over a fixed grid of initial states (SPEC 4.9).
+"""The region of attraction of an MPC over a fixed grid of initial states (docs/tube.md,
+section "Region of attraction").
 
 A start x0 is in the region when the first FHOCP from it is feasible: the guarantees of
 ``docs/guarantees.md`` and ``docs/tube.md`` hold from such a start and say nothing

@@ -16,12 +16,14 @@ from mpcism_mj.config import Config
 from mpcism_mj.control.base import mpc_design_metrics
 from mpcism_mj.control.guarantees import (
     ISMResidual,
+    ResidualProblem,
     ism_residual,
     open_loop_bound,
     open_loop_residual,
+    residual_bound,
 )
 from mpcism_mj.control.ism import ContinuousISM, sliding_rows
-from mpcism_mj.control.mpc import LinearMPC, design_mpc, make_mpc, residual_bound
+from mpcism_mj.control.mpc import LinearMPC, MPCProblem, design_mpc, make_mpc
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.errors import ConfigError, how_many
 from mpcism_mj.nominal import NominalModel
@@ -107,19 +109,37 @@ def per_component(config: Config, parts: Parts, gamma) -> float | np.ndarray:
 
 def ism_guarantee(config: Config, parts: Parts, period: float) -> ISMResidual | float:
     """The continuous ISM's residual bound with its parts, or (ISM off) the open-loop one."""
-    nominal, bounds = parts.nominal, parts.disturbance
+    nominal = parts.nominal
     m = nominal.nu
-    dt = parts.schedule.dt
+    problem = residual_problem(parts)
     if not config.ism.enabled:
-        args = (nominal.A, nominal.B0, bounds.matched, bounds.unmatched, nominal.nq, period, dt,
-                parts.x_max, parts.u_bar)  # fmt: skip
-        return _OpenLoop(open_loop_residual(*args), open_loop_bound(*args))
+        return _OpenLoop(open_loop_residual(problem, period), open_loop_bound(problem, period))
     G = sliding_rows(np.array(config.ism.G, dtype=float), nominal.B0)
     return ism_residual(
-        nominal.A, nominal.B0, G, ism_umax(config, m), bounds.matched, bounds.unmatched,
-        nominal.nq, period, parts.schedule.ism_period, dt, parts.x_max, parts.u_bar,
-        config.ism.variant, config.ism.delta,
-    )  # fmt: skip
+        problem,
+        period,
+        G=G,
+        Umax=ism_umax(config, m),
+        ism_period=parts.schedule.ism_period,
+        variant=config.ism.variant,
+        delta=config.ism.delta,
+    )
+
+
+def residual_problem(parts: Parts) -> ResidualProblem:
+    """What the run's residual bounds are taken over: the nominal model, the design's
+    disturbance bounds, the physics step and the boxes of ``parts``."""
+    nominal, bounds = parts.nominal, parts.disturbance
+    return ResidualProblem(
+        A=nominal.A,
+        B=nominal.B0,
+        W=bounds.matched,
+        w_u=bounds.unmatched,
+        nq=nominal.nq,
+        physics_dt=parts.schedule.dt,
+        x_max=parts.x_max,
+        u_bar=parts.u_bar,
+    )
 
 
 @dataclass(frozen=True)
@@ -232,11 +252,15 @@ def mpc_and_ism(
     robust = config.mpc.design == "robust"
     gamma = design_gamma(config, parts, schedule.mpc_period)
     # The continuous ISM's bound grows with the time since the MPC instant: gamma is its sup.
-    design = design_mpc(
-        nominal.A, nominal.B0, schedule.mpc_period, parts.Q, parts.R, config.mpc.horizon,
-        u_bounds, parts.x_bounds, gamma, config.mpc.terminal, robust=robust,
-        aux_steps=aux_steps if robust else 0, gamma_sup=gamma if intersample(config) else None,
-    )  # fmt: skip
+    problem = mpc_problem(
+        config,
+        parts,
+        u_bounds,
+        gamma,
+        aux_steps=aux_steps if robust else 0,
+        gamma_sup=gamma if intersample(config) else None,
+    )
+    design = design_mpc(problem)
     ism = None
     if config.ism.enabled:
         ism = ContinuousISM(
@@ -245,6 +269,37 @@ def mpc_and_ism(
         )  # fmt: skip
     mpc = make_mpc(design, config.mpc.solver, reference=not parts.reference.is_zero)
     return mpc, ism
+
+
+def mpc_problem(
+    config: Config,
+    parts: Parts,
+    u_bounds: np.ndarray,
+    gamma: float | np.ndarray,
+    *,
+    aux_steps: int = 0,
+    gamma_sup: float | np.ndarray | None = None,
+) -> MPCProblem:
+    """The run's FHOCP inputs (``control.mpc.MPCProblem``): the nominal linearisation at the
+    MPC period, the weights, horizon, terminal set and design of ``config.mpc``, the true
+    state box of ``parts``; ``u_bounds`` (m, 2) the MPC's input box (18), ``gamma`` the
+    one-step residual bound (a ball radius or (n,)), ``aux_steps`` and ``gamma_sup`` as
+    ``MPCProblem`` takes them."""
+    return MPCProblem(
+        A_c=parts.nominal.A,
+        B_c=parts.nominal.B0,
+        period=parts.schedule.mpc_period,
+        Q=parts.Q,
+        R=parts.R,
+        horizon=config.mpc.horizon,
+        u_bounds=u_bounds,
+        x_bounds=parts.x_bounds,
+        gamma=gamma,
+        terminal=config.mpc.terminal,
+        robust=config.mpc.design == "robust",
+        aux_steps=aux_steps,
+        gamma_sup=gamma_sup,
+    )
 
 
 def reference_window(

@@ -41,8 +41,10 @@ from mpcism_mj.schemes.common import (
     intersample,
     ism_umax,
     mpc_input_bounds,
+    mpc_problem,
     per_component,
     reference_window,
+    residual_problem,
 )
 
 
@@ -232,16 +234,17 @@ class MultirateController(Controller):
         return self.supervisor.solve_us
 
 
-def _level_design(config: Config, parts: Parts, U_ism: np.ndarray, gamma: float, key: str,
-                  gamma_sup: float | None = None) -> MPCDesign:  # fmt: skip
-    nominal, schedule = parts.nominal, parts.schedule
+def _level_design(
+    config: Config,
+    parts: Parts,
+    U_ism: np.ndarray,
+    gamma: float,
+    key: str,
+    gamma_sup: float | None = None,
+) -> MPCDesign:
     u_bounds = mpc_input_bounds(parts.u_bounds, U_ism, key)
     try:
-        return design_mpc(
-            nominal.A, nominal.B0, schedule.mpc_period, parts.Q, parts.R, config.mpc.horizon,
-            u_bounds, parts.x_bounds, gamma, config.mpc.terminal,
-            robust=config.mpc.design == "robust", gamma_sup=gamma_sup,
-        )  # fmt: skip
+        return design_mpc(mpc_problem(config, parts, u_bounds, gamma, gamma_sup=gamma_sup))
     except ConfigError as exc:
         text = ", ".join(f"{u:g}" for u in U_ism)
         raise ConfigError(f"{key} (U_ism = {text}, gamma = {np.max(gamma):.4g}): {exc}") from None
@@ -312,10 +315,16 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
     if not ism_on:
         ism = None
     residual = residual_design(
-        nominal.A, nominal.B0, C, nominal.nq, tau, schedule.mpc_every // schedule.ism_every,
-        W, delta_m, bounds.unmatched, cfg.estimate, schedule.dt, parts.x_max, parts.u_bar,
-        ism=ism_on, jumps=jumps, jump=jump,
-    )  # fmt: skip
+        residual_problem(parts),
+        C=C,
+        ism_period=tau,
+        mpc_every_ism=schedule.mpc_every // schedule.ism_every,
+        delta_m=delta_m,
+        estimate=cfg.estimate,
+        ism=ism_on,
+        jumps=jumps,
+        jump=jump,
+    )
     rows, key = _levels(config, m, parts.u_bounds)
     levels = []
     for j, (threshold, U_ism) in enumerate(rows):

@@ -34,7 +34,7 @@ from mpcism_mj.control.tube import TubeDesign, design_tube
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
 from mpcism_mj.registry import SCHEMES
-from mpcism_mj.schemes.common import Parts, check_terminal, reference_window
+from mpcism_mj.schemes.common import Parts, check_terminal, reference_window, residual_problem
 
 TOLERANCE = 1e-9  # round-off allowed on the error's box check
 
@@ -145,18 +145,7 @@ def one_period_disturbance(parts: Parts, period: float) -> np.ndarray:
     """W (n,): the box of the one-period effect of the design's ``Bounds`` without an ISM
     (the matched bound through B, the unmatched one on the positions, the integrator's
     error; ``control.guarantees.open_loop_bound``)."""
-    nominal, bounds = parts.nominal, parts.disturbance
-    return open_loop_bound(
-        nominal.A,
-        nominal.B0,
-        bounds.matched,
-        bounds.unmatched,
-        nominal.nq,
-        period,
-        parts.schedule.dt,
-        parts.x_max,
-        parts.u_bar,
-    )
+    return open_loop_bound(residual_problem(parts), period)
 
 
 @SCHEMES.add("tube_mpc")
