@@ -39,7 +39,7 @@ import scipy.optimize
 from mpcism_mj._mujoco import mujoco
 from mpcism_mj.config import Config
 from mpcism_mj.control.belief import Belief
-from mpcism_mj.control.mpc import residual_bound
+from mpcism_mj.control.guarantees import residual_bound
 from mpcism_mj.control.reference import Reference
 from mpcism_mj.errors import ConfigError, how_many
 from mpcism_mj.nominal.inverse_dynamics import (
@@ -54,7 +54,7 @@ from mpcism_mj.nominal.pinocchio_model import NominalModel
 from mpcism_mj.plant.disturbances import Bounds
 from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco
 from mpcism_mj.plant.mujoco_plant import add_payload
-from mpcism_mj.running.rates import Schedule
+from mpcism_mj.rates import Schedule
 
 
 @dataclass(frozen=True)

@@ -34,15 +34,17 @@ from mpcism_mj.control.monitor import TOLERANCE, PeriodMonitor, ratio
 from mpcism_mj.control.mpc import MPCDesign, design_mpc, make_mpc
 from mpcism_mj.control.parts import Parts
 from mpcism_mj.errors import ConfigError, how_many
+from mpcism_mj.rates import Schedule
 from mpcism_mj.registry import SCHEMES
-from mpcism_mj.running.rates import Schedule
 from mpcism_mj.schemes.common import (
     check_terminal,
     intersample,
     ism_umax,
     mpc_input_bounds,
+    mpc_problem,
     per_component,
     reference_window,
+    residual_problem,
 )
 
 
@@ -238,16 +240,17 @@ class MultirateController(Controller):
         return self.supervisor.solve_us
 
 
-def _level_design(config: Config, parts: Parts, U_ism: np.ndarray, gamma: float, key: str,
-                  gamma_sup: float | None = None) -> MPCDesign:  # fmt: skip
-    nominal, schedule = parts.nominal, parts.schedule
+def _level_design(
+    config: Config,
+    parts: Parts,
+    U_ism: np.ndarray,
+    gamma: float,
+    key: str,
+    gamma_sup: float | None = None,
+) -> MPCDesign:
     u_bounds = mpc_input_bounds(parts.u_bounds, U_ism, key)
     try:
-        return design_mpc(
-            nominal.A, nominal.B0, schedule.mpc_period, parts.Q, parts.R, config.mpc.horizon,
-            u_bounds, parts.x_bounds, gamma, config.mpc.terminal,
-            robust=config.mpc.design == "robust", gamma_sup=gamma_sup,
-        )  # fmt: skip
+        return design_mpc(mpc_problem(config, parts, u_bounds, gamma, gamma_sup=gamma_sup))
     except ConfigError as exc:
         text = ", ".join(f"{u:g}" for u in U_ism)
         raise ConfigError(f"{key} (U_ism = {text}, gamma = {np.max(gamma):.4g}): {exc}") from None
@@ -320,10 +323,16 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
     if not ism_on:
         ism = None
     residual = residual_design(
-        nominal.A, nominal.B0, C, nominal.nq, tau, schedule.mpc_every // schedule.ism_every,
-        W, delta_m, bounds.unmatched, cfg.estimate, schedule.dt, parts.x_max, parts.u_bar,
-        ism=ism_on, jumps=jumps, jump=jump,
-    )  # fmt: skip
+        residual_problem(parts),
+        C=C,
+        ism_period=tau,
+        mpc_every_ism=schedule.mpc_every // schedule.ism_every,
+        delta_m=delta_m,
+        estimate=cfg.estimate,
+        ism=ism_on,
+        jumps=jumps,
+        jump=jump,
+    )
     rows, key = _levels(config, m, parts.u_bounds)
     levels = []
     for j, (threshold, U_ism) in enumerate(rows):
