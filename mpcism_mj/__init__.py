@@ -57,7 +57,21 @@ def __dir__() -> list[str]:
 
 
 __all__ = [
-    "DISTURBANCES", "SCENARIOS", "SCHEMES", "Bounds", "Config", "ConfigError", "Controller",
-    "ControllerError", "Disturbance", "MatchedForce", "Result", "SimpleController",
-    "SolverError", "build", "load_config", "run", "simulate",
-]  # fmt: skip
+    "DISTURBANCES",
+    "SCENARIOS",
+    "SCHEMES",
+    "Bounds",
+    "Config",
+    "ConfigError",
+    "Controller",
+    "ControllerError",
+    "Disturbance",
+    "MatchedForce",
+    "Result",
+    "SimpleController",
+    "SolverError",
+    "build",
+    "load_config",
+    "run",
+    "simulate",
+]

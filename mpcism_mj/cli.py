@@ -46,14 +46,16 @@ def _add_common(
     parser: argparse.ArgumentParser, out_help: str, set_help: str, quiet: bool = True
 ) -> None:
     parser.add_argument("--out", type=Path, help=out_help)
-    parser.add_argument("--set", dest="overrides", action="append", default=[],
-                        metavar="KEY=VALUE", help=set_help)  # fmt: skip
+    parser.add_argument(
+        "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=set_help
+    )
     if quiet:
         parser.add_argument("--quiet", action="store_true", help="no progress bar")
         parser.add_argument(
-            "--progress", action="store_true",
+            "--progress",
+            action="store_true",
             help="a progress bar even when stderr is not a terminal",
-        )  # fmt: skip
+        )
 
 
 class _Version(argparse.Action):
@@ -78,12 +80,16 @@ def _parser() -> argparse.ArgumentParser:
     names = shipped_names("controllers", ".toml")
     run = sub.add_parser("run", help="run one controller file")
     run.add_argument("config", help=f"a name in controllers/ {names} or a path")
-    _add_common(run, "run folder (default runs/<config>-<timestamp>)",
-                "override one dotted key with a TOML value, e.g. sim.x0=[1.2,-2.5]")  # fmt: skip
+    _add_common(
+        run,
+        "run folder (default runs/<config>-<timestamp>)",
+        "override one dotted key with a TOML value, e.g. sim.x0=[1.2,-2.5]",
+    )
     run.add_argument(
-        "--fail-on-violation", action="store_true",
+        "--fail-on-violation",
+        action="store_true",
         help="exit 3 when a true state or input constraint was violated",
-    )  # fmt: skip
+    )
     run.add_argument(
         "--figures",
         default="png",
@@ -100,12 +106,19 @@ def _parser() -> argparse.ArgumentParser:
     )
     compare = sub.add_parser("compare", help="no ISM vs sign ISM vs discrete ISM on one file")
     compare.add_argument("config", help=f"a name in controllers/ {names} or a path")
-    _add_common(compare, "folder for comparison.{md,json,png} (default runs/compare-...)",
-                "override one dotted key in every variant", quiet=False)  # fmt: skip
+    _add_common(
+        compare,
+        "folder for comparison.{md,json,png} (default runs/compare-...)",
+        "override one dotted key in every variant",
+        quiet=False,
+    )
     rep = sub.add_parser("reproduce", help="reproduce a result of the paper")
     rep.add_argument("target", choices=["table1"], help="table1: Table 1, trigger on and off")
-    _add_common(rep, "output folder (default runs/table1-<timestamp>)",
-                "override one dotted key of cart_event_triggered for both runs")  # fmt: skip
+    _add_common(
+        rep,
+        "output folder (default runs/table1-<timestamp>)",
+        "override one dotted key of cart_event_triggered for both runs",
+    )
     rep.add_argument(
         "--sweeps", action="store_true", help="also seeds, ISM period and network sweeps"
     )
@@ -193,8 +206,10 @@ def _run(args: argparse.Namespace) -> int:
         print(f"mpcism-mj: {line}", file=sys.stderr)
     if "constraint_violated" in flags:
         steps = (metrics["state_violation_steps"], metrics["input_violation_steps"])
-        print(f"mpcism-mj: true constraints violated ({steps[0]} state, {steps[1]} input steps)",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"mpcism-mj: true constraints violated ({steps[0]} state, {steps[1]} input steps)",
+            file=sys.stderr,
+        )
     if not flags <= {"ok", "constraint_violated", metrics_mod.ASSUMPTION_VIOLATED}:
         print(f"mpcism-mj: run {status}", file=sys.stderr)
         return 1
@@ -247,8 +262,10 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     except _Terminated as exc:
         name = signal.Signals(exc.signum).name
-        print(f"mpcism-mj: stopped by {name}; nothing was written for the unfinished run",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"mpcism-mj: stopped by {name}; nothing was written for the unfinished run",
+            file=sys.stderr,
+        )
         return 128 + exc.signum
     finally:
         for sig, handler in previous.items():

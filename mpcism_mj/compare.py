@@ -201,10 +201,11 @@ def table(rows: list[Row]) -> str:
             worst = row.metrics.get("mpc_residual_worst_ratio")
             unbounded = worst is None or worst != worst  # missing or NaN
             cells = [
-                "-" if unbounded and key == "mpc_residual_periods_above"
+                "-"
+                if unbounded and key == "mpc_residual_periods_above"
                 else _cell(row.metrics.get(key), fmt)
                 for key, _, fmt in columns
-            ]  # fmt: skip
+            ]
         lines.append(f"| {row.label} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
@@ -219,8 +220,9 @@ def figure(rows: list[Row], path: Path) -> Path:
     stack = rows[0].stack
     info, n = stack.info, stack.info.n
     panels = n + len(rows)
-    fig, axes = plt.subplots(panels, 1, figsize=(8, 1.9 * panels), sharex=True,
-                             layout="constrained")  # fmt: skip
+    fig, axes = plt.subplots(
+        panels, 1, figsize=(8, 1.9 * panels), sharex=True, layout="constrained"
+    )
     axes = np.atleast_1d(axes)
     for row in rows:
         t, x = row.result.trace["t"], row.result.trace["x"]

@@ -98,19 +98,32 @@ def settings(plant: str, dt: float) -> tuple[Setting, ...]:
     ]
     encoder = (f"sensing.quantization={res[0]}",)
     out += [
-        Setting("encoder", f"encoder {res[0]:g} {unit}, difference velocity", res[0],
-                (*encoder, "sensing.velocity='difference'")),
-        Setting("encoder", f"encoder {res[0]:g} {unit}, 5 ms filtered velocity", res[0],
-                (*encoder, "sensing.velocity='filtered'", "sensing.velocity_tau=0.005")),
-    ]  # fmt: skip
+        Setting(
+            "encoder",
+            f"encoder {res[0]:g} {unit}, difference velocity",
+            res[0],
+            (*encoder, "sensing.velocity='difference'"),
+        ),
+        Setting(
+            "encoder",
+            f"encoder {res[0]:g} {unit}, 5 ms filtered velocity",
+            res[0],
+            (*encoder, "sensing.velocity='filtered'", "sensing.velocity_tau=0.005"),
+        ),
+    ]
     out += [
         Setting("delay", f"sensing delay {s * 1e3:g} ms", s, (f"sensing.delay={steps(s)}",))
         for s in (0.001, 0.005)
     ]
-    out += [Setting("actuation delay", "actuation delay 5 ms", 0.005,
-                    (f"actuation.delay={steps(0.005)}",))]  # fmt: skip
-    out += [Setting("lag", f"actuator lag {s * 1e3:g} ms", s, (f"actuation.lag={s}",))
-            for s in (0.002, 0.01)]  # fmt: skip
+    out += [
+        Setting(
+            "actuation delay", "actuation delay 5 ms", 0.005, (f"actuation.delay={steps(0.005)}",)
+        )
+    ]
+    out += [
+        Setting("lag", f"actuator lag {s * 1e3:g} ms", s, (f"actuation.lag={s}",))
+        for s in (0.002, 0.01)
+    ]
     return tuple(out)
 
 
@@ -122,8 +135,12 @@ def _one(job: tuple[Variant, Setting, float]) -> dict[str, Any]:
     from mpcism_mj import api
 
     variant, setting, duration = job
-    overrides = [*variant.overrides, *setting.overrides, f"sim.duration={duration}",
-                 "sim.progress=false"]  # fmt: skip
+    overrides = [
+        *variant.overrides,
+        *setting.overrides,
+        f"sim.duration={duration}",
+        "sim.progress=false",
+    ]
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the run's own warnings: its numbers say more
         stack, _, m = api.run(variant.file, overrides)
@@ -208,12 +225,18 @@ def _cell(row: dict[str, Any], what: str) -> str:
 TABLES = (
     ("accuracy", "Accuracy: {accuracy}"),
     ("dev", "Largest deviation from the nominal the ISM enforces, max |x - x_nom| [state norm]"),
-    ("chattering", "Chattering: total variation of the applied input per second [{unit}/s] "
-     "(the command's in brackets where the actuator made them differ)"),
+    (
+        "chattering",
+        "Chattering: total variation of the applied input per second [{unit}/s] "
+        "(the command's in brackets where the actuator made them differ)",
+    ),
     ("peak", "Peak applied input [{unit}]{joints}"),
-    ("alarms", "Steps with a state bound violated / MPC periods whose residual exceeded gamma "
-     "(of {periods}) / discrete ISM steps whose residual exceeded its bound"),
-)  # fmt: skip
+    (
+        "alarms",
+        "Steps with a state bound violated / MPC periods whose residual exceeded gamma "
+        "(of {periods}) / discrete ISM steps whose residual exceeded its bound",
+    ),
+)
 
 
 def tables(rows: list[dict[str, Any]]) -> str:
@@ -229,8 +252,9 @@ def tables(rows: list[dict[str, Any]]) -> str:
         periods = mine[0]["mpc_residual_periods"]
         for what, title in TABLES:
             joints = " (shoulder / elbow)" if plant == "arm" else ""
-            heading = title.format(accuracy=ACCURACY[plant], unit=INPUT_UNIT[plant],
-                                   joints=joints, periods=periods)  # fmt: skip
+            heading = title.format(
+                accuracy=ACCURACY[plant], unit=INPUT_UNIT[plant], joints=joints, periods=periods
+            )
             out.append(f"{heading}:\n")
             out.append("| setting | " + " | ".join(variants) + " |")
             out.append("| --- |" + " ---: |" * len(variants))
@@ -246,10 +270,12 @@ def tables(rows: list[dict[str, Any]]) -> str:
 # (key, axis label) per plant: the cart's x_RMS is its MPC's transient, the same for every
 # variant within 0.2 %: its ISM's work shows in the deviation from the nominal instead.
 FIGURE_QUANTITIES = {
-    "cart": (("max_dev_nominal", "max |x - x_nom| [state norm]"),
-             ("u_tv_per_s", "chattering [N/s]")),
+    "cart": (
+        ("max_dev_nominal", "max |x - x_nom| [state norm]"),
+        ("u_tv_per_s", "chattering [N/s]"),
+    ),
     "arm": (("accuracy", "tracking RMS [mrad]"), ("u_tv_per_s", "chattering [N m/s]")),
-}  # fmt: skip
+}
 FIGURE_KINDS = (
     ("noise", "noise σ"),
     ("quantization", "quantization res"),
@@ -282,10 +308,13 @@ def figure(rows: list[dict[str, Any]], path: Path) -> Path:
                 ticks = ["ideal", *(_level_text(kind, v, unit) for v in levels)]
                 for variant, first in ideal.items():
                     series = [first[key]] + [
-                        next(r[key] for r in mine if r["kind"] == kind and r["level"] == v
-                             and r["variant"] == variant)
+                        next(
+                            r[key]
+                            for r in mine
+                            if r["kind"] == kind and r["level"] == v and r["variant"] == variant
+                        )
                         for v in levels
-                    ]  # fmt: skip
+                    ]
                     (line,) = ax.plot(range(len(ticks)), series, marker="o", label=variant)
                     handles.setdefault(variant, line)
                 ax.set_xticks(range(len(ticks)), ticks)
@@ -295,8 +324,9 @@ def figure(rows: list[dict[str, Any]], path: Path) -> Path:
                 ax.set_xlabel(f"{plant}: {title} [{units}]")
                 if k == 0:
                     ax.set_ylabel(f"{plant}: {label}")
-    fig.legend(list(handles.values()), list(handles), loc="lower center", ncol=len(handles),
-               frameon=False)  # fmt: skip
+    fig.legend(
+        list(handles.values()), list(handles), loc="lower center", ncol=len(handles), frameon=False
+    )
     fig.suptitle(
         "Sensing and actuation as on hardware: what each non-ideality does to each ISM variant "
         "and to the MPC alone (seed 0; python -m mpcism_mj.realism)"

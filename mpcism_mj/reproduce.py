@@ -35,9 +35,13 @@ PAPER = {
     "off": {"n_up": 51, "x_rms": 0.0705, "sigma_rms": 0.0019},
 }
 PACKET_KEYS = (
-    "state_packets_sent", "state_packets_lost", "state_packets_delivered",
-    "plan_packets_sent", "plan_packets_lost", "plan_packets_delivered",
-)  # fmt: skip
+    "state_packets_sent",
+    "state_packets_lost",
+    "state_packets_delivered",
+    "plan_packets_sent",
+    "plan_packets_lost",
+    "plan_packets_delivered",
+)
 
 
 def min_x_rms(
@@ -70,8 +74,11 @@ def _trace_diagnostics(result: Result, after: float) -> dict[str, float]:
     sigma = tr.get("sigma", np.full((len(tr["t"]), 1), math.nan))  # no ISM: no sliding variable
     max_sigma = float(np.abs(sigma).max()) if len(sigma) else math.nan
     if not tail.any():  # a run shorter than ``after``: nothing to measure
-        return {f"x_rms_after_{after:g}s": math.nan, f"sigma_rms_after_{after:g}s": math.nan,
-                "max_abs_sigma": max_sigma}  # fmt: skip
+        return {
+            f"x_rms_after_{after:g}s": math.nan,
+            f"sigma_rms_after_{after:g}s": math.nan,
+            "max_abs_sigma": max_sigma,
+        }
     return {
         f"x_rms_after_{after:g}s": float(np.sqrt(np.mean(np.sum(tr["x"][tail] ** 2, axis=1)))),
         f"sigma_rms_after_{after:g}s": float(np.sqrt(np.mean(sigma[tail] ** 2))),
@@ -239,49 +246,100 @@ def sweeps(overrides: list[str] | None = None) -> str:
         on = metrics(f"sim.seed={seed}")
         mpc = metrics(f"sim.seed={seed}", "trigger.nominal_input='mpc'")
         off = metrics(f"sim.seed={seed}", "trigger.enabled=false")
-        rows.append([seed, on["n_up"], on["x_rms"], mpc["n_up"], mpc["x_rms"], off["x_rms"],
-                     on["sigma_rms"], off["sigma_rms"]])  # fmt: skip
+        rows.append(
+            [
+                seed,
+                on["n_up"],
+                on["x_rms"],
+                mpc["n_up"],
+                mpc["x_rms"],
+                off["x_rms"],
+                on["sigma_rms"],
+                off["sigma_rms"],
+            ]
+        )
     lines += _sweep_table(
         "Seeds: trigger on with nominal_input 'total' and 'mpc', trigger off",
-        ["seed", "n_up total", "x_RMS total", "n_up mpc", "x_RMS mpc", "x_RMS off",
-         "Sigma_RMS total", "Sigma_RMS off"],
+        [
+            "seed",
+            "n_up total",
+            "x_RMS total",
+            "n_up mpc",
+            "x_RMS mpc",
+            "x_RMS off",
+            "Sigma_RMS total",
+            "Sigma_RMS off",
+        ],
         rows,
-    )  # fmt: skip
+    )
     rows = []
     for period in (0.0005, 0.001, 0.002, 0.005, 0.01):
         on = metrics(f"rates.ism_period={period}")
         off = metrics(f"rates.ism_period={period}", "trigger.enabled=false")
-        rows.append([period, off["sigma_rms"], on["sigma_rms"], on["n_up"], off["x_rms"],
-                     off["max_state_violation"]])  # fmt: skip
+        rows.append(
+            [
+                period,
+                off["sigma_rms"],
+                on["sigma_rms"],
+                on["n_up"],
+                off["x_rms"],
+                off["max_state_violation"],
+            ]
+        )
     lines += _sweep_table(
         "ISM period (sampled sign ISM): Sigma_RMS scales with it",
-        ["ism_period [s]", "Sigma_RMS off", "Sigma_RMS on", "n_up on", "x_RMS off",
-         "max state violation off"],
+        [
+            "ism_period [s]",
+            "Sigma_RMS off",
+            "Sigma_RMS on",
+            "n_up on",
+            "x_RMS off",
+            "max state violation off",
+        ],
         rows,
-    )  # fmt: skip
+    )
     rows = []
     faults = {
         "20 % loss, both links": ["network.state_loss=0.2", "network.plan_loss=0.2"],
         "fixed 20 ms + 20 ms": ["network.state_delay=0.02", "network.plan_delay=0.02"],
         "uniform 0-50 ms both, 20 % loss": [
-            "network.delay='uniform'", "network.state_delay_max=0.05",
-            "network.plan_delay_max=0.05", "network.state_loss=0.2", "network.plan_loss=0.2",
+            "network.delay='uniform'",
+            "network.state_delay_max=0.05",
+            "network.plan_delay_max=0.05",
+            "network.state_loss=0.2",
+            "network.plan_loss=0.2",
         ],
-    }  # fmt: skip
+    }
     for label, extra in faults.items():
         for enabled in ("true", "false"):
             for seed in range(3):
                 m = metrics(f"sim.seed={seed}", f"trigger.enabled={enabled}", *extra)
-                rows.append([
-                    label, "on" if enabled == "true" else "off", seed, m["n_up"], m["x_rms"],
-                    f"{m['state_packets_lost']} / {m['plan_packets_lost']}",
-                    m["sensor_timeouts"], m["mpc_fallbacks"],
-                    f"{m['max_state_violation']:g} / {m['max_input_violation']:g}",
-                ])  # fmt: skip
+                rows.append(
+                    [
+                        label,
+                        "on" if enabled == "true" else "off",
+                        seed,
+                        m["n_up"],
+                        m["x_rms"],
+                        f"{m['state_packets_lost']} / {m['plan_packets_lost']}",
+                        m["sensor_timeouts"],
+                        m["mpc_fallbacks"],
+                        f"{m['max_state_violation']:g} / {m['max_input_violation']:g}",
+                    ]
+                )
     lines += _sweep_table(
         "Network faults",
-        ["network", "trigger", "seed", "n_up", "x_RMS", "lost state / plan", "timeouts",
-         "fallbacks", "max violation state / input"],
+        [
+            "network",
+            "trigger",
+            "seed",
+            "n_up",
+            "x_RMS",
+            "lost state / plan",
+            "timeouts",
+            "fallbacks",
+            "max violation state / input",
+        ],
         rows,
-    )  # fmt: skip
+    )
     return "\n".join(lines)

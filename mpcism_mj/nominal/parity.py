@@ -97,9 +97,13 @@ def gaps(
             worst[key] = max(worst[key], float(np.max(np.abs(mine - theirs), initial=0.0)))
             worst[f"{key}_s"] = max(worst[f"{key}_s"], float(np.max(np.abs(theirs), initial=0.0)))
     return ParityGaps(
-        mass=worst["mass"], bias=worst["bias"], passive=worst["passive"],
-        mass_scale=worst["mass_s"], bias_scale=worst["bias_s"], passive_scale=worst["passive_s"],
-    )  # fmt: skip
+        mass=worst["mass"],
+        bias=worst["bias"],
+        passive=worst["passive"],
+        mass_scale=worst["mass_s"],
+        bias_scale=worst["bias_s"],
+        passive_scale=worst["passive_s"],
+    )
 
 
 def check(nominal, model: mujoco.MjModel, path: Path, x_bounds: np.ndarray) -> ParityGaps:

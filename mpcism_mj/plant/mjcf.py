@@ -246,7 +246,16 @@ def model_info(model: mujoco.MjModel, path: Path) -> ModelInfo:
         kind = joint_types[int(model.dof_jntid[dof])]
         input_units.append("N" if kind == "slide" else "N m")
     return ModelInfo(
-        path=path, nq=model.nq, nv=model.nv, nu=model.nu, dt=float(model.opt.timestep), S=S,
-        u_range=u_range, q_range=q_range, state_names=state_names, state_units=state_units,
-        input_names=tuple(input_names), input_units=tuple(input_units),
-    )  # fmt: skip
+        path=path,
+        nq=model.nq,
+        nv=model.nv,
+        nu=model.nu,
+        dt=float(model.opt.timestep),
+        S=S,
+        u_range=u_range,
+        q_range=q_range,
+        state_names=state_names,
+        state_units=state_units,
+        input_names=tuple(input_names),
+        input_units=tuple(input_units),
+    )

@@ -244,8 +244,12 @@ def _fused_friction_noise(items: list[Disturbance]) -> tuple[np.ndarray, list] |
 
 BAD_STATE_WARNINGS = tuple(
     int(w)
-    for w in (mujoco.mjtWarning.mjWARN_BADQACC, mujoco.mjtWarning.mjWARN_BADQVEL,
-              mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADCTRL)
-)  # fmt: skip
+    for w in (
+        mujoco.mjtWarning.mjWARN_BADQACC,
+        mujoco.mjtWarning.mjWARN_BADQVEL,
+        mujoco.mjtWarning.mjWARN_BADQPOS,
+        mujoco.mjtWarning.mjWARN_BADCTRL,
+    )
+)
 
 __all__ = ["BAD_STATE_WARNINGS", "Disturbance", "Plant", "add_payload"]

@@ -145,11 +145,16 @@ def figure_info(stack: Stack) -> plots.FigureInfo:
     sigma = "s = C (x − x̂)" if cfg.scheme == "multirate" else "Σ = G x − φ"
     return plots.FigureInfo(
         title=f"{cfg.name} · scheme {scheme} · seed {cfg.sim.seed}",
-        state_names=info.state_names, state_units=info.state_units,
-        input_names=info.input_names, input_units=info.input_units,
-        x_bounds=stack.x_bounds, u_bounds=stack.u_bounds, x_tight=x_tight, u_mpc_bounds=u_mpc,
+        state_names=info.state_names,
+        state_units=info.state_units,
+        input_names=info.input_names,
+        input_units=info.input_units,
+        x_bounds=stack.x_bounds,
+        u_bounds=stack.u_bounds,
+        x_tight=x_tight,
+        u_mpc_bounds=u_mpc,
         sigma_label=sigma,
-    )  # fmt: skip
+    )
 
 
 def _custom(stack: Stack) -> bool:

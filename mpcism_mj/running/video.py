@@ -96,8 +96,12 @@ def write(folder: Path, stack: Stack, result: Result) -> Path | None:
         try:
             proc = subprocess.run(
                 [sys.executable, "-m", "mpcism_mj.running.video", str(given), str(folder), kind],
-                env=env, capture_output=True, text=True, timeout=900, check=False,
-            )  # fmt: skip
+                env=env,
+                capture_output=True,
+                text=True,
+                timeout=900,
+                check=False,
+            )
         except subprocess.TimeoutExpired:
             _say("the renderer did not finish in 900 s; no video written")
             return None
@@ -139,8 +143,14 @@ def _child(given: Path, folder: Path, kind: str) -> int:
     with np.load(given / "trace.npz") as stored:
         trace = {key: stored[key] for key in stored.files}
     rows = len(trace["t"])
-    result = Result(trace=trace, counters={}, solve_us=np.zeros(0), wall_s=0.0,
-                    sim_s=(rows - 1) * stack.schedule.dt, samples=rows)  # fmt: skip
+    result = Result(
+        trace=trace,
+        counters={},
+        solve_us=np.zeros(0),
+        wall_s=0.0,
+        sim_s=(rows - 1) * stack.schedule.dt,
+        samples=rows,
+    )
     render(folder, stack, result, kind)
     return 0
 

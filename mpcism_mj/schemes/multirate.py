@@ -188,8 +188,9 @@ class MultirateController(Controller):
         self.mpc.select(x)
         if self.mpc.tracking:
             lv = self.mpc.levels[self.mpc.selected]
-            self.mpc.set_reference(*reference_window(self.parts, lv.mpc, i * self.schedule.dt,
-                                                     lv.design.period))  # fmt: skip
+            self.mpc.set_reference(
+                *reference_window(self.parts, lv.mpc, i * self.schedule.dt, lv.design.period)
+            )
         u = self.supervisor.plan(x)[0]
         level = self.mpc.levels[self.mpc.used]
         self.U_ism = level.U_ism if self.ism is not None else np.zeros(self.m)
@@ -340,8 +341,7 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
         gamma = config.mpc.select_gamma(lambda U=U_ism: residual.gamma(U))
         name = f"{key}[{j}]" if key == "allocation.table" else key
         sup = residual.gamma_sup(gamma, U_ism) if intersample(config) else None
-        design = _level_design(config, parts, U_ism, per_component(config, parts, gamma),
-                               name, sup)  # fmt: skip
+        design = _level_design(config, parts, U_ism, per_component(config, parts, gamma), name, sup)
         mpc = make_mpc(design, config.mpc.solver, reference=not parts.reference.is_zero)
         levels.append(AllocationLevel(threshold, U_ism, gamma, design, mpc))
     allocated = AllocatedMPC(levels, config.allocation.rule)

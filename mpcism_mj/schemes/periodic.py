@@ -150,8 +150,9 @@ class HierarchicalController(Controller):
         self.trace["update"][i] = 1
         self.n_up += 1
         if sup.mpc.tracking:
-            sup.mpc.set_reference(*reference_window(self.parts, sup.mpc, i * self.schedule.dt,
-                                                    d.period))  # fmt: skip
+            sup.mpc.set_reference(
+                *reference_window(self.parts, sup.mpc, i * self.schedule.dt, d.period)
+            )
         self.u_mpc[:] = sup.plan(x)[0]
         if self._scalar:
             self._u_mpc0 = float(self.u_mpc[0])
