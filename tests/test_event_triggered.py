@@ -8,7 +8,7 @@ import pytest
 from mpcism_mj import run
 from mpcism_mj.control.base import MPCSupervisor
 from mpcism_mj.control.mpc import LinearMPC
-from mpcism_mj.schemes.event_triggered import AUX
+from mpcism_mj.schemes.smart_actuator import AUX
 
 ET = "cart_event_triggered"
 OWN_KEYS = ("t", "x", "x_nom", "u", "u_mpc", "u_ism", "sigma", "update", "trigger_error",

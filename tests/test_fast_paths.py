@@ -13,7 +13,9 @@ the fused result). A fast path in floats and a general path in ``@`` then agree 
 few roundings, which ``ROUNDING`` allows; the decisions (transmit, clip) must agree
 exactly.
 
-* ``SmartSensor2`` (2 states, 1 input, floats) against ``SmartSensor`` (NumPy, any size);
+* the event-triggered kernels: the sensor's ``_TwoStateKernel`` (2 states, 1 input, floats)
+  against its ``_GeneralKernel`` (NumPy, any size), the actuator's ``_FloatLaw`` against its
+  ``_GeneralLaw`` and the controller's ``_FloatInputs`` against its ``_ArrayInputs``;
 * ``DiscreteISM._update_single`` against the general (m-input) update;
 * (``ContinuousISM``'s float paths: ``tests/test_ism_paths.py``);
 * the cart's fused plant step against the disturbances' general hooks;
@@ -22,6 +24,8 @@ exactly.
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 
@@ -29,8 +33,11 @@ from mpcism_mj import build, load_config
 from mpcism_mj.control import base as base_mod
 from mpcism_mj.control.base import NominalPropagator
 from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
+from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.nominal.linear import zoh
-from mpcism_mj.schemes.event_triggered import SmartSensor, SmartSensor2
+from mpcism_mj.schemes.event_triggered import _ArrayInputs, _FloatInputs
+from mpcism_mj.schemes.smart_actuator import _FloatLaw, _GeneralLaw
+from mpcism_mj.schemes.smart_sensor import SmartSensor, _GeneralKernel, _TwoStateKernel
 
 # Relative to the values' scale (at least 1): measured worst 1.6e-15 (sensor, over 600 steps)
 # and 3.7e-16 (discrete ISM); a few fused roundings accumulated, asserted with 6x to spare.
@@ -51,7 +58,7 @@ def _stable(rng: np.random.Generator, n: int) -> np.ndarray:
 # -- the event-triggered sensor ----------------------------------------------------------------
 
 
-def _drive_sensors(rng, fast: SmartSensor2, general: SmartSensor, steps: int) -> int:
+def _drive_sensors(rng, fast: SmartSensor, general: SmartSensor, steps: int) -> int:
     """Random measurements, inputs and plan deliveries/timeouts, the same for both; returns
     the transmissions. Recorded at every step and compared at the end: the decision, |e|^2,
     the threshold, the copy checked, both copies and the sensor's counters."""
@@ -66,18 +73,10 @@ def _drive_sensors(rng, fast: SmartSensor2, general: SmartSensor, steps: int) ->
         for key, sensor in (("fast", fast), ("general", general)):
             due = sensor.check(i, x)
             exact[key].append([due, *(getattr(sensor, name) for name in names)])
-        floats["fast"].append(
-            [fast.error_sq[i], fast.threshold_sq[i], fast.nom1[i], fast.nom2[i], *fast.c, *fast.p]
-        )
-        floats["general"].append(
-            [
-                general.error_sq[i],
-                general.threshold_sq[i],
-                *general.nominal[i],
-                *general.c,
-                *general.p,
-            ]
-        )
+        for key, sensor in (("fast", fast), ("general", general)):
+            floats[key].append(
+                [sensor.error_sq[i], sensor.threshold_sq[i], *sensor.confirmed, *sensor.candidate]
+            )
         if fast.pending >= 0:
             roll = rng.uniform()
             if roll < 0.05:  # the plan for the state in flight arrives
@@ -89,18 +88,24 @@ def _drive_sensors(rng, fast: SmartSensor2, general: SmartSensor, steps: int) ->
                 fast.expire()
                 general.expire()
         u = float(rng.uniform(-2.0, 2.0))
-        fast.u, general.u = u, np.array([u])
+        fast.set_input(np.array([u]))
+        general.set_input(np.array([u]))
+        assert fast.u == u and general.u.tolist() == [u]
     np.testing.assert_array_equal(exact["fast"], exact["general"])
     _close(floats["fast"], floats["general"])
+    checked = {"fast": np.zeros((steps, 2)), "general": np.zeros((steps, 2))}
+    fast.kernel.write_checked(checked["fast"])
+    general.kernel.write_checked(checked["general"])
+    _close(checked["fast"], checked["general"])  # the copy (29) was checked against
     return int(sum(row[0] for row in exact["fast"]))
 
 
 @pytest.mark.parametrize("case", range(12))
 @pytest.mark.slow
-def test_smart_sensor_2_is_the_general_sensor(case):
-    """The general sensor's A_dt @ c + B_dt @ u and e @ e are the same sums of the same
-    products as SmartSensor2's written-out floats, but BLAS fuses them: to ``ROUNDING``; the
-    transmissions and every counter exactly."""
+def test_sensor_two_state_kernel_is_the_general_kernel(case):
+    """The general kernel's A_dt @ c + B_dt @ u and e @ e are the same sums of the same
+    products as the two-state kernel's written-out floats, but BLAS fuses them: to
+    ``ROUNDING``; the transmissions and every counter exactly."""
     rng = np.random.default_rng(100 + case)
     A, B = _stable(rng, 2), rng.normal(size=(2, 1))
     dt = float(rng.choice([5e-4, 1e-3, 2e-3]))
@@ -113,15 +118,89 @@ def test_smart_sensor_2_is_the_general_sensor(case):
         periodic_every=int(rng.choice([0, 0, 40])),
         round_trip=int(rng.integers(1, 30)),
     )
-    fast, general = SmartSensor2(A, B, **options), SmartSensor(A, B, **options)
-    refresh = int(rng.choice([0, 60]))
-    fast.refresh_every = general.refresh_every = refresh
+    options["refresh_every"] = int(rng.choice([0, 60]))
+    fast = SmartSensor(A, B, **options)
+    general = SmartSensor(A, B, **options, kernel=_GeneralKernel)
+    assert type(fast.kernel) is _TwoStateKernel  # chosen for two states and one input
     x0 = rng.normal(size=2)
     steps = 600
     fast.reset(x0, steps)
     general.reset(x0, steps)
     sent = _drive_sensors(rng, fast, general, steps)
     assert sent >= 2  # t = 0 and at least one more: the decision path was exercised
+
+
+# -- the event-triggered actuator and input stage ----------------------------------------------
+
+
+@pytest.mark.parametrize("case", range(6))
+def test_actuator_float_law_is_the_general_law(case):
+    """-(k1 x1 + k2 x2) in floats against -K @ x_hat (BLAS, may fuse: to ``ROUNDING``),
+    clipped in floats against ``clip_input``: whether the bound acts, exactly."""
+    rng = np.random.default_rng(300 + case)
+    K, hi = rng.normal(size=(1, 2)), float(rng.uniform(0.2, 2.0))
+    u_bounds = np.array([[-hi, hi]])
+    design = SimpleNamespace(
+        K=K, u_bounds=u_bounds, clip_input=lambda u: np.clip(u, u_bounds[:, 0], u_bounds[:, 1])
+    )
+    fast, general = _FloatLaw(K, u_bounds), _GeneralLaw(design, None)
+    values = {"fast": [], "general": []}
+    for i in range(400):
+        x_hat = rng.normal(size=2) * rng.choice([0.1, 1.0, 10.0])
+        values["fast"].append(fast(i, x_hat))
+        values["general"].append(float(general(i, x_hat)[0]))
+    clipped = {key: [abs(u) == hi for u in us] for key, us in values.items()}
+    assert clipped["fast"] == clipped["general"]
+    assert 0 < sum(clipped["fast"]) < len(clipped["fast"])  # both branches of the clip
+    _close(values["fast"], values["general"])
+
+
+@pytest.mark.parametrize("drive_total", [True, False])
+@pytest.mark.parametrize("with_ism", [True, False])
+@pytest.mark.parametrize("case", range(3))
+def test_float_inputs_are_the_array_inputs(case, with_ism, drive_total):
+    """u = u_MPC + u_ISM and the copies' input: floats and lists against (1,) arrays written
+    into the trace. The one-input ISM's ``update`` runs its ``update_float``, a float sum is
+    an array sum of one entry, a float clamp is ``np.clip`` of one entry: bit for bit."""
+    rng = np.random.default_rng(500 + case)
+    A, B = _stable(rng, 2), rng.normal(size=(2, 1))
+    ism_every, steps = int(rng.integers(1, 6)), 300
+    u_bounds = np.array([[-1.5, 1.5]])
+
+    def stage(kind):
+        ism = None
+        if with_ism:
+            ism = ContinuousISM(A, B, rng_g.normal(size=2), 0.8, ism_every * 5e-4)
+            ism.reset(x0)
+        sensor = SmartSensor(A, B, 5e-4, 0.5, 0.05, 1, 0, round_trip=10)
+        trace = {key: np.zeros((steps, 1)) for key in ("u_mpc", "u_ism", "sigma")}
+        inputs = kind(ism, ism_every, u_bounds, drive_total)
+        inputs.reset(trace)
+        return inputs, sensor, trace
+
+    x0 = rng.normal(size=2)
+    rng_g = np.random.default_rng(case)
+    fast, fast_sensor, fast_trace = stage(_FloatInputs)
+    rng_g = np.random.default_rng(case)
+    general, general_sensor, general_trace = stage(_ArrayInputs)
+    commands, drives = {"fast": [], "general": []}, {"fast": [], "general": []}
+    for i in range(steps):
+        x, u_mpc = rng.normal(size=2), float(rng.uniform(-1.0, 1.0))
+        for key, inputs, sensor in (
+            ("fast", fast, fast_sensor),
+            ("general", general, general_sensor),
+        ):
+            commands[key].append(float(inputs.step(i, x, u_mpc, sensor)[0]))
+            drives[key].append(sensor.u)
+    fast.finish()
+    general.finish()
+    assert commands["fast"] == commands["general"]
+    assert drives["fast"] == drives["general"]
+    assert all(type(u) is float for u in drives["general"])  # the two-state kernel's form
+    for key in ("u_mpc", "u_ism", "sigma"):
+        np.testing.assert_array_equal(fast_trace[key], general_trace[key])
+    if with_ism and drive_total:
+        assert any(abs(u) == 1.5 for u in drives["fast"])  # the clamp acted
 
 
 # -- the discrete ISM --------------------------------------------------------------------------

@@ -8,8 +8,9 @@ import pytest
 from mpcism_mj import config, run
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.running.build import build
-from mpcism_mj.schemes.event_triggered import AUX, SmartActuator, SmartSensor2
 from mpcism_mj.schemes.network import NEVER, Channel, delay_steps
+from mpcism_mj.schemes.smart_actuator import AUX, SmartActuator
+from mpcism_mj.schemes.smart_sensor import SmartSensor
 
 ET = "cart_event_triggered"
 
@@ -142,7 +143,7 @@ def test_actuator_enters_a_late_plan_at_the_right_element_or_the_auxiliary_law()
     act = SmartActuator(design, 400)
 
     def copy(c1, c2):  # the sensor's confirmed copy, which the actuator reads
-        return SimpleNamespace(c1=c1, c2=c2)
+        return SimpleNamespace(confirmed=np.array([c1, c2]))
 
     act.start(copy(0.2, -0.1))  # no plan yet: the auxiliary law on x_hat(0), held to t = T
     assert (act.element, act.next_switch) == (AUX, 400)
@@ -163,7 +164,7 @@ def test_actuator_enters_a_late_plan_at_the_right_element_or_the_auxiliary_law()
 
 def test_sensor_candidate_copy_is_confirmed_by_the_plan_or_dropped_at_the_timeout():
     A, B = np.array([[0.0, 1.0], [-0.33, -1.1]]), np.array([[0.0], [1.0]])
-    sensor = SmartSensor2(A, B, 5e-4, 0.5, 0.05, 1, 0, round_trip=10)
+    sensor = SmartSensor(A, B, 5e-4, 0.5, 0.05, 1, 0, round_trip=10)
     sensor.reset(np.array([1.0, 0.0]), 100)
     assert sensor.check(0, np.array([1.0, 0.0]))  # t = 0 is always sent
     assert sensor.pending == 0 and sensor.deadline == 10
@@ -172,8 +173,8 @@ def test_sensor_candidate_copy_is_confirmed_by_the_plan_or_dropped_at_the_timeou
     assert sensor.check(
         2, np.array([3.0, 0.0])
     )  # |e| ~ 2 > 0.5 * 3: sent; the candidate starts at x
-    assert (sensor.p1, sensor.p2) == (3.0, 0.0)
-    assert abs(sensor.c1 - 1.0) < 1e-3  # the confirmed (actuator's) copy is untouched
+    assert sensor.candidate.tolist() == [3.0, 0.0]
+    assert abs(sensor.confirmed[0] - 1.0) < 1e-3  # the confirmed (actuator's) copy is untouched
     assert not sensor.check(
         3, np.array([3.0, 0.0])
     )  # checked against the candidate: nothing to send

@@ -6,17 +6,25 @@ physics step (checked where the stack is built, ``delay_steps``); a random delay
 number of steps drawn uniformly in [d_min, d_max]. A packet is lost with probability
 ``loss``. Each link draws from its own random stream, so switching the network on never
 changes the plant's disturbance sequence; with loss 0 and fixed delays no number is drawn.
+
+``links`` builds the two links of the event-triggered scheme from the ``[network]``
+section: ``state`` (sensor -> controller) and ``plan`` (controller -> actuator).
 """
 
 from __future__ import annotations
 
 import heapq
 import sys
-from typing import Any
+from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mpcism_mj.errors import ConfigError
 from mpcism_mj.running.rates import ratio
+
+if TYPE_CHECKING:
+    from mpcism_mj.config import NetworkConfig
 
 NEVER = sys.maxsize  # "no packet in flight"
 
@@ -74,3 +82,42 @@ class Channel:
             f"{self.name}_packets_lost": self.lost,
             f"{self.name}_packets_delivered": self.delivered,
         }
+
+
+@dataclass(frozen=True)
+class Links:
+    """The event-triggered scheme's two links and their worst round trip [physics steps]."""
+
+    state: Channel  # sensor -> model-based controller
+    plan: Channel  # model-based controller -> actuator
+    round_trip: int  # max state delay + max plan delay: the sensor's timeout
+
+
+def links(net: NetworkConfig, dt: float, seed: int) -> Links:
+    """The ``state`` and ``plan`` links of the ``[network]`` section ``net`` for the physics
+    step dt [s]; ``seed`` is ``sim.seed``. ConfigError when a delay is not a whole number of
+    steps, or ``*_delay_max`` is given with a fixed delay."""
+    bounds = {}
+    for link in ("state", "plan"):
+        low = delay_steps(f"network.{link}_delay", getattr(net, f"{link}_delay"), dt)
+        high = low
+        if net.delay == "uniform":
+            high = delay_steps(f"network.{link}_delay_max", getattr(net, f"{link}_delay_max"), dt)
+        elif getattr(net, f"{link}_delay_max"):
+            raise ConfigError(
+                f"network.{link}_delay_max applies to network.delay = 'uniform' only, not "
+                f"'{net.delay}'"
+            )
+        bounds[link] = (low, high)
+    state, plan = (
+        # Each link's own stream: switching the network on leaves the plant's draws alone.
+        Channel(
+            link,
+            min_steps=bounds[link][0],
+            max_steps=bounds[link][1],
+            loss=getattr(net, f"{link}_loss"),
+            rng=np.random.default_rng([seed, 1, k]),
+        )
+        for k, link in enumerate(("state", "plan"))
+    )
+    return Links(state, plan, round_trip=bounds["state"][1] + bounds["plan"][1])
