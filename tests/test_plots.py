@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from matplotlib.transforms import Bbox
 
-from mpcism_mj.running import plots
+from mpcism_mj.running import plot_parts, plots
 from mpcism_mj.running.plots import FigureInfo
 
 DT = 1e-3  # [s] physics step of the synthetic traces
@@ -267,17 +267,17 @@ def test_infinite_bounds_are_not_drawn():
 
 
 def test_moving_window_is_20_ms_and_clipped():
-    assert plots._window(np.arange(2001) * 1e-3)[0] == 20
-    assert plots._window(np.arange(2001) * 1e-4)[0] == 200
-    assert plots._window(np.arange(5) * 1e-3)[0] == 5  # clipped to the trace length
-    assert plots._window(np.array([0.0]))[0] == 1
-    assert plots._window(np.array([0.0, 1.0]))[0] == 1  # slow sampling: at least 1
+    assert plot_parts.window(np.arange(2001) * 1e-3)[0] == 20
+    assert plot_parts.window(np.arange(2001) * 1e-4)[0] == 200
+    assert plot_parts.window(np.arange(5) * 1e-3)[0] == 5  # clipped to the trace length
+    assert plot_parts.window(np.array([0.0]))[0] == 1
+    assert plot_parts.window(np.array([0.0, 1.0]))[0] == 1  # slow sampling: at least 1
 
 
 @pytest.mark.parametrize("w", [1, 2, 5, 20, 50])
 def test_moving_min_mean_max_match_a_clipped_window(w):
     y = np.random.default_rng(1).standard_normal(37)
-    lo, mean, hi = plots._moving(y, w)
+    lo, mean, hi = plot_parts.moving(y, w)
     w = min(w, y.size)
     left = (w - 1) // 2
     for i in range(y.size):
