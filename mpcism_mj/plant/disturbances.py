@@ -27,145 +27,26 @@ step from the run's seed (drawn up front, so a run is a function of its config).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from mpcism_mj.errors import ConfigError, how_many
+from mpcism_mj.errors import ConfigError
+from mpcism_mj.plant.disturbance_base import (
+    Bounds,
+    Disturbance,
+    DisturbanceSet,
+    MatchedForce,
+    overridden,
+    per_channel,
+    zero_bounds,
+)
 from mpcism_mj.registry import DISTURBANCES
 
 if TYPE_CHECKING:
     from mpcism_mj.plant.mujoco_plant import Plant
 
-
-@dataclass(frozen=True)
-class Bounds:
-    """Per-channel bounds a disturbance promises to stay within (what the design assumes).
-
-    matched: (m,) bound of |w_m_j| [input units]; unmatched: (nq,) bound of |w_u_i| on the
-    position derivatives [m/s, rad/s]; matched_change: (m,) bound of the change of w_m_j
-    between two ISM steps [input units], None when not known (the multirate design then
-    derives it from the kind, ``control.allocation``).
-    """
-
-    matched: np.ndarray
-    unmatched: np.ndarray
-    matched_change: np.ndarray | None = None
-    kind: str = "custom"  # for the multirate design's derived change bound
-    reversal_interval: float | None = None  # w_m is constant between reversals this far apart [s]
-
-    def __post_init__(self) -> None:
-        for name in ("matched", "unmatched", "matched_change"):
-            value = getattr(self, name)
-            if value is not None:
-                object.__setattr__(self, name, np.atleast_1d(np.asarray(value, dtype=float)))
-
-    def check(self, m: int, nq: int, owner: str) -> Bounds:
-        """Self, after checking the shapes against the plant (m inputs, nq positions)."""
-        shapes = {"matched": m, "unmatched": nq, "matched_change": m}
-        for name, size in shapes.items():
-            value = getattr(self, name)
-            if value is not None and value.shape != (size,):
-                raise ConfigError(
-                    f"{owner}.bounds(): {name} must have shape ({size},), got {value.shape}"
-                )
-            if value is not None and (np.any(value < 0) or not np.all(np.isfinite(value))):
-                raise ConfigError(f"{owner}.bounds(): {name} must be finite and >= 0, got {value}")
-        return self
-
-    def __add__(self, other: Bounds) -> Bounds:
-        change = None
-        if self.matched_change is not None and other.matched_change is not None:
-            change = self.matched_change + other.matched_change
-        kind = self.kind if not other.matched.any() else other.kind
-        interval = self.reversal_interval if not other.matched.any() else other.reversal_interval
-        if self.matched.any() and other.matched.any():
-            kind, interval = "custom", None
-        return Bounds(self.matched + other.matched, self.unmatched + other.unmatched, change, kind,
-                      interval)  # fmt: skip
-
-
-def zero_bounds(m: int, nq: int) -> Bounds:
-    return Bounds(np.zeros(m), np.zeros(nq), np.zeros(m), kind="none")
-
-
-class Disturbance:
-    """Base class: a disturbance bound to one plant for one run.
-
-    Hooks, called by ``Plant``: ``bind(plant)`` once when the plant is built (the plant has
-    ``model``, ``data``, ``S`` (nv, m), ``dt``, ``n_steps``, ``nq``, ``nv``, ``nu``, ``rng``),
-    ``reset()`` after the state is set, ``before_step(i)`` and ``after_step(i)`` around
-    physics step i (override only those you need: the plant calls only overridden hooks),
-    and ``matched_trace(x)`` after the run: the w_m (rows, m) felt over each step, or None.
-    """
-
-    name = "custom"
-    plant: Plant
-    #: whether the kind reads ``disturbance.sign`` (a kind that does not refuses sign = -1)
-    uses_sign = False
-
-    def bind(self, plant: Plant) -> None:
-        self.plant = plant
-
-    def bounds(self) -> Bounds:
-        raise NotImplementedError(f"{type(self).__name__} must report its bounds()")
-
-    def reset(self) -> None:
-        """Called after the plant's state is set (t = 0)."""
-
-    def before_step(self, i: int) -> None:
-        """Called before physics step i (write forces to ``self.plant.data``)."""
-
-    def after_step(self, i: int) -> None:
-        """Called after physics step i."""
-
-    def matched_trace(self, x: np.ndarray) -> np.ndarray | None:
-        """w_m felt over each physics step (rows, m), given the state trace x (rows, n)."""
-        return None
-
-
-class MatchedForce(Disturbance):
-    """A matched force w_m(t, x) (m,) [input units] applied through S before every step.
-
-    Subclass and implement ``force`` and ``bounds``. The force is recorded for the trace.
-    """
-
-    def bind(self, plant: Plant) -> None:
-        super().bind(plant)
-        self._record = np.zeros((plant.n_steps + 1, plant.nu))
-        self._x = np.zeros(plant.n)
-
-    def force(self, t: float, x: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
-
-    def before_step(self, i: int) -> None:
-        p = self.plant
-        p.read(self._x)
-        w = np.atleast_1d(np.asarray(self.force(i * p.dt, self._x), dtype=float))
-        if w.shape != (p.nu,):
-            raise ConfigError(
-                f"{type(self).__name__}.force() must return ({p.nu},) [one per input], got "
-                f"shape {w.shape}"
-            )
-        self._record[i] = w
-        p.data.qfrc_applied[:] += p.S @ w
-
-    def after_step(self, i: int) -> None:
-        # qfrc_applied is an input MuJoCo keeps: take this step's force back out.
-        self.plant.data.qfrc_applied[:] -= self.plant.S @ self._record[i]
-
-    def matched_trace(self, x: np.ndarray) -> np.ndarray:
-        return self._record[: len(x)].copy()
-
-
-def _per_channel(key: str, values: tuple[float, ...], size: int, what: str) -> np.ndarray:
-    """One value for every channel, or one per channel."""
-    if len(values) == 1:
-        return np.full(size, values[0])
-    if len(values) != size:
-        raise ConfigError(f"{key} must have {how_many(size, what)}, got {len(values)}")
-    return np.array(values, dtype=float)
+_per_channel = per_channel  # the name ``running/build.py`` imports from here
 
 
 class UnmatchedNoise(Disturbance):
@@ -178,7 +59,7 @@ class UnmatchedNoise(Disturbance):
 
     def bind(self, plant: Plant) -> None:
         super().bind(plant)
-        self.bound = b = _per_channel(self._key, self._given, plant.nq, "position")
+        self.bound = b = per_channel(self._key, self._given, plant.nq, "position")
         high = float(b[0]) if np.all(b == b[0]) else b  # a scalar draws as before arrays did
         # Position increments dt * w_u, one row per physics step.
         try:
@@ -216,8 +97,9 @@ class _FromSection(Disturbance):
 
     def _amplitude(self, plant: Plant) -> np.ndarray:
         """``disturbance.matched_amplitude`` (m,): one value for every input or one per input."""
-        return _per_channel("disturbance.matched_amplitude", self.section.matched_amplitude,
-                            plant.nu, "input")  # fmt: skip
+        return per_channel(
+            "disturbance.matched_amplitude", self.section.matched_amplitude, plant.nu, "input"
+        )
 
 
 def _driven_dofs(S: np.ndarray) -> np.ndarray:
@@ -267,8 +149,8 @@ class ConstantForce(_FromSection):
         self.W = self._amplitude(plant)
 
     def bounds(self) -> Bounds:
-        return Bounds(np.abs(self.W), np.zeros(self.plant.nq), np.zeros(self.plant.nu),
-                      kind="constant")  # fmt: skip
+        p = self.plant
+        return Bounds(np.abs(self.W), np.zeros(p.nq), np.zeros(p.nu), kind="constant")
 
     def reset(self) -> None:
         if self.W.any():
@@ -290,8 +172,9 @@ class CoulombFriction(_FromSection):
 
     def bind(self, plant: Plant) -> None:
         super().bind(plant)
-        self.loss = _per_channel("disturbance.frictionloss", self.section.frictionloss, plant.nv,
-                                 "joint")  # fmt: skip
+        self.loss = per_channel(
+            "disturbance.frictionloss", self.section.frictionloss, plant.nv, "joint"
+        )
         plant.model.dof_frictionloss[:] = self.loss
         self._record = np.zeros((plant.n_steps + 1, plant.nv))
         self._qfrc = plant.data.qfrc_constraint
@@ -329,8 +212,9 @@ class _Adversary(_FromSection):
     def bind(self, plant: Plant) -> None:
         super().bind(plant)
         self.W = self._amplitude(plant)
-        self.w_u = _per_channel("disturbance.unmatched_bound", self.section.unmatched_bound,
-                                plant.nq, "position")  # fmt: skip
+        self.w_u = per_channel(
+            "disturbance.unmatched_bound", self.section.unmatched_bound, plant.nq, "position"
+        )
         self.dofs = _driven_dofs(plant.S)
         self._record = np.zeros((plant.n_steps + 1, plant.nu))
         self._x = np.zeros(plant.n)
@@ -401,8 +285,13 @@ class Switching(_Adversary):
 
     def bounds(self) -> Bounds:
         # constant between reversals, which are switch_period apart
-        return Bounds(self.W.copy(), self.w_u.copy(), 2.0 * self.W, kind="switching",
-                      reversal_interval=self.switch_steps * self.plant.dt)  # fmt: skip
+        return Bounds(
+            self.W.copy(),
+            self.w_u.copy(),
+            matched_change=2.0 * self.W,
+            kind="switching",
+            reversal_interval=self.switch_steps * self.plant.dt,
+        )
 
     def _directions(self, i, x):
         k = -1.0 if (i // self.switch_steps) % 2 else 1.0
@@ -448,19 +337,6 @@ class NoDisturbance(Disturbance):
         return zero_bounds(self.plant.nu, self.plant.nq)
 
 
-@dataclass
-class DisturbanceSet:
-    """The run's disturbances: the file's kind, its unmatched noise, and any extra ones."""
-
-    items: list[Disturbance] = field(default_factory=list)
-
-    def bounds(self, m: int, nq: int) -> Bounds:
-        total = zero_bounds(m, nq)
-        for d in self.items:
-            total = total + d.bounds().check(m, nq, type(d).__name__)
-        return total
-
-
 def from_section(section: Any, extra: list[Disturbance] | None = None) -> DisturbanceSet:
     """The disturbances a ``[disturbance]`` section describes, plus ``extra`` (a user's)."""
     cls = DISTURBANCES.get(section.kind)
@@ -476,12 +352,19 @@ def from_section(section: Any, extra: list[Disturbance] | None = None) -> Distur
     return DisturbanceSet([*items, *(extra or [])])
 
 
-def overridden(disturbance: Disturbance, hook: str) -> bool:
-    """True when ``disturbance`` implements ``hook`` itself (the plant calls only those)."""
-    return getattr(type(disturbance), hook) is not getattr(Disturbance, hook)
-
-
 __all__ = [
-    "Bounds", "ConstantForce", "CoulombFriction", "Disturbance", "DisturbanceSet",
-    "MatchedForce", "NoDisturbance", "SineOfVelocity", "UnmatchedNoise", "from_section",
-]  # fmt: skip
+    "Bounds",
+    "ConstantForce",
+    "CoulombFriction",
+    "Disturbance",
+    "DisturbanceSet",
+    "MatchedForce",
+    "NoDisturbance",
+    "SineOfVelocity",
+    "UnmatchedNoise",
+    "from_section",
+    # from plant/disturbance_base.py, imported from here too
+    "overridden",
+    "per_channel",
+    "zero_bounds",
+]
