@@ -10,14 +10,30 @@ is built on: the per-channel bounds it promises (``Bounds``), the hooks the plan
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import Any, Protocol
 
 import numpy as np
 
 from mpcism_mj.errors import ConfigError, how_many
 
-if TYPE_CHECKING:
-    from mpcism_mj.plant.mujoco_plant import Plant
+
+class BoundPlant(Protocol):
+    """What a disturbance reads from the plant it is bound to (``mujoco_plant.Plant`` is one),
+    declared here so that this module does not import the plant module, which imports it."""
+
+    model: Any  # mujoco.MjModel
+    data: Any  # mujoco.MjData
+    S: np.ndarray  # (nv, m) actuation matrix
+    dt: float  # physics step [s]
+    n_steps: int
+    n: int
+    nq: int
+    nv: int
+    nu: int
+    rng: np.random.Generator
+
+    def read(self, out: np.ndarray) -> None:
+        """Write the state x = [q, v] into ``out`` (n,)."""
 
 
 @dataclass(frozen=True)
@@ -88,11 +104,11 @@ class Disturbance:
     """
 
     name = "custom"
-    plant: Plant
+    plant: BoundPlant
     #: whether the kind reads ``disturbance.sign`` (a kind that does not refuses sign = -1)
     uses_sign = False
 
-    def bind(self, plant: Plant) -> None:
+    def bind(self, plant: BoundPlant) -> None:
         self.plant = plant
 
     def bounds(self) -> Bounds:
@@ -118,7 +134,7 @@ class MatchedForce(Disturbance):
     Subclass and implement ``force`` and ``bounds``. The force is recorded for the trace.
     """
 
-    def bind(self, plant: Plant) -> None:
+    def bind(self, plant: BoundPlant) -> None:
         super().bind(plant)
         self._record = np.zeros((plant.n_steps + 1, plant.nu))
         self._x = np.zeros(plant.n)

@@ -27,12 +27,13 @@ step from the run's seed (drawn up front, so a run is a function of its config).
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.plant.disturbance_base import (
+    BoundPlant,
     Bounds,
     Disturbance,
     DisturbanceSet,
@@ -42,9 +43,6 @@ from mpcism_mj.plant.disturbance_base import (
     zero_bounds,
 )
 from mpcism_mj.registry import DISTURBANCES
-
-if TYPE_CHECKING:
-    from mpcism_mj.plant.mujoco_plant import Plant
 
 _per_channel = per_channel  # the name ``running/build.py`` imports from here
 
@@ -57,7 +55,7 @@ class UnmatchedNoise(Disturbance):
     def __init__(self, bound: tuple[float, ...], key: str = "disturbance.unmatched_bound") -> None:
         self._given, self._key = tuple(bound), key
 
-    def bind(self, plant: Plant) -> None:
+    def bind(self, plant: BoundPlant) -> None:
         super().bind(plant)
         self.bound = b = per_channel(self._key, self._given, plant.nq, "position")
         high = float(b[0]) if np.all(b == b[0]) else b  # a scalar draws as before arrays did
@@ -95,7 +93,7 @@ class _FromSection(Disturbance):
     def __init__(self, section: Any) -> None:
         self.section = section
 
-    def _amplitude(self, plant: Plant) -> np.ndarray:
+    def _amplitude(self, plant: BoundPlant) -> np.ndarray:
         """``disturbance.matched_amplitude`` (m,): one value for every input or one per input."""
         return per_channel(
             "disturbance.matched_amplitude", self.section.matched_amplitude, plant.nu, "input"
@@ -113,7 +111,7 @@ class SineOfVelocity(_FromSection):
 
     name = "paper"
 
-    def bind(self, plant: Plant) -> None:
+    def bind(self, plant: BoundPlant) -> None:
         super().bind(plant)
         self.W = self._amplitude(plant)
         self.dofs = _driven_dofs(plant.S)
@@ -144,7 +142,7 @@ class ConstantForce(_FromSection):
 
     name = "constant"
 
-    def bind(self, plant: Plant) -> None:
+    def bind(self, plant: BoundPlant) -> None:
         super().bind(plant)
         self.W = self._amplitude(plant)
 
@@ -170,7 +168,7 @@ class CoulombFriction(_FromSection):
 
     name = "friction"
 
-    def bind(self, plant: Plant) -> None:
+    def bind(self, plant: BoundPlant) -> None:
         super().bind(plant)
         self.loss = per_channel(
             "disturbance.frictionloss", self.section.frictionloss, plant.nv, "joint"
@@ -209,7 +207,7 @@ class _Adversary(_FromSection):
     chosen per step by ``_directions`` (m,) and (nq,) in {-1, +1}, applied as a matched
     generalized force S w_m before the step and as a position rate after it."""
 
-    def bind(self, plant: Plant) -> None:
+    def bind(self, plant: BoundPlant) -> None:
         super().bind(plant)
         self.W = self._amplitude(plant)
         self.w_u = per_channel(
