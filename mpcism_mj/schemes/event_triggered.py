@@ -54,15 +54,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpcism_mj.config import Config
+from mpcism_mj.config import Config, NetworkConfig, TriggerConfig
 from mpcism_mj.control.base import Controller, MPCSupervisor
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.control.monitor import PeriodMonitor
 from mpcism_mj.control.mpc import LinearMPC
+from mpcism_mj.control.parts import Parts
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.running.rates import Schedule, ratio
 from mpcism_mj.schemes.common import (
-    Parts,
     attach_guarantee,
     design_metrics_with_guarantee,
     mpc_and_ism,
@@ -375,7 +375,7 @@ class EventTriggeredController(Controller):
         return self.supervisor.solve_us
 
 
-@SCHEMES.add("event_triggered")
+@SCHEMES.add("event_triggered", sections={"trigger": TriggerConfig, "network": NetworkConfig})
 def build_event_triggered(config: Config, parts: Parts) -> EventTriggeredController:
     """Sec. 6 from the ``[trigger]`` and ``[network]`` sections.
 

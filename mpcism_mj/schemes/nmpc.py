@@ -35,12 +35,13 @@ import casadi as ca
 import numpy as np
 import pinocchio as pin
 
-from mpcism_mj.config import Config, InnerLoopConfig
+from mpcism_mj.config import Config, InnerLoopConfig, NMPCConfig
 from mpcism_mj.control.base import Controller
-from mpcism_mj.control.inner_loop import check_actuators
+from mpcism_mj.control.inner_loop import check_actuators, joint_metrics
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.control.monitor import PeriodMonitor
 from mpcism_mj.control.nmpc import NMPCSupervisor, NonlinearMPC, design_nmpc
+from mpcism_mj.control.parts import Parts
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.inverse_dynamics import (
     DoubleIntegrator,
@@ -54,7 +55,7 @@ from mpcism_mj.nominal.pinocchio_model import NominalModel
 from mpcism_mj.nominal.symbolic import SymbolicDynamics, rk4
 from mpcism_mj.plant.mjcf import load_mujoco
 from mpcism_mj.registry import SCHEMES
-from mpcism_mj.schemes.common import Parts, ism_umax
+from mpcism_mj.schemes.common import ism_umax
 
 
 class NMPCController(Controller):
@@ -237,6 +238,11 @@ class NMPCController(Controller):
             "P": d.P.tolist(),
         }
 
+    def run_metrics(self, trace: dict[str, np.ndarray]) -> dict[str, Any]:
+        """The manipulator's metrics (``control.inner_loop.joint_metrics``): it drives the
+        joint torques itself."""
+        return joint_metrics(trace, self.parts.x_bounds, self.nq)
+
     @property
     def solve_us(self) -> list[float]:
         return self.supervisor.solve_us
@@ -268,7 +274,7 @@ def torque_split(
     return np.column_stack([lo, hi])
 
 
-@SCHEMES.add("nmpc", drives_torques=True)
+@SCHEMES.add("nmpc", drives_torques=True, sections={"nmpc": NMPCConfig})
 def build_nmpc(config: Config, parts: Parts) -> NMPCController:
     """The nonlinear MPC on the nominal dynamics, the continuous ISM below it if enabled."""
     nominal = parts.nominal

@@ -22,7 +22,7 @@ import numpy as np
 from mpcism_mj.schemes.network import NEVER
 
 if TYPE_CHECKING:
-    from mpcism_mj.schemes.common import Parts
+    from mpcism_mj.control.parts import Parts
 
 AUX = -1  # ``mpc_source`` value while the auxiliary law acts (plan elements are 0..N-1)
 

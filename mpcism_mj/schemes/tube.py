@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpcism_mj.config import Config
+from mpcism_mj.config import Config, TubeConfig
 from mpcism_mj.control.base import (
     Controller,
     MPCSupervisor,
@@ -29,12 +29,13 @@ from mpcism_mj.control.base import (
 from mpcism_mj.control.guarantees import open_loop_bound
 from mpcism_mj.control.monitor import PeriodMonitor, ratio
 from mpcism_mj.control.mpc import LinearMPC, dlqr
+from mpcism_mj.control.parts import Parts
 from mpcism_mj.control.region import Region, region_of_attraction
 from mpcism_mj.control.tube import TubeDesign, design_tube
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
 from mpcism_mj.registry import SCHEMES
-from mpcism_mj.schemes.common import Parts, check_terminal, reference_window
+from mpcism_mj.schemes.common import check_terminal, reference_window
 
 TOLERANCE = 1e-9  # round-off allowed on the error's box check
 
@@ -159,7 +160,7 @@ def one_period_disturbance(parts: Parts, period: float) -> np.ndarray:
     )
 
 
-@SCHEMES.add("tube_mpc")
+@SCHEMES.add("tube_mpc", sections={"tube": TubeConfig})
 def build_tube_mpc(config: Config, parts: Parts) -> TubeController:
     """Tube MPC (docs/tube.md): [mpc] for the nominal FHOCP, [tube] for the error's set."""
     if config.mpc.gamma >= 0:
