@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from mpcism_mj.errors import ConfigError
 
 
-def ratio(key: str, period: float, base: float, base_name: str, minimum: int = 1) -> int:
+def whole_steps(key: str, period: float, base: float, base_name: str, minimum: int = 1) -> int:
     """period / base as an integer >= ``minimum``, or ConfigError naming ``key``."""
     steps = round(period / base)
     if steps < minimum or abs(steps * base - period) > 1e-9 * max(1.0, period):
@@ -41,7 +41,7 @@ class Schedule:
 
 def make_schedule(dt: float, duration: float, ism_period: float, mpc_period: float) -> Schedule:
     """Check the rate ratios; ``ism_period`` 0 means every physics step."""
-    ism_steps = ratio("rates.ism_period", ism_period, dt, "physics step") if ism_period else 1
-    mpc_per_ism = ratio("rates.mpc_period", mpc_period, ism_steps * dt, "ISM period")
-    n_steps = ratio("sim.duration", duration, dt, "physics step")
+    ism_steps = whole_steps("rates.ism_period", ism_period, dt, "physics step") if ism_period else 1
+    mpc_per_ism = whole_steps("rates.mpc_period", mpc_period, ism_steps * dt, "ISM period")
+    n_steps = whole_steps("sim.duration", duration, dt, "physics step")
     return Schedule(dt=dt, n_steps=n_steps, ism_every=ism_steps, mpc_every=ism_steps * mpc_per_ism)

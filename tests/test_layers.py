@@ -19,7 +19,7 @@ PACKAGE = Path(__file__).resolve().parent.parent / "mpcism_mj"
 
 # Bottom to top. A module's layer is that of its first name below ``mpcism_mj``.
 LAYERS = [
-    {"errors", "rates", "registry", "resources", "_mujoco", "_version"},
+    {"errors", "rates", "registry", "resources", "_mujoco", "_version", "_json"},
     {"config"},
     {"plant", "nominal"},
     {"control"},

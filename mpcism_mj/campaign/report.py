@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from mpcism_mj._json import json_safe
 from mpcism_mj.campaign.worker import write_atomic
 
 TIMING = ("wall_s", "run_wall_s", "rtf")  # and every mpc_solve_us.* column
@@ -29,19 +30,6 @@ MAX_LISTED = 20
 def is_timing(column: str) -> bool:
     """Whether ``column`` differs from one execution to the next (``TIMING``)."""
     return column in TIMING or column.startswith("mpc_solve_us.")
-
-
-def json_safe(value: Any) -> Any:
-    """``value`` with NumPy scalars as Python ones and non-finite floats as None (strict JSON)."""
-    if isinstance(value, dict):
-        return {k: json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [json_safe(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    if isinstance(value, np.generic):
-        return json_safe(value.item())
-    return value
 
 
 def write_json(path: Path, data: Any) -> None:

@@ -15,7 +15,9 @@ import typing
 from collections.abc import Callable
 from typing import Any
 
-from mpcism_mj.errors import ConfigError
+import numpy as np
+
+from mpcism_mj.errors import ConfigError, how_many
 
 
 def positive(key: str, value: float) -> None:
@@ -134,3 +136,14 @@ def coerce(key: str, value: Any, tp: Any) -> Any:
     if not _SCALARS[tp](value):
         raise ConfigError(f"{key} must be {describe(tp)}, got {value!r}")
     return finite(key, value) if tp is float else value
+
+
+def per_channel(key: str, values: tuple[float, ...], size: int, what: str) -> np.ndarray:
+    """The setting ``key``'s ``values`` as a (size,) float array: one value for every channel,
+    or one per channel (``what``: 'input', 'position', 'joint', 'state'); a ConfigError
+    naming ``key`` for another count."""
+    if len(values) == 1:
+        return np.full(size, float(values[0]))
+    if len(values) != size:
+        raise ConfigError(f"{key} must have {how_many(size, what)}, got {len(values)}")
+    return np.array(values, dtype=float)

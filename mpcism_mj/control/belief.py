@@ -27,22 +27,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from mpcism_mj.config import AssumeConfig
+from mpcism_mj.config.fields import per_channel
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.plant.disturbances import Bounds, zero_bounds
 from mpcism_mj.plant.mjcf import ModelInfo
 
 # assume.matched_kind -> the kind name the multirate design derives the change bound from
 _KIND = {"any": "any", "paper": "paper", "constant": "constant", "switching": "switching"}
-
-
-def per_channel(key: str, values: tuple[float, ...], size: int, what: str) -> np.ndarray:
-    """A declared per-channel value: one for every channel, or one per channel."""
-    if len(values) == 1:
-        return np.full(size, float(values[0]))
-    if len(values) != size:
-        entries = "1 entry" if size == 1 else f"1 or {size} entries"
-        raise ConfigError(f"{key} must have {entries} (one per {what}), got {len(values)}")
-    return np.array(values, dtype=float)
 
 
 @dataclass(frozen=True)

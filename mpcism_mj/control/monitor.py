@@ -20,7 +20,7 @@ import numpy as np
 TOLERANCE = 1e-9  # absorbs round-off when a bound is 0
 
 
-def ratio(value: float, bound: float) -> float:
+def bound_ratio(value: float, bound: float) -> float:
     """value / bound, with 0/0 = 0 and x/0 = inf."""
     if bound > 0:
         return value / bound
@@ -44,13 +44,13 @@ class PeriodMonitor:
         if gamma <= 0:  # no design bound: nothing to check against
             self.unbounded = True
             return
-        self.worst_ratio = max(self.worst_ratio, ratio(value, gamma))
+        self.worst_ratio = max(self.worst_ratio, bound_ratio(value, gamma))
         if value > gamma + TOLERANCE:
             self.periods_above += 1
 
     def observe_box(self, gap: np.ndarray, gamma: np.ndarray) -> None:
         """One MPC period against a per-component bound (``mpc.tightening = 'box'``): the
-        ratio is max_j |gap_j| / gamma_j, above when any component exceeds its bound;
+        the ratio is max_j |gap_j| / gamma_j, above when any component exceeds its bound;
         ``mpc_residual_max`` stays the Euclidean norm of the gap."""
         self.periods += 1
         if gamma is not self._box:  # the design's array: its floats once per design
@@ -64,7 +64,7 @@ class PeriodMonitor:
         for j, g in enumerate(gap.tolist()):  # floats: a few components, once a period
             total += g * g
             size, b = abs(g), bounds[j]
-            r = ratio(size, b)
+            r = bound_ratio(size, b)
             if r > worst:
                 worst = r
             if size > b + TOLERANCE:

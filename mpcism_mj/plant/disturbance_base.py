@@ -4,7 +4,7 @@ w = B w_m + B_perp w_u, eq. (14) (``mpcism_mj.plant.disturbances`` describes the
 the shipped kinds). This module holds what a disturbance of any kind, shipped or a user's,
 is built on: the per-channel bounds it promises (``Bounds``), the hooks the plant calls
 (``Disturbance``), a matched force w_m(t, x) (``MatchedForce``), the set a run holds
-(``DisturbanceSet``) and ``per_channel``, which reads a one-or-per-channel setting.
+(``DisturbanceSet``). A one-or-per-channel setting is read by ``config.fields.per_channel``.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from mpcism_mj.errors import ConfigError, how_many
+from mpcism_mj.errors import ConfigError
 
 
 class BoundPlant(Protocol):
@@ -160,16 +160,6 @@ class MatchedForce(Disturbance):
 
     def matched_trace(self, x: np.ndarray) -> np.ndarray:
         return self._record[: len(x)].copy()
-
-
-def per_channel(key: str, values: tuple[float, ...], size: int, what: str) -> np.ndarray:
-    """The setting ``key``'s ``values`` as (size,): one value for every channel, or one per
-    channel (``what``: 'input', 'position', 'joint'); ConfigError for another count."""
-    if len(values) == 1:
-        return np.full(size, values[0])
-    if len(values) != size:
-        raise ConfigError(f"{key} must have {how_many(size, what)}, got {len(values)}")
-    return np.array(values, dtype=float)
 
 
 @dataclass

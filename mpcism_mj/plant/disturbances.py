@@ -31,6 +31,7 @@ from typing import Any
 
 import numpy as np
 
+from mpcism_mj.config.fields import per_channel
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.plant.disturbance_base import (
     BoundPlant,
@@ -39,12 +40,9 @@ from mpcism_mj.plant.disturbance_base import (
     DisturbanceSet,
     MatchedForce,
     overridden,
-    per_channel,
     zero_bounds,
 )
 from mpcism_mj.registry import DISTURBANCES
-
-_per_channel = per_channel  # the name ``running/build.py`` imports from here
 
 
 class UnmatchedNoise(Disturbance):

@@ -36,6 +36,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mpcism_mj.config.fields import per_channel
 from mpcism_mj.errors import ConfigError
 
 if TYPE_CHECKING:  # the section is read duck-typed: the plant layer imports no config
@@ -43,15 +44,6 @@ if TYPE_CHECKING:  # the section is read duck-typed: the plant layer imports no 
 
 SEED_STREAM = 2  # np.random.default_rng([sim.seed, 2]); the network's links use [seed, 1, k]
 GAUSSIAN_BOUND = 3.0  # the bound compared with assume.noise: 3 sigma (docs/realism.md)
-
-
-def _channels(key: str, values: tuple[float, ...], size: int, what: str) -> np.ndarray:
-    if len(values) == 1:
-        return np.full(size, float(values[0]))
-    if len(values) != size:
-        entries = "1 entry" if size == 1 else f"1 or {size} entries"
-        raise ConfigError(f"{key} must have {entries} (one per {what}), got {len(values)}")
-    return np.array(values, dtype=float)
 
 
 class Sensor:
@@ -73,7 +65,7 @@ class Sensor:
         if derived and len(config.noise) == 1:
             sigma = np.concatenate([np.full(nq, config.noise[0]), np.zeros(nv)])
         else:
-            sigma = _channels("sensing.noise", config.noise, n, "state")
+            sigma = per_channel("sensing.noise", config.noise, n, "state")
         if derived and np.any(sigma[nq:] > 0):
             raise ConfigError(
                 f"sensing.noise: with sensing.velocity = '{config.velocity}' the velocities "
@@ -81,7 +73,7 @@ class Sensor:
                 f"{sigma[nq:].tolist()}"
             )
         self.sigma = sigma  # (n,) standard deviation or half-width
-        self.resolution = _channels("sensing.quantization", config.quantization, nq, "position")
+        self.resolution = per_channel("sensing.quantization", config.quantization, nq, "position")
         self.alpha = 1.0 - math.exp(-dt / config.velocity_tau)
         self._noise = None
         if np.any(sigma > 0):

@@ -46,7 +46,8 @@ from typing import Any
 
 import numpy as np
 
-from mpcism_mj.control.belief import Belief, design_bounds, per_channel
+from mpcism_mj.config.fields import per_channel
+from mpcism_mj.control.belief import Belief, design_bounds
 from mpcism_mj.control.guarantees import sliding_margin
 from mpcism_mj.control.ism import sliding_rows
 from mpcism_mj.plant.disturbances import CoulombFriction

@@ -23,6 +23,7 @@ import numpy as np
 from threadpoolctl import threadpool_limits
 
 from mpcism_mj.config import Config
+from mpcism_mj.config.fields import per_channel
 from mpcism_mj.control import inner_loop_design
 from mpcism_mj.control.base import Controller, SimpleController, check_controller
 from mpcism_mj.control.belief import belief, design_bounds
@@ -32,7 +33,7 @@ from mpcism_mj.control.reference import Reference, check_reference
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal import NominalModel, parity
 from mpcism_mj.plant.actuation import actuation_stage, check_lag, lagged_model
-from mpcism_mj.plant.disturbances import Disturbance, WorstMargin, _per_channel, from_section
+from mpcism_mj.plant.disturbances import Disturbance, WorstMargin, from_section
 from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco, model_info
 from mpcism_mj.plant.mujoco_plant import Plant, add_payload
 from mpcism_mj.plant.sensing import Sensor
@@ -122,8 +123,8 @@ def input_bounds(config: Config, info: ModelInfo) -> np.ndarray:
             raise ConfigError("constraints.u_min needs constraints.u_max")
         bounds = model.copy()
     else:
-        hi = _per_channel("constraints.u_max", c.u_max, m, "input")
-        lo = -hi if not c.u_min else _per_channel("constraints.u_min", c.u_min, m, "input")
+        hi = per_channel("constraints.u_max", c.u_max, m, "input")
+        lo = -hi if not c.u_min else per_channel("constraints.u_min", c.u_min, m, "input")
         for j in range(m):
             index = "" if m == 1 else f"[{j}]"
             # the side at fault: u_min is -u_max when the file does not give it
@@ -390,7 +391,7 @@ def _lagged(config: Config, mj, path: Path):
 def _plant_changes(config: Config, mj, info: ModelInfo) -> None:
     """What the file adds to the real plant only: extra viscous damping, a payload."""
     damping = config.disturbance.damping
-    values = _per_channel("disturbance.damping", damping, info.nv, "joint")
+    values = per_channel("disturbance.damping", damping, info.nv, "joint")
     if np.any(values):
         mj.dof_damping[:] += values
     # manipulator (issue 9); 0: nothing

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import contextlib
 import json
-import math
 import os
 import shutil
 import tempfile
@@ -23,6 +22,7 @@ from typing import Any
 import numpy as np
 import tomli_w
 
+from mpcism_mj._json import json_safe
 from mpcism_mj.control.inner_loop import InverseDynamicsLoop
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.running import plots, video
@@ -66,16 +66,6 @@ def check_target(out: Path, *, may_exist: bool = False) -> None:
         raise ConfigError(f"--out {out}: cannot write in {ancestor}: {exc.strerror}") from None
 
 
-def _json_safe(value: Any) -> Any:
-    if isinstance(value, dict):
-        return {k: _json_safe(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_json_safe(v) for v in value]
-    if isinstance(value, float) and not math.isfinite(value):
-        return None
-    return value
-
-
 @contextlib.contextmanager
 def atomic_folder(out: Path) -> Iterator[Path]:
     """Yield a hidden sibling folder to fill; it becomes ``out`` only if the block succeeds.
@@ -107,7 +97,7 @@ def atomic_folder(out: Path) -> Iterator[Path]:
 
 def write_json(path: Path, data: Any) -> None:
     """JSON with non-finite floats as null (NaN is not JSON)."""
-    path.write_text(json.dumps(_json_safe(data), indent=2) + "\n")
+    path.write_text(json.dumps(json_safe(data), indent=2) + "\n")
 
 
 def write_into(

@@ -60,7 +60,7 @@ from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.control.monitor import PeriodMonitor
 from mpcism_mj.control.mpc import LinearMPC
 from mpcism_mj.control.parts import Parts
-from mpcism_mj.rates import Schedule, ratio
+from mpcism_mj.rates import Schedule, whole_steps
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.schemes.common import (
     attach_guarantee,
@@ -386,7 +386,7 @@ def build_event_triggered(config: Config, parts: Parts) -> EventTriggeredControl
     trig, dt = config.trigger, schedule.dt
     check_every = 1
     if trig.check_period:
-        check_every = ratio("trigger.check_period", trig.check_period, dt, "physics step")
+        check_every = whole_steps("trigger.check_period", trig.check_period, dt, "physics step")
     network = links(config.network, dt, config.sim.seed)
     mpc, ism = mpc_and_ism(config, parts, aux_steps=AUX_PERIODS)
     d = mpc.design

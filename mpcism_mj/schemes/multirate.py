@@ -15,6 +15,7 @@ import math
 import numpy as np
 
 from mpcism_mj.config import AllocationConfig, Config, DiscreteISMConfig
+from mpcism_mj.config.fields import per_channel
 from mpcism_mj.control.allocation import (
     AllocatedMPC,
     AllocationLevel,
@@ -28,9 +29,8 @@ from mpcism_mj.control.base import (
     NominalPropagator,
     mpc_design_metrics,
 )
-from mpcism_mj.control.belief import per_channel
 from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
-from mpcism_mj.control.monitor import TOLERANCE, PeriodMonitor, ratio
+from mpcism_mj.control.monitor import TOLERANCE, PeriodMonitor, bound_ratio
 from mpcism_mj.control.mpc import MPCDesign, design_mpc, make_mpc
 from mpcism_mj.control.parts import Parts
 from mpcism_mj.errors import ConfigError, how_many
@@ -69,7 +69,7 @@ class ResidualMonitor:
         bound = self.bound if self.steps else self.first_bound  # no estimate before step 1
         self.steps += 1
         self.max = max(self.max, value)
-        self.worst_ratio = max(self.worst_ratio, ratio(value, bound))
+        self.worst_ratio = max(self.worst_ratio, bound_ratio(value, bound))
         if value > bound + TOLERANCE:
             self.above += 1
 

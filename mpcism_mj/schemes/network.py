@@ -21,7 +21,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.rates import ratio
+from mpcism_mj.rates import whole_steps
 
 if TYPE_CHECKING:
     from mpcism_mj.config import NetworkConfig
@@ -31,7 +31,7 @@ NEVER = sys.maxsize  # "no packet in flight"
 
 def delay_steps(key: str, delay: float, dt: float) -> int:
     """A delay [s] as a whole number (>= 0) of physics steps dt [s], or ConfigError."""
-    return ratio(key, delay, dt, "physics step", minimum=0)
+    return whole_steps(key, delay, dt, "physics step", minimum=0)
 
 
 class Channel:

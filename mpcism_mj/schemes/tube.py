@@ -27,7 +27,7 @@ from mpcism_mj.control.base import (
     mpc_design_metrics,
 )
 from mpcism_mj.control.guarantees import open_loop_bound
-from mpcism_mj.control.monitor import PeriodMonitor, ratio
+from mpcism_mj.control.monitor import PeriodMonitor, bound_ratio
 from mpcism_mj.control.mpc import LinearMPC, dlqr
 from mpcism_mj.control.parts import Parts
 from mpcism_mj.control.region import Region, region_of_attraction
@@ -83,7 +83,7 @@ class TubeController(Controller):
         if i:
             self.monitor.observe_box(x - self._x_pred, d.gamma)
         e = x - z
-        worst = max(ratio(abs(ej), fj) for ej, fj in zip(e.tolist(), self._F, strict=True))
+        worst = max(bound_ratio(abs(ej), fj) for ej, fj in zip(e.tolist(), self._F, strict=True))
         self.error_worst_ratio = max(self.error_worst_ratio, worst)
         if worst > 1.0 + TOLERANCE:
             self.error_outside_box += 1
