@@ -20,16 +20,11 @@ import warnings
 from collections.abc import Iterator
 from pathlib import Path
 
-from mpcism_mj.errors import ConfigError
+from mpcism_mj.errors import ConfigError, OneLineParser
 
 # The numerical modules (NumPy, SciPy, CasADi, MuJoCo, Pinocchio: seconds to load) are
 # imported inside ``main``'s handlers, where a Ctrl-C while they load is caught like one
 # during the run: one line and status 130, never a traceback.
-
-
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, status 2, like every bad input
-        self.exit(2, f"mpcism-mj: error: {message}\n")
 
 
 @contextlib.contextmanager
@@ -74,7 +69,7 @@ class _Version(argparse.Action):
 def _parser() -> argparse.ArgumentParser:
     from mpcism_mj.resources import shipped_names
 
-    parser = _Parser(prog="mpcism-mj", description=__doc__.splitlines()[0])
+    parser = OneLineParser(prog="mpcism-mj", description=__doc__.splitlines()[0])
     parser.add_argument("--version", action=_Version)
     sub = parser.add_subparsers(dest="command", required=True)
     names = shipped_names("controllers", ".toml")

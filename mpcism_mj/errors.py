@@ -1,4 +1,7 @@
-"""The package's own exceptions; each subclasses the built-in a caller would expect."""
+"""The package's own exceptions; each subclasses the built-in a caller would expect. And the
+command line's parser, whose errors are one line with status 2 like every bad input."""
+
+import argparse
 
 
 class ConfigError(ValueError):
@@ -30,3 +33,11 @@ def how_many(size: int, per: str, noun: str = "entry", plural: str = "entries") 
     if size == 1:
         return f"1 {noun}"
     return f"1 or {size} {plural} (one per {per})"
+
+
+class OneLineParser(argparse.ArgumentParser):
+    """argparse with the package's bad-input contract: ``mpcism-mj: error: <message>``, one
+    line on stderr, exit status 2 (no usage block)."""
+
+    def error(self, message: str) -> None:
+        self.exit(2, f"mpcism-mj: error: {message}\n")

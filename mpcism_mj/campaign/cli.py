@@ -18,7 +18,7 @@ from typing import Any
 from mpcism_mj.campaign.execute import run_campaign
 from mpcism_mj.campaign.stop import CampaignFailure, Interrupted, Stopper, signal_name
 from mpcism_mj.campaign.worker import one_line
-from mpcism_mj.errors import ConfigError
+from mpcism_mj.errors import ConfigError, OneLineParser
 
 
 def add_parser(subparsers: Any) -> argparse.ArgumentParser:
@@ -109,14 +109,9 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     return p
 
 
-class _Parser(argparse.ArgumentParser):
-    def error(self, message: str) -> None:  # one line, status 2, like every bad input
-        self.exit(2, f"mpcism-mj: error: {message}\n")
-
-
 def parse_args(argv: list[str]) -> argparse.Namespace:
     """``argv`` after ``mpcism-mj campaign`` -> the namespace ``main`` takes."""
-    parser = _Parser(prog="mpcism-mj")
+    parser = OneLineParser(prog="mpcism-mj")
     add_parser(parser.add_subparsers(dest="command", required=True))
     return parser.parse_args(["campaign", *argv])
 
