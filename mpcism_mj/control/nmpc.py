@@ -1,6 +1,6 @@
 """Nonlinear MPC on the nominal (Pinocchio) dynamics: multiple shooting, CasADi ``nlpsol``.
 
-The baseline of SPEC 4.9 on the arm (issue 17, docs/nmpc.md): no inverse-dynamics
+The baseline on the arm (issue 17, docs/nmpc.md): no inverse-dynamics
 linearisation and no ISM in the optimiser; it sees the rigid-body dynamics of the nominal
 model (``mpcism_mj.nominal.symbolic``: armature and joint damping included) and commands the
 motor torques u (m,) [N m] directly:

@@ -94,7 +94,9 @@ def simulate(stack: Stack, progress: bool = False) -> Result:
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(messages.append)
     try:
-        with threadpool_limits(limits=1, user_api="blas"):  # small matrices: one thread (SPEC 6)
+        with threadpool_limits(
+            limits=1, user_api="blas"
+        ):  # small matrices: one thread (README, Speed)
             return _simulate(stack, progress, messages)
     finally:
         mujoco.set_mju_user_warning(previous)

@@ -1,6 +1,6 @@
 """Scheme 'nmpc': the nonlinear MPC drives the arm's torques, with or without the ISM below.
 
-The baseline of the 2013 claim (SPEC 4.6, 4.9; docs/nmpc.md): the nonlinear MPC of
+The baseline of the 2013 claim (docs/nmpc.md): the nonlinear MPC of
 ``mpcism_mj.control.nmpc`` on the nominal rigid-body dynamics, every MPC period, no
 inverse-dynamics inner loop (the scheme registers with ``drives_torques = True`` and needs
 ``inner_loop.kind = 'none'``). With ``ism.enabled`` the continuous ISM runs under it, every

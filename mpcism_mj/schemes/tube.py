@@ -1,6 +1,6 @@
 """Tube MPC without an ISM (Mayne, Seron & Rakovic 2005, rigid tube): scheme 'tube_mpc'.
 
-The baseline of SPEC 4.9 against which the ISM's claim is measured: the whole uncertainty the
+The baseline (docs/tube.md) against which the ISM's claim is measured: the whole uncertainty the
 ISM would cancel stays in the tube's disturbance set W (``control.tube``, docs/tube.md).
 
 At every MPC instant t_k, from the measured x_k: the nominal FHOCP from z_k (z_0 = x_0)
