@@ -23,7 +23,7 @@ Targets: the planar arm (issue 9) real-time factor >= 20, MPC median <= 100 us, 
    the iterations, the run's real-time factor and its tracking RMS; the ratio of each median
    to the linear MPC's; then every MPC instant of each run solved again, in order, from the
    loop's warm start, the fastest of ``--replays`` tries per instant (what a solve costs with
-   the CPU to itself). SPEC 6: "the nonlinear MPC's solve time reported beside the linear
+   the CPU to itself). issue 17: "the nonlinear MPC's solve time reported beside the linear
    one's", the measured half of the 2013 "at lower cost" claim.
 
     python benchmarks/bench_arm.py [--repeats 5] [--nmpc-repeats 2] [--replays 3] [--no-nmpc]

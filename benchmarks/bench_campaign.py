@@ -8,7 +8,7 @@ simulate, metrics) against ``wall_s`` (the simulation loop alone), from the tabl
 
     python benchmarks/bench_campaign.py [--runs 200]
 
-Targets (SPEC 6): 1 -> 2 local workers >= 1.7x; Dask on loopback <= 1.2x the local pool's
+Targets (README, Speed): 1 -> 2 local workers >= 1.7x; Dask on loopback <= 1.2x the local pool's
 time; per-run overhead outside the loop below the loop's own time.
 """
 

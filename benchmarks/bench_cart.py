@@ -26,7 +26,7 @@ several times the back-to-back times.
 Run:  python benchmarks/bench_cart.py            (needs the bench extra for do-mpc:
       python -m pip install '.[bench]'); a few minutes
       python benchmarks/bench_cart.py --quick    (fewer seeds and repeats: a smoke run)
-Targets (SPEC 6): median solve <= 50 us, >= 30x faster than do-mpc, rollout <= 3x bare
+Targets (README, Speed): median solve <= 50 us, >= 30x faster than do-mpc, rollout <= 3x bare
 (every cart controller file).
 """
 
@@ -62,7 +62,7 @@ CART_CASES = (
     ("cart_multirate_friction", ()),
     ("cart_event_triggered", ()),
     ("cart_event_triggered", ("trigger.enabled=false",)),
-    ("cart_tube_mpc", ()),  # the tube MPC baseline without ISM (SPEC 6: <= 3x, docs/tube.md)
+    ("cart_tube_mpc", ()),  # the tube MPC baseline without ISM (<= 3x, docs/tube.md)
 )
 MULTI_INPUT_CASES = (
     ("two_carts_ism_mpc", ()),
@@ -70,7 +70,7 @@ MULTI_INPUT_CASES = (
     ("two_carts_event_triggered", ()),
     ("two_carts_ism_mpc", ("scheme='tube_mpc'",)),
 )
-ROLLOUT_TARGET = 3.0  # SPEC 6: loop <= 3x the bare mj_step loop
+ROLLOUT_TARGET = 3.0  # README, Speed: loop <= 3x the bare mj_step loop
 PROCESS_CONFIG = "cart_ism_mpc"
 HELPER = Path(__file__).with_name("_process_split.py")
 # defaults: (seeds, repeats, rollout repeats, process repeats), full run and --quick
@@ -303,7 +303,7 @@ def print_process_split(cli_s: np.ndarray, splits: list[dict]) -> None:
         print(f"   the build's first expm matrix ({shape}) again after the run: {default:.1f} us "
               f"per call with the default BLAS threads, {one:.1f} us under "
               f"threadpool_limits(1)")  # fmt: skip
-    print(f"   SPEC: about 4 s for a 0.13 s loop, 1.6 s of it in 202 expm calls; now "
+    print(f"   before: about 4 s for a 0.13 s loop, 1.6 s of it in 202 expm calls; now "
           f"{np.median(cli_s):.2f} s for a {med('loop_wall_s'):.2f} s loop")  # fmt: skip
 
 

@@ -1,4 +1,4 @@
-"""Rollout cost of the event-triggered stack against a bare mj_step loop (SPEC 6).
+"""Rollout cost of the event-triggered stack against a bare mj_step loop (README, Speed).
 
 A 10 s cart rollout at 0.5 ms (20,001 samples) of ``cart_event_triggered`` (trigger on and
 off) and of ``cart_ism_mpc``, each followed by a bare loop of the same number of

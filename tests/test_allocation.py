@@ -16,7 +16,7 @@ THRESHOLD = ["allocation.rule='threshold'"]  # the table's |x| rule (the one bef
 
 @pytest.fixture
 def one_blas_thread():
-    """Small matrices: BLAS threads only cost (SPEC 6), as in a run's build."""
+    """Small matrices: BLAS threads only cost , as in a run's build."""
     with threadpool_limits(limits=1, user_api="blas"):
         yield
 

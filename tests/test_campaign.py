@@ -1,4 +1,4 @@
-"""Campaigns (SPEC 4.7): plan and seed rule, local pool vs Dask, kill and resume, bad input,
+"""Campaigns: plan and seed rule, local pool vs Dask, kill and resume, bad input,
 monitor alarms and --fail-on-violation, the CMA-ES search (docs/campaigns.md)."""
 
 from __future__ import annotations

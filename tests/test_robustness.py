@@ -44,7 +44,7 @@ def test_no_tightening_wins_over_an_explicit_gamma_in_every_scheme(scheme_file):
 
 @pytest.fixture
 def one_blas_thread():
-    """Small matrices: BLAS threads only cost (SPEC 6: an expm of a 2 x 2 in 8 ms with them,
+    """Small matrices: BLAS threads only cost (an expm of a 2 x 2 in 8 ms with them,
     15 us without), as in a run's build."""
     with threadpool_limits(limits=1, user_api="blas"):
         yield
