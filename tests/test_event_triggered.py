@@ -78,8 +78,8 @@ def test_the_sensor_transmits_exactly_when_29_is_violated(triggered):
 
 
 def _expected_source(n_rows, updates, every, horizon):
-    """SPEC 4.4: u_0 from t_j to the first sampling instant t_kj after it, u_m over the m-th
-    following period, then the auxiliary law until the next transmission."""
+    """docs/event_triggered.md: u_0 from t_j to the first sampling instant t_kj after it, u_m
+    over the m-th following period, then the auxiliary law until the next transmission."""
     source = np.full(n_rows, AUX)
     bounds = [*updates, n_rows]
     for i_j, nxt in itertools.pairwise(bounds):
@@ -137,7 +137,7 @@ def test_without_disturbances_the_sensor_transmits_only_at_t0():
 
 @pytest.mark.slow
 def test_mpc_driven_copies_transmit_less_than_total_driven(triggered):
-    # SPEC 4.4: 'mpc' copies follow what the ISM enforces; 'total' copies miss w_m.
+    # docs/event_triggered.md: 'mpc' copies follow what the ISM enforces; 'total' copies miss w_m.
     _, _, total = triggered
     _, _, mpc = run(ET, ["trigger.nominal_input='mpc'"])
     _held(mpc)

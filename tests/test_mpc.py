@@ -83,8 +83,8 @@ def _ellipsoid_design(cart_nominal, horizon):
 
 def test_ellipsoid_19_makes_the_papers_problem_infeasible_at_x0(cart_nominal):
     # With |u| <= u_bar - U_max = 1 and N = 3 the smallest reachable x_3' Pi x_3 from x(0)
-    # is 9.55 > rho_f = 8.5995: the ellipsoid (19) cannot be reached (SPEC 4.1 says 8.5995,
-    # feasible to tolerance; the QP below says otherwise). N = 4 reaches it.
+    # is 9.55 > rho_f = 8.5995: the ellipsoid (19) cannot be reached (an earlier statement said
+    # 8.5995, feasible to tolerance; the QP below says otherwise). N = 4 reaches it.
     with pytest.raises(SolverError, match="ipopt"):
         LinearMPC(_ellipsoid_design(cart_nominal, 3)).solve(X0)
     design = _ellipsoid_design(cart_nominal, 4)
