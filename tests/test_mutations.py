@@ -8,8 +8,8 @@ asserts that the same case breaks it once mutated:
 
 * (a) gamma x 0.5 (``schemes.common.design_gamma`` wrapped): the tightening and the residual
   monitor get half the derived bound;
-* (b) the intersample margin mu set to 0 (``control.guarantees.intersample_margin``), on the
-  two-cart plant: the box is tightened by gamma only;
+* (b) the intersample margin mu set to 0 (``control.guarantees.intersample_margin``, where
+  ``control.mpc_design`` reads it), on the two-cart plant: the box is tightened by gamma only;
 * (c) the realignment phi <- G x at the MPC instants off (``ContinuousISM.realign`` a no-op).
 
 The cases were found by search (each test says how) and are fixed here. Run with
@@ -23,7 +23,7 @@ import warnings
 import numpy as np
 import pytest
 
-import mpcism_mj.control.guarantees as guarantees
+import mpcism_mj.control.mpc_design as mpc_design
 import mpcism_mj.schemes.common as common
 from mpcism_mj import build, load_config, run
 from mpcism_mj.control.ism import ContinuousISM
@@ -124,8 +124,9 @@ def test_a_zero_intersample_margin_is_caught_on_the_two_cart_plant(monkeypatch):
     honest = _run("two_carts_ism_mpc", overrides)
     assert broken(honest) == [], honest
     assert honest["min_state_margin"] > 0.05
+    # where the MPC's design looks it up (control/mpc_design.py imports it from guarantees)
     monkeypatch.setattr(
-        guarantees, "intersample_margin", lambda A, B, period, x_max, u_bar: np.zeros(A.shape[0])
+        mpc_design, "intersample_margin", lambda A, B, period, x_max, u_bar: np.zeros(A.shape[0])
     )
     design = build(load_config("two_carts_ism_mpc", ["sim.duration=0.2"]))
     design = design.controller.supervisor.mpc.design
