@@ -528,8 +528,13 @@ def test_the_summary_splits_the_runs_by_the_assumption_and_lists_each_kind_of_vi
         figures=[],
         search_log=None,
     )
-    assert "| within the assumption | 3 | 1 | 1 |" in text
-    assert "| outside the assumption | 3 | 2 | 0 |" in text
+    # counts, rates and 95 % Wilson intervals: 1 of 3 is [6.1 %, 79 %], 2 of 3 [21 %, 94 %]
+    one_of_three = "1 (33.3 %, 95 % CI 6.1-79 %)"
+    assert f"| within the assumption | 3 | {one_of_three} | {one_of_three} |" in text
+    assert (
+        "| outside the assumption | 3 | 2 (66.7 %, 95 % CI 21-94 %) | 0 (0 %, 95 % CI 0-56 %) |"
+        in text
+    )
     broke, expected = text.split("Runs that broke the guarantee")[1].split(
         "outside the assumption ("
     )
@@ -537,6 +542,19 @@ def test_the_summary_splits_the_runs_by_the_assumption_and_lists_each_kind_of_vi
     assert "run 3" not in broke and "run 4" not in broke
     assert "- run 3: constraint_violated+assumption_violated" in expected
     assert "- run 4: " in expected and "run 1:" not in expected
+
+
+def test_wilson_intervals_are_the_textbook_ones():
+    """Against the closed form (Wilson 1927), z = 1.959964 at 95 %."""
+    z = 1.959963984540054
+    for k, n in ((0, 10), (1, 3), (7, 1000), (1000, 1000)):
+        p = k / n
+        centre = (p + z**2 / (2 * n)) / (1 + z**2 / n)
+        half = z * math.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / (1 + z**2 / n)
+        lo, hi = campaign_report.wilson(k, n)
+        assert lo == pytest.approx(max(0.0, centre - half), abs=1e-12)
+        assert hi == pytest.approx(min(1.0, centre + half), abs=1e-12)
+    assert campaign_report.wilson(0, 1000)[1] > 0.003  # not 0 +- 0 at no event
 
 
 def test_an_axis_shows_the_bulk_and_says_what_it_left_at_the_edge():

@@ -209,9 +209,28 @@ def _listed(rows: Any, commands: dict[int, str]) -> list[str]:
     return lines
 
 
+def wilson(k: int, n: int, confidence: float = 0.95) -> tuple[float, float]:
+    """The Wilson score interval of a rate of ``k`` events in ``n`` runs (scipy's
+    ``binomtest``): it stays inside [0, 1] and is not empty at k = 0, where the normal
+    approximation says 0 +- 0."""
+    from scipy.stats import binomtest
+
+    ci = binomtest(k, n).proportion_ci(confidence_level=confidence, method="wilson")
+    return float(ci.low), float(ci.high)
+
+
+def rate_text(k: int, n: int) -> str:
+    """'3 (1.5 %, 95 % CI 0.51-4.3 %)': a count with its rate and Wilson interval."""
+    if n == 0:
+        return "0"
+    lo, hi = wilson(k, n)
+    return f"{k} ({100 * k / n:.3g} %, 95 % CI {100 * lo:.2g}-{100 * hi:.2g} %)"
+
+
 def assumption_split(frame: Any) -> list[str]:
     """summary.md's table of the runs within and outside the design's assumption: the
-    guarantee covers the first group only, so their violations mean different things."""
+    guarantee covers the first group only, so their violations mean different things. Each
+    count comes with its rate and 95 % Wilson interval over the group's runs."""
     out = outside(frame)
     status = frame["status"].astype(str)
     violated = status.str.contains("constraint_violated")
@@ -219,12 +238,17 @@ def assumption_split(frame: Any) -> list[str]:
         if column in frame:
             violated |= frame[column].fillna(0) > 0
     failed = status.str.startswith("diverged") | status.str.startswith("error")
+    alarms = [column for column in ALARMS if column in frame]
     rows = []
     for name, group in (("within the assumption", ~out), ("outside the assumption", out)):
-        counted = (group, violated & group, failed & group)
-        rows.append([name, *(str(int(c.sum())) for c in counted)])
+        n = int(group.sum())
+        events = [violated & group, failed & group]
+        events += [(frame[column].fillna(0) > 0) & group for column in alarms]
+        rows.append([name, str(n), *(rate_text(int(e.sum()), n) for e in events)])
+    header = ["runs", "count", "constraint_violated", "diverged or error"]
+    header += [f"{column} > 0" for column in alarms]
     lines = ["### Within and outside the assumption", ""]
-    return lines + _md_table(["runs", "count", "constraint_violated", "diverged or error"], rows)
+    return lines + _md_table(header, rows)
 
 
 def summary(
