@@ -64,6 +64,18 @@ def test_quiet_prints_nothing_and_figures_take_the_formats_asked(tmp_path, capsy
     assert (high / "states.png").stat().st_size > 2 * (low / "states.png").stat().st_size
 
 
+def test_the_api_refuses_what_the_cli_refuses(tmp_path):
+    from mpcism_mj import run
+    from mpcism_mj.errors import ConfigError
+    from mpcism_mj.running import results
+
+    stack, result, metrics = run("cart_ism_mpc", ["sim.duration=0.2"])
+    for kw, message in ((dict(figures=("jpg",)), "'jpg' is not one of"), (dict(dpi=0), "dpi")):
+        with pytest.raises(ConfigError, match=message):
+            results.write(stack, result, metrics, tmp_path / "r", **kw)
+        assert not (tmp_path / "r").exists()
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [

@@ -166,7 +166,13 @@ def write(
     dpi: float = plots.DPI,
 ) -> Path:
     """Write the run folder ``out`` atomically (figures as for ``write_into``); return its
-    path."""
+    path. A format not in ``plots.FORMATS`` or a dpi outside (0, 1200] is a ConfigError,
+    before anything is written."""
+    unknown = [f for f in figures if f not in plots.FORMATS]
+    if unknown:
+        raise ConfigError(f"figures: {unknown[0]!r} is not one of {list(plots.FORMATS)}")
+    if not (0 < dpi <= 1200):
+        raise ConfigError(f"dpi must be in (0, 1200], got {dpi:g}")
     with atomic_folder(out) as tmp:
         write_into(tmp, stack, result, metrics, figures, dpi)
     return out.resolve()
