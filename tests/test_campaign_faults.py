@@ -441,6 +441,7 @@ def test_resume_refuses_a_plan_whose_configuration_changed(tmp_path, capsys):
     assert main(["campaign", *argv, "--resume"]) == 0
 
 
+@pytest.mark.slow  # a finished five-run campaign: about 5 s
 def test_campaign_json_and_run_files_carry_their_provenance(finished):
     meta = json.loads((finished / "campaign.json").read_text())
     assert {"versions", "git"} <= set(meta["provenance"])
