@@ -98,17 +98,7 @@ class InverseDynamicsLoop(Controller):
             eta[: samples - 1] = np.diff(qd, axis=0) / dt - tr["v"][: samples - 1]
         tr["eta"] = eta
         tau = tr["u_cmd"][:samples]
-        lo, hi = self.design.u_bounds[:, 0], self.design.u_bounds[:, 1]
-        self.saturation_steps = int(np.count_nonzero(((tau > hi) | (tau < lo)).any(axis=1)))
-        ratio = np.where(tau >= 0, tau / hi, tau / lo)
-        self.demand_ratio = float(ratio.max(initial=0.0))
-        if self.saturation_steps:
-            warnings.warn(
-                f"commanded torque beyond the limits in {self.saturation_steps} step(s) (peak "
-                f"{self.demand_ratio:.3g} x the limit): the plant saturated it",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+        self.saturation_steps, self.demand_ratio = torque_saturation(tau, self.design.u_bounds)
 
     def _torque_fields(self, samples: int) -> None:
         """The scheme's input fields in motor units, so that u = u_mpc + u_ism as for any
@@ -181,6 +171,23 @@ class ComputedTorquePD(Controller):
 
     def design_metrics(self) -> dict[str, Any]:
         return {"pd_kp": self.kp.tolist(), "pd_kd": self.kd.tolist()}
+
+
+def torque_saturation(tau: np.ndarray, u_bounds: np.ndarray) -> tuple[int, float]:
+    """(steps, peak demand) of the commanded torques ``tau`` (rows, m) [N m] against the
+    limits ``u_bounds`` (m, 2): how many steps asked for more than a limit, and the largest
+    |tau| / limit on its side; a RuntimeWarning when any step did (the plant saturated it)."""
+    lo, hi = u_bounds[:, 0], u_bounds[:, 1]
+    steps = int(np.count_nonzero(((tau > hi) | (tau < lo)).any(axis=1)))
+    demand = float(np.where(tau >= 0, tau / hi, tau / lo).max(initial=0.0))
+    if steps:
+        warnings.warn(
+            f"commanded torque beyond the limits in {steps} step(s) (peak "
+            f"{demand:.3g} x the limit): the plant saturated it",
+            RuntimeWarning,
+            stacklevel=3,
+        )
+    return steps, demand
 
 
 def box_excess(values: np.ndarray, bounds: np.ndarray) -> np.ndarray:

@@ -28,7 +28,6 @@ MPC instant (the NMPC's own one-period prediction, at the physics step); ``eta``
 
 from __future__ import annotations
 
-import warnings
 from typing import Any
 
 import casadi as ca
@@ -37,7 +36,7 @@ import pinocchio as pin
 
 from mpcism_mj.config import Config, InnerLoopConfig, NMPCConfig
 from mpcism_mj.control.base import Controller
-from mpcism_mj.control.inner_loop import check_actuators, joint_metrics
+from mpcism_mj.control.inner_loop import check_actuators, joint_metrics, torque_saturation
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.control.monitor import PeriodMonitor
 from mpcism_mj.control.nmpc import NMPCSupervisor, NonlinearMPC, design_nmpc
@@ -200,17 +199,7 @@ class NMPCController(Controller):
             eta[: samples - 1] = np.diff(x[:, nq:], axis=0) / dt - accel - v_ism
         tr["eta"] = eta
         tau = tr["u_cmd"][:samples]
-        lo, hi = self.parts.u_bounds[:, 0], self.parts.u_bounds[:, 1]
-        self.saturation_steps = int(np.count_nonzero(((tau > hi) | (tau < lo)).any(axis=1)))
-        ratio = np.where(tau >= 0, tau / hi, tau / lo)
-        self.demand_ratio = float(ratio.max(initial=0.0))
-        if self.saturation_steps:
-            warnings.warn(
-                f"commanded torque beyond the limits in {self.saturation_steps} step(s) (peak "
-                f"{self.demand_ratio:.3g} x the limit): the plant saturated it",
-                RuntimeWarning,
-                stacklevel=2,
-            )
+        self.saturation_steps, self.demand_ratio = torque_saturation(tau, self.parts.u_bounds)
 
     def counters(self) -> dict[str, Any]:
         its = np.asarray(self.iterations, dtype=float)
