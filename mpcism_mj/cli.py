@@ -107,6 +107,19 @@ def _parser() -> argparse.ArgumentParser:
         "override one dotted key in every variant",
         quiet=False,
     )
+    compare.add_argument(
+        "--baselines",
+        action="store_true",
+        help="add tube MPC, the region of attraction and the adversarial runs (docs/baselines.md)",
+    )
+    compare.add_argument(
+        "--grid-points",
+        type=int,
+        default=None,
+        metavar="N",
+        help="values per state of the region's grid of starts (default 21 for two states, "
+        "5 beyond); with --baselines",
+    )
     rep = sub.add_parser("reproduce", help="reproduce a result of the paper")
     rep.add_argument("target", choices=["table1"], help="table1: Table 1, trigger on and off")
     _add_common(
@@ -137,11 +150,22 @@ def _compare(args: argparse.Namespace) -> int:
 
     out = args.out or results.default_folder(f"compare-{Path(args.config).stem}")
     results.check_target(out)
+    if args.grid_points is not None and not args.baselines:
+        raise ConfigError("--grid-points: only with --baselines")
+    if args.grid_points is not None and not 2 <= args.grid_points <= 101:
+        raise ConfigError(f"--grid-points must be in [2, 101] (both faces), got {args.grid_points}")
+    grid = None
     with _run_warnings():
-        rows = compare.run_variants(args.config, args.overrides)
-    command = command_line("compare", args.config, overrides=args.overrides)
-    compare.write(rows, out, command)
-    print(compare.table(rows))
+        if args.baselines:
+            rows, grid = compare.run_with_baselines(args.config, args.overrides, args.grid_points)
+        else:
+            rows = compare.run_variants(args.config, args.overrides)
+    words = ["compare", args.config, *(["--baselines"] if args.baselines else [])]
+    if args.grid_points is not None:
+        words += ["--grid-points", str(args.grid_points)]
+    command = command_line(*words, overrides=args.overrides)
+    compare.write(rows, out, command, grid)
+    print(compare.baselines_mod.table(rows, grid) if args.baselines else compare.table(rows))
     print(f"comparison folder: {out}")
     bad = [row.label for row in rows if row.metrics["status"] != "ok"]
     if bad:

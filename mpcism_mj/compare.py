@@ -35,6 +35,7 @@ from typing import Any
 
 import numpy as np
 
+from mpcism_mj import baselines as baselines_mod
 from mpcism_mj import config as config_mod
 from mpcism_mj.control.inner_loop import InverseDynamicsLoop
 from mpcism_mj.control.mpc import MPCDesign
@@ -135,25 +136,30 @@ def period_residual(stack: Stack, result: Result) -> float:
 
 
 def variants_for(
-    name_or_path: str, overrides: list[str] | None = None
+    name_or_path: str, overrides: list[str] | None = None, baselines: bool = False
 ) -> tuple[tuple[str, str, tuple[str, ...]], ...]:
-    """The variants for this file: the manipulator's behind an inner loop, else the ISM ones."""
+    """The variants for this file: the manipulator's behind an inner loop, else the ISM ones;
+    with ``baselines`` the standard alternatives after them (``mpcism_mj.baselines``)."""
     base = config_mod.load(name_or_path, overrides)
     if base.inner_loop.kind == "none":
-        return VARIANTS
+        return VARIANTS + (baselines_mod.BASELINES if baselines else ())
     raw = config_mod.read_toml(controller_path(name_or_path))
     out = []
     for label, scheme, extra in ARM_VARIANTS:
         if any(section in raw for section in config_mod.sections_of(scheme)):
             extra = ()  # the file's own settings for this scheme
         out.append((label, scheme, extra))
-    return tuple(out)
+    return tuple(out) + (baselines_mod.ARM_BASELINES if baselines else ())
 
 
-def run_variants(name_or_path: str, overrides: list[str] | None = None) -> list[Row]:
-    """Build every variant first (so a bad input fails before any run), then run them."""
+def run_variants(
+    name_or_path: str, overrides: list[str] | None = None, baselines: bool = False
+) -> list[Row]:
+    """Build every variant first (so a bad input fails before any run), then run them.
+    ``baselines``: the standard alternatives too, without their extra columns
+    (``run_with_baselines``)."""
     stacks = []
-    for label, scheme, extra in variants_for(name_or_path, overrides):
+    for label, scheme, extra in variants_for(name_or_path, overrides, baselines):
         config = config_mod.load(name_or_path, [*(overrides or []), *extra], scheme=scheme)
         stacks.append((label, (f"scheme='{scheme}'", *extra), build(config)))
     rows = []
@@ -165,6 +171,17 @@ def run_variants(name_or_path: str, overrides: list[str] | None = None) -> list[
         metrics["solve_median"], metrics["solve_p99"] = solve["median"], solve["p99"]
         rows.append(Row(label, extra, stack, result, metrics))
     return rows
+
+
+def run_with_baselines(
+    name_or_path: str, overrides: list[str] | None = None, points: int | None = None
+) -> tuple[list[Row], np.ndarray]:
+    """The comparison with the baselines and their columns (``mpcism_mj.baselines``): the
+    rows and the grid of starts (k, n) of the region column (``points`` values per state,
+    default ``baselines.grid_points``)."""
+    rows = run_variants(name_or_path, overrides, baselines=True)
+    grid = baselines_mod.measure_all(rows, name_or_path, list(overrides or []), points)
+    return rows, grid
 
 
 def is_arm(rows: list[Row]) -> bool:
@@ -296,21 +313,28 @@ def arm_figure(rows: list[Row], path: Path) -> Path:
     return path
 
 
-def write(rows: list[Row], out: Path, command: str) -> list[Path]:
-    """comparison.md (command + table), comparison.json, comparison.png in ``out``, written
-    into a folder that appears only when complete."""
-    columns = _columns(rows)
+def write(rows: list[Row], out: Path, command: str, grid: np.ndarray | None = None) -> list[Path]:
+    """comparison.md (command + table; with the baselines' ``grid``, their table first),
+    comparison.json, comparison.png in ``out``, written into a folder that appears only
+    when complete."""
+    keys = [k for k, *_ in _columns(rows)]
+    if grid is not None:
+        keys += list(baselines_mod.COLUMNS)
     variants = {
         row.label: {
             "overrides": list(row.overrides),
             "config_hash": row.metrics["provenance"]["config_hash"],
-            **{k: row.metrics.get(k) for k, *_ in columns},
+            **{k: row.metrics.get(k) for k in keys},
         }
         for row in rows
     }
     data = {"command": command, "provenance": provenance.record(), "variants": variants}
+    text = f"```\n{command}\n```\n\n"
+    if grid is not None:
+        data["region_grid"] = grid.tolist()
+        text += f"## Baselines\n\n{baselines_mod.table(rows, grid)}\n\n## All columns\n\n"
     with results.atomic_folder(out) as folder:
-        (folder / "comparison.md").write_text(f"```\n{command}\n```\n\n{table(rows)}\n")
+        (folder / "comparison.md").write_text(f"{text}{table(rows)}\n")
         results.write_json(folder / "comparison.json", data)
         figure(rows, folder / "comparison.png")
     out = out.resolve()

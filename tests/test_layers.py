@@ -25,7 +25,7 @@ LAYERS = [
     {"control"},
     {"schemes", "shipped"},  # shipped: the package's own registrations, found by the registry
     {"running"},
-    {"api", "compare", "reproduce", "realism"},
+    {"api", "compare", "baselines", "reproduce", "realism"},
     {"campaign"},  # its own package, above the api it runs
     {"cli", "__main__", ""},  # "": the package's own (lazy) __init__
 ]
