@@ -1,8 +1,11 @@
 """The one rule by which a stored trace or metric is held against today's run.
 
 **Exact** when the numerical environment is the one the reference was recorded in: the same
-versions of the packages that do the arithmetic (``NUMERIC``), the same Python and the same
-machine architecture. That is the case under the lock (``requirements-lock.txt``), which is
+versions of the packages that do the arithmetic (``NUMERIC``), the same Python, the same
+machine architecture and the same SIMD extensions of the CPU (``cpu_features``: the same
+versions on an AVX2-only AMD EPYC moved the cart's traces by up to 1.3e-14 against a
+recording made on another x86_64 CPU, measured on 2026-12-22; an environment recorded without
+them is another one). That is the case under the lock (``requirements-lock.txt``), which is
 how the references are recorded (``tests/record_references.py``): any difference there is a
 change of the code, and the code must not change a shipped run's numbers silently.
 
@@ -34,11 +37,23 @@ RTOL = 1e-9
 TIMING = ("wall_s", "rtf", "mpc_solve_us", "run_wall_s", "provenance")
 
 
+def cpu_features() -> str:
+    """The SIMD extensions this CPU offers, as NumPy detects them (``AVX2,AVX512F,...``): the
+    kernels NumPy, OpenBLAS and MuJoCo dispatch to depend on them, and so does the last bit
+    of a sum. '' where NumPy does not say."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_features__ as found
+    except ImportError:  # a NumPy that moved it: the CPU is then unknown, never "the same"
+        return ""
+    return ",".join(sorted(name for name, present in found.items() if present))
+
+
 def environment() -> dict[str, str]:
     """The numerical environment of this process: what decides bit-exactness."""
     out = {name: importlib.metadata.version(name) for name in NUMERIC}
     out["python"] = platform.python_version()
     out["machine"] = platform.machine()
+    out["cpu_features"] = cpu_features()
     return out
 
 
