@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 from mpcism_mj._version import __version__ as __version__
 
 if TYPE_CHECKING:
-    from mpcism_mj.api import build, load_config, run, simulate
+    from mpcism_mj.api import build, load, load_config, run, simulate
     from mpcism_mj.config import Config
     from mpcism_mj.control.base import Controller, SimpleController
     from mpcism_mj.errors import ConfigError, ControllerError, SolverError
@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from mpcism_mj.running.loop import Result
 
 _MODULES = {  # where each public name lives
-    "mpcism_mj.api": ("build", "load_config", "run", "simulate"),
+    "mpcism_mj.api": ("build", "load", "load_config", "run", "simulate"),
     "mpcism_mj.config": ("Config",),
     "mpcism_mj.control.base": ("Controller", "SimpleController"),
     "mpcism_mj.errors": ("ConfigError", "ControllerError", "SolverError"),
@@ -71,6 +71,7 @@ __all__ = [
     "SimpleController",
     "SolverError",
     "build",
+    "load",
     "load_config",
     "run",
     "simulate",

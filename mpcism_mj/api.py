@@ -13,7 +13,9 @@ file) or ``ControllerError`` (a controller object), never an error from deep ins
 
 from __future__ import annotations
 
+import json
 import os
+from pathlib import Path
 from typing import Any
 
 from mpcism_mj import config as config_mod
@@ -22,6 +24,7 @@ from mpcism_mj.errors import ConfigError
 from mpcism_mj.plant.disturbances import Disturbance
 from mpcism_mj.running import build as build_mod
 from mpcism_mj.running import metrics as metrics_mod
+from mpcism_mj.running import trace_files
 from mpcism_mj.running.loop import Result, simulate
 from mpcism_mj.running.stack import Stack
 
@@ -85,4 +88,26 @@ def run(
     return stack, result, metrics_mod.compute(stack, result)
 
 
-__all__ = ["build", "load_config", "run", "simulate"]
+def load(run_dir: str | os.PathLike) -> Result:
+    """A run folder read back (``mpcism-mj run --out DIR`` or ``results.write``): the
+    ``Result`` with the same trace and signals (``result.signals``: channels, units,
+    meaning), its ``metrics`` (metrics.json) and ``config`` (the resolved config.toml as a
+    ``Config``), ``result.plot()`` for its figures. ``counters`` are not stored ({}). A
+    missing folder or file is a one-line ConfigError naming it."""
+    folder = Path(run_dir)
+    if not folder.is_dir():
+        raise ConfigError(f"{folder}: no such run folder")
+    for name in ("metrics.json", "config.toml"):
+        if not (folder / name).is_file():
+            raise ConfigError(f"{folder / name}: no such file (not a run folder?)")
+    result, name = trace_files.read(folder)
+    try:
+        result.metrics = json.loads((folder / "metrics.json").read_text())
+    except ValueError as exc:
+        raise ConfigError(f"{folder / 'metrics.json'}: not JSON: {exc}") from None
+    path = folder / "config.toml"
+    result.config = config_mod.from_dict(config_mod.read_toml(path), name=name, source=path)
+    return result
+
+
+__all__ = ["build", "load", "load_config", "run", "simulate"]

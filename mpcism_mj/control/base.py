@@ -30,7 +30,7 @@ from __future__ import annotations
 
 import warnings
 from abc import ABC, abstractmethod
-from typing import TYPE_CHECKING, Any, Protocol
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
@@ -53,6 +53,10 @@ class Controller(ABC):
     #: the MPC supervisor of an MPC-based controller (None: no MPC); its MPC's design is
     #: ``mpc_design()``
     supervisor: MPCSupervisor | None = None
+    #: the trace fields of its own, key -> (kind, meaning), for their channels and units
+    #: (``mpcism_mj.running.signals``: kinds "state", "input", "accel", "sliding",
+    #: "state_norm", "flag", "index", "time"); the package's own fields are declared there
+    signals: ClassVar[dict[str, tuple[str, str]]] = {}
 
     def reset(self, x0: np.ndarray, trace: dict[str, np.ndarray]) -> None:
         """Start a run from x0 (n,); keep ``trace`` to record into."""

@@ -30,6 +30,7 @@ from mpcism_mj._mujoco import mujoco
 from mpcism_mj.control.base import check_command
 from mpcism_mj.control.belief import warn_if_outside_guarantee
 from mpcism_mj.plant.mujoco_plant import BAD_STATE_WARNINGS
+from mpcism_mj.running import signals as signals_mod
 from mpcism_mj.running.stack import Stack
 
 
@@ -57,27 +58,68 @@ class Result:
     input_names: tuple[str, ...] = ()
     input_units: tuple[str, ...] = ()
     warnings: list[str] = field(default_factory=list)  # MuJoCo's, captured
+    #: every trace field's channels, unit and meaning (``running.signals``), in trace order
+    signals: dict[str, signals_mod.Signal] = field(default_factory=dict)
+    #: a run read back from its folder (``mpcism_mj.load``): its metrics.json and config
+    metrics: dict[str, Any] | None = None
+    config: Any = None
+    figure_info: Any = None  # its plots.FigureInfo
 
     def to_dataframe(self) -> Any:
-        """The trace as a pandas DataFrame: one named column per state, input and signal,
-        units in the names (``x[slide position] [m]``, ``u[force] [N]``, ``t [s]``)."""
+        """The trace as a pandas DataFrame: one column per channel of every field, its unit
+        in the name (``x[slide position] [m]``, ``v[shoulder] [rad/s^2]``, ``t [s]``), from
+        ``signals``."""
         import pandas as pd
 
+        described = self.signals
+        if set(described) != set(self.trace):  # a Result made by hand: the names it carries
+            channels = signals_mod.Channels(
+                self.state_names,
+                self.state_units,
+                self.input_names,
+                self.input_units,
+                signals_mod.accel_units(self.input_units),
+            )
+            described = signals_mod.describe(self.trace, channels)
         columns: dict[str, np.ndarray] = {}
         for key, value in self.trace.items():
+            signal = described[key]
             if value.ndim == 1:
-                columns[f"{key} [s]" if key == "t" else key] = value
+                columns[signal.column()] = value
                 continue
-            if value.shape[1] == len(self.state_names):
-                names, units = self.state_names, self.state_units
-            elif value.shape[1] == len(self.input_names):
-                names, units = self.input_names, self.input_units
-            else:
-                names, units = tuple(str(j) for j in range(value.shape[1])), ("",) * value.shape[1]
             for j in range(value.shape[1]):
-                unit = f" [{units[j]}]" if units[j] and key != "sigma" else ""
-                columns[f"{key}[{names[j]}]{unit}"] = value[:, j]
+                columns[signal.column(j)] = value[:, j]
         return pd.DataFrame(columns)
+
+    def plot(self, info: Any = None) -> list[Any]:
+        """The run's figures as open matplotlib figures, for a notebook (states, inputs, and
+        where the trace has them updates and sliding): ``info`` a ``plots.FigureInfo`` (the
+        bounds and title), by default the one the run folder stored (``mpcism_mj.load``)."""
+        from mpcism_mj.running import plots
+
+        info = info if info is not None else self.figure_info
+        if info is None:
+            raise ValueError("Result.plot: give a plots.FigureInfo (results.figure_info(stack))")
+        return plots.figures(self.trace, info)
+
+
+def channels_of(stack: Stack) -> signals_mod.Channels:
+    """The model's names and units the trace's signals take (``running.signals``)."""
+    info = stack.info
+    units = info.input_units
+    return signals_mod.Channels(
+        info.state_names, info.state_units, info.input_names, units, signals_mod.accel_units(units)
+    )
+
+
+def declared_signals(controller: Any) -> dict[str, tuple[str, str]]:
+    """The trace fields a controller declared (``Controller.signals``), a wrapper's inner
+    controller's included."""
+    out: dict[str, tuple[str, str]] = {}
+    while controller is not None:
+        out = {**getattr(controller, "signals", {}), **out}
+        controller = getattr(controller, "inner", None)
+    return out
 
 
 def simulate(stack: Stack, progress: bool = False) -> Result:
@@ -197,4 +239,5 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
         input_names=info.input_names,
         input_units=info.input_units,
         warnings=list(messages),
+        signals=signals_mod.describe(trace, channels_of(stack), declared_signals(ctrl)),
     )

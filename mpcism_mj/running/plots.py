@@ -22,6 +22,7 @@ t axis, so no legend covers data.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -128,14 +129,8 @@ def all_figures(
     sets the raster images' resolution); return the paths written."""
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
-    builders = {
-        "states": _states_figure,
-        "input": _inputs_figure,
-        "updates": _updates_figure,
-        "sliding": _sliding_figure,
-    }
     written = []
-    for name, build in builders.items():
+    for name, build in _builders().items():
         if not formats:
             break
         fig = build(trace, info)
@@ -149,6 +144,22 @@ def all_figures(
         finally:
             plt.close(fig)
     return written
+
+
+def figures(trace: Trace, info: FigureInfo) -> list[Figure]:
+    """The figures of ``all_figures``, open and unsaved (a notebook shows them; the caller
+    closes them)."""
+    built = (build(trace, info) for build in _builders().values())
+    return [fig for fig in built if fig is not None]
+
+
+def _builders() -> dict[str, Callable[[Trace, FigureInfo], Figure | None]]:
+    return {
+        "states": _states_figure,
+        "input": _inputs_figure,
+        "updates": _updates_figure,
+        "sliding": _sliding_figure,
+    }
 
 
 def parse_formats(text: str) -> tuple[str, ...]:

@@ -25,7 +25,7 @@ import tomli_w
 from mpcism_mj._json import json_safe
 from mpcism_mj.control.inner_loop import InverseDynamicsLoop
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.running import plots, video
+from mpcism_mj.running import plots, trace_files, video
 from mpcism_mj.running.loop import Result
 from mpcism_mj.running.stack import Stack
 
@@ -115,9 +115,10 @@ def write_into(
     resolved["plant"]["model"] = _portable_model(stack.config.plant.model, stack.model_path)
     (folder / "config.toml").write_text(tomli_w.dumps(resolved))
     write_json(folder / "metrics.json", metrics)
-    np.savez_compressed(folder / "trace.npz", **result.trace)
+    info = figure_info(stack)
+    trace_files.write(folder, result, info, stack.config.name)
     if result.samples > 1:
-        plots.all_figures(result.trace, figure_info(stack), folder, figures, dpi)
+        plots.all_figures(result.trace, info, folder, figures, dpi)
         video.write(folder, stack, result)  # None, with one line on stderr, without GL
 
 
