@@ -294,7 +294,7 @@ def test_monitor_alarms_reach_the_table_and_only_violations_fail(tmp_path, capsy
     outside = ["cart_ism_mpc", "--runs", "6", *SHORT, "--set", "sim.allow_infeasible_x0=true",
                "--set", "sim.x0=[3.0,-1.7]", "--vary", "sim.x0[0]=uniform(2.8,3.2)",
                "--workers", "2", "--out", str(tmp_path / "fail")]  # fmt: skip
-    assert run_campaign([*outside, "--fail-on-violation"]) == 1
+    assert run_campaign([*outside, "--fail-on-violation"]) == 3  # as run --fail-on-violation
     frame = pd.read_parquet(tmp_path / "fail" / "runs.parquet")
     bad = frame[frame["status"] != "ok"]
     assert 0 < len(bad) < 6 and (bad["status"] == "constraint_violated").all()

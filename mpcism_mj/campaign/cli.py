@@ -1,8 +1,9 @@
 """``mpcism-mj campaign``'s command line: its options, and its exit status from what went
 wrong (usage: ``docs/campaigns.md``).
 
-Exit status: 0 done; 1 with ``--fail-on-violation`` when a run violated a true constraint,
-diverged or errored, or on a failure outside the runs (a worker process died, a Dask cluster
+Exit status: 0 done; 3 with ``--fail-on-violation`` when a run violated a true constraint
+within the design's assumption (as ``run --fail-on-violation``; 0.2.0 and before exited 1); 1 with
+it when runs only diverged or errored, or on a failure outside the runs (a worker process died, a Dask cluster
 left without workers, a full disk), the finished runs kept; 2 bad input, one line, nothing
 written; 130 / 143 / 129 interrupted by SIGINT / SIGTERM / SIGHUP (the finished runs stay on
 disk).
@@ -90,7 +91,8 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument(
         "--fail-on-violation",
         action="store_true",
-        help="exit 1 when a run violated a true constraint, diverged or errored",
+        help="exit 3 when a run violated a true constraint within the assumption (as run), "
+        "1 when runs only diverged or errored",
     )
     p.add_argument("--keep-traces", action="store_true", help="write DIR/traces/<index>.npz")
     p.add_argument(

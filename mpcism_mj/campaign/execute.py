@@ -213,6 +213,11 @@ def _write_error(exc: OSError) -> str:
     return f"cannot write{where}: {exc.strerror or one_line(exc)}"
 
 
+VIOLATIONS_FOUND = (
+    3  # the exit status of ``run --fail-on-violation`` too (in 0.2.0 and before, campaign exited 1)
+)
+
+
 def _run(ctx: Context) -> int:
     """Make the folder, run what is not on disk yet, write the report; the exit status."""
     from tqdm import tqdm
@@ -404,7 +409,8 @@ def _verdict(ctx: Context, frame: Any, commands: dict[int, str], ran: int) -> in
     if len(bad) > report.MAX_LISTED:
         print(f"mpcism-mj: ... and {len(bad) - report.MAX_LISTED} more", file=sys.stderr)
     print(f"mpcism-mj: {summary}", file=sys.stderr)
-    return 1
+    # as ``run``: 3 when a true constraint was violated, 1 when runs only diverged or errored
+    return VIOLATIONS_FOUND if report.violated(bad).any() else 1
 
 
 __all__ = ["Context", "execute", "run_campaign"]

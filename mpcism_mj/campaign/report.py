@@ -89,13 +89,19 @@ def violations(frame: Any) -> Any:
     within the design's assumption, a divergence or an error. A violation outside the
     assumption is expected and measured, not a failure (``outside_violations``)."""
     status = frame["status"].astype(str)
-    parts = status.str.split("+")
-    failed = (status != "") & ~parts.map(lambda p: set(p) <= FINE)
-    violated = parts.map(lambda p: "constraint_violated" in p).astype(bool)
+    failed = (status != "") & ~status.str.split("+").map(lambda p: set(p) <= FINE)
+    return frame[failed | (violated(frame) & ~outside(frame))]
+
+
+def violated(frame: Any) -> Any:
+    """Per row, True where a true constraint was violated (its status says so, or a measured
+    state or input violation above 0)."""
+    parts = frame["status"].astype(str).str.split("+")
+    out = parts.map(lambda p: "constraint_violated" in p).astype(bool)
     for column in ("max_state_violation", "max_input_violation"):
         if column in frame:
-            violated |= frame[column].fillna(0) > 0
-    return frame[failed | (violated & ~outside(frame))]
+            out |= frame[column].fillna(0) > 0
+    return out
 
 
 def outside_violations(frame: Any) -> Any:
