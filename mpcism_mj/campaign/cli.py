@@ -2,11 +2,11 @@
 wrong (usage: ``docs/campaigns.md``).
 
 Exit status: 0 done; 3 with ``--fail-on-violation`` when a run violated a true constraint
-within the design's assumption (as ``run --fail-on-violation``; 0.2.0 and before exited 1); 1 with
-it when runs only diverged or errored, or on a failure outside the runs (a worker process died, a Dask cluster
-left without workers, a full disk), the finished runs kept; 2 bad input, one line, nothing
-written; 130 / 143 / 129 interrupted by SIGINT / SIGTERM / SIGHUP (the finished runs stay on
-disk).
+within the design's assumption (as ``run --fail-on-violation``; 0.2.0 and before exited 1);
+1 with it when runs only diverged or errored, or on a failure outside the runs (a worker
+process died, a Dask cluster left without workers, a full disk), the finished runs kept; 2
+bad input, one line, nothing written; 130 / 143 / 129 interrupted by SIGINT / SIGTERM /
+SIGHUP (the finished runs stay on disk).
 """
 
 from __future__ import annotations
