@@ -21,7 +21,7 @@ if TYPE_CHECKING:
     from mpcism_mj.api import build, load, load_config, run, simulate
     from mpcism_mj.config import Config
     from mpcism_mj.control.base import Controller, SimpleController
-    from mpcism_mj.errors import ConfigError, ControllerError, SolverError
+    from mpcism_mj.errors import ConfigError, ControllerError, DesignWarning, SolverError
     from mpcism_mj.plant.disturbances import Bounds, Disturbance, MatchedForce
     from mpcism_mj.registry import DISTURBANCES, SCENARIOS, SCHEMES
     from mpcism_mj.running.loop import Result
@@ -30,7 +30,7 @@ _MODULES = {  # where each public name lives
     "mpcism_mj.api": ("build", "load", "load_config", "run", "simulate"),
     "mpcism_mj.config": ("Config",),
     "mpcism_mj.control.base": ("Controller", "SimpleController"),
-    "mpcism_mj.errors": ("ConfigError", "ControllerError", "SolverError"),
+    "mpcism_mj.errors": ("ConfigError", "ControllerError", "DesignWarning", "SolverError"),
     "mpcism_mj.plant.disturbances": ("Bounds", "Disturbance", "MatchedForce"),
     "mpcism_mj.registry": ("DISTURBANCES", "SCENARIOS", "SCHEMES"),
     "mpcism_mj.running.loop": ("Result",),
@@ -65,6 +65,7 @@ __all__ = [
     "ConfigError",
     "Controller",
     "ControllerError",
+    "DesignWarning",
     "Disturbance",
     "MatchedForce",
     "Result",

@@ -2,6 +2,11 @@
 command line's parser, whose errors are one line with status 2 like every bad input."""
 
 import argparse
+import sys
+import warnings
+from pathlib import Path
+
+_PACKAGE = str(Path(__file__).resolve().parent)
 
 
 class ConfigError(ValueError):
@@ -25,6 +30,23 @@ class ControllerError(TypeError):
 
     The message is one line and names the controller's class and what it got wrong.
     """
+
+
+class DesignWarning(RuntimeWarning):
+    """What the design cannot guarantee as it was asked: the ISM does not dominate the matched
+    disturbance (the paper's own cart: U_max = 1 N against W + |(G B)^-1 G B_perp| w_u =
+    1.02 N, the deficit counted in gamma), a declared noise or delay the design ignores. A
+    RuntimeWarning, so that a filter on those sees it too."""
+
+
+def warn(message: str, category: type[Warning] = DesignWarning) -> None:
+    """``warnings.warn`` at the first frame outside this package: the line of the caller's
+    script (or the command line's), not an internal one, so Python's default filter says it
+    once per calling line."""
+    level, frame = 2, sys._getframe(1)  # stacklevel 2: warn's caller
+    while frame is not None and frame.f_code.co_filename.startswith(_PACKAGE):
+        level, frame = level + 1, frame.f_back
+    warnings.warn(message, category, stacklevel=level)
 
 
 def how_many(size: int, per: str, noun: str = "entry", plural: str = "entries") -> str:

@@ -21,7 +21,15 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mpcism_mj import ConfigError, SimpleController, build, load_config, run, simulate
+from mpcism_mj import (
+    ConfigError,
+    DesignWarning,
+    SimpleController,
+    build,
+    load_config,
+    run,
+    simulate,
+)
 from mpcism_mj.config import SensingConfig
 from mpcism_mj.plant.actuation import Actuator
 from mpcism_mj.plant.sensing import SEED_STREAM, Sensor
@@ -395,7 +403,8 @@ def _sensing_warnings(overrides):
 
 def test_declaring_noise_or_delay_warns_once_that_the_guarantee_does_not_cover_it():
     (only,) = _sensing_warnings(["assume.noise=0.001", "assume.delay=0.001"])
-    assert only.category is RuntimeWarning
+    assert only.category is DesignWarning and issubclass(only.category, RuntimeWarning)
+    assert only.filename == __file__  # said at the caller's line (run above), not an internal one
     assert "assume.noise" in str(only.message) and "assume.delay = 0.001 s" in str(only.message)
     assert len(_sensing_warnings(["assume.delay=0.001"])) == 1
     assert _sensing_warnings(["sensing.noise=0.001"]) == []  # the truth alone: no claim made

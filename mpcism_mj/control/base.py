@@ -28,13 +28,12 @@ The run's metrics (``mpcism_mj.running.metrics``) then ask, without reaching ins
 
 from __future__ import annotations
 
-import warnings
 from abc import ABC, abstractmethod
 from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
-from mpcism_mj.errors import ControllerError, SolverError
+from mpcism_mj.errors import ControllerError, SolverError, warn
 from mpcism_mj.nominal.linear import zoh
 
 if TYPE_CHECKING:
@@ -226,9 +225,7 @@ class MPCSupervisor:
 
     def _fallback(self, x: np.ndarray, reason: str) -> np.ndarray:
         if self.fallbacks == 0:
-            warnings.warn(
-                f"MPC solve failed ({reason}); falling back", RuntimeWarning, stacklevel=3
-            )
+            warn(f"MPC solve failed ({reason}); falling back", RuntimeWarning)
         self.fallbacks += 1
         self.fallback_reasons[reason] = self.fallback_reasons.get(reason, 0) + 1
         d = self.mpc.design

@@ -21,14 +21,13 @@ key: an undeclared bound is not zero.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
 
 from mpcism_mj.config import AssumeConfig
 from mpcism_mj.config.fields import per_channel
-from mpcism_mj.errors import ConfigError
+from mpcism_mj.errors import ConfigError, DesignWarning, warn
 from mpcism_mj.plant.disturbances import Bounds, zero_bounds
 from mpcism_mj.plant.mjcf import ModelInfo
 
@@ -92,12 +91,11 @@ def warn_if_outside_guarantee(b: Belief) -> None:
     if b.delay > 0:
         declared.append(f"assume.delay = {b.delay:g} s")
     if declared:
-        warnings.warn(
+        warn(
             f"{' and '.join(declared)} declared, but the design does not account for "
             f"measurement noise or delay: the guarantee (docs/guarantees.md) is for the exact, "
             f"undelayed state and does not cover them (docs/realism.md)",
-            RuntimeWarning,
-            stacklevel=3,
+            DesignWarning,
         )
 
 

@@ -14,7 +14,6 @@ manipulator's metrics of a run (``Controller.run_metrics``).
 
 from __future__ import annotations
 
-import warnings
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -31,6 +30,7 @@ from mpcism_mj.control.inner_loop_design import (
     one_line,
 )
 from mpcism_mj.control.reference import Reference
+from mpcism_mj.errors import warn
 from mpcism_mj.nominal.inverse_dynamics import InverseDynamics
 
 if TYPE_CHECKING:
@@ -181,11 +181,10 @@ def torque_saturation(tau: np.ndarray, u_bounds: np.ndarray) -> tuple[int, float
     steps = int(np.count_nonzero(((tau > hi) | (tau < lo)).any(axis=1)))
     demand = float(np.where(tau >= 0, tau / hi, tau / lo).max(initial=0.0))
     if steps:
-        warnings.warn(
+        warn(
             f"commanded torque beyond the limits in {steps} step(s) (peak "
             f"{demand:.3g} x the limit): the plant saturated it",
             RuntimeWarning,
-            stacklevel=3,
         )
     return steps, demand
 

@@ -7,7 +7,6 @@ a controller.
 
 from __future__ import annotations
 
-import warnings
 from dataclasses import dataclass
 
 import numpy as np
@@ -25,7 +24,7 @@ from mpcism_mj.control.guarantees import (
 from mpcism_mj.control.ism import ContinuousISM, sliding_rows
 from mpcism_mj.control.mpc import LinearMPC, MPCProblem, design_mpc, make_mpc
 from mpcism_mj.control.parts import Parts
-from mpcism_mj.errors import ConfigError, how_many
+from mpcism_mj.errors import ConfigError, DesignWarning, how_many, warn
 
 
 def ism_umax(config: Config, m: int) -> np.ndarray:
@@ -155,12 +154,11 @@ def warn_if_not_dominating(residual, names: tuple[str, ...]) -> None:
     everywhere (not at build: a bad input found later must be the only message)."""
     if isinstance(residual, ISMResidual) and not residual.dominates:
         j = int(np.argmin(residual.margin))
-        warnings.warn(
+        warn(
             f"the ISM does not dominate the matched disturbance on '{names[j]}': U_max - "
             f"(W + |(G B)^-1 G B_perp| w_u) = {residual.margin[j]:.4g}; the deficit is "
             f"counted in gamma (docs/guarantees.md)",
-            RuntimeWarning,
-            stacklevel=3,
+            DesignWarning,
         )
 
 
