@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import matplotlib.pyplot as plt
 import numpy as np
 import pytest
@@ -91,7 +93,7 @@ CASES = {
         3,
         {"ism": False, "x_ref": True, "trigger": True},
         {},
-        {"states.png", "input.png", "updates.png"},
+        {"states.png", "tracking.png", "input.png", "updates.png"},
     ),
     "plain_8x4": (
         8,
@@ -112,6 +114,7 @@ def case(name: str, rows: int):
 # are written at full length; the 8 x 4 case is inspected unsaved.
 WRITTEN = ["cart_ism", "multirate_4x2", "event_6x3_ref_no_ism"]
 BUILDERS = ["_states_figure", "_inputs_figure", "_updates_figure", "_sliding_figure"]
+# (_tracking_figure needs a reference: its own tests below)
 
 
 @pytest.fixture(scope="module", params=WRITTEN)
@@ -230,6 +233,47 @@ def test_sliding_panels_per_channel_plus_residual():
         assert axes[-1].get_yscale() == "log"  # residual against its bound
         assert any(line.get_label() == info.sigma_label for line in axes[0].get_lines())
         assert "[N m]" in axes[1].get_ylabel()
+    finally:
+        plt.close(fig)
+
+
+def test_the_tracking_figure_gives_each_states_error_on_a_log_axis_in_its_unit():
+    trace, info, _ = case("event_6x3_ref_no_ism", 50)
+    fig = plots._tracking_figure(trace, info)
+    try:
+        axes = fig.get_axes()
+        assert len(axes) == 6
+        for j, ax in enumerate(axes):
+            assert ax.get_yscale() == "log"
+            assert f"[{info.state_units[j]}]" in ax.get_ylabel()
+            assert info.state_names[j] in ax.get_ylabel().replace("\n", " ")
+        labels = {h.get_label() for h in fig.legends[0].legend_handles}
+        assert any("tracking error" in label for label in labels)
+        assert "RMS over the run" in labels
+    finally:
+        plt.close(fig)
+    no_ref, info, _ = case("cart_ism", 50)
+    assert plots._tracking_figure(no_ref, info) is None
+
+
+def test_behind_an_inner_loop_the_ism_panel_is_v_ism_against_eta_in_rad_per_s2():
+    trace, info, _ = case("multirate_4x2", 50)
+    info = dataclasses.replace(info, input_units=("N m", "N m"))
+    trace["v_ism"] = trace["u_ism"] / 10.0
+    trace["v_ism_bound"] = trace["u_ism_bound"] / 10.0
+    trace["eta"] = trace["w_m"] / 10.0
+    fig = plots._sliding_figure(trace, info)
+    try:
+        axes = fig.get_axes()
+        assert "[rad/s^2]" in axes[1].get_ylabel() and "v_{" in axes[1].get_ylabel()
+        lines = {line.get_label() for line in axes[1].get_lines()}
+        assert any("eta" in label for label in lines)
+        np.testing.assert_array_equal(
+            next(li for li in axes[1].get_lines() if "eta" in li.get_label()).get_ydata(),
+            -trace["eta"][:, 0],
+        )
+        # the residual is a norm over the state's components: the state's units, not N m
+        assert "N m" not in axes[-1].get_ylabel() and "mixed units" in axes[-1].get_ylabel()
     finally:
         plt.close(fig)
 

@@ -60,6 +60,8 @@ L_MPCBOUND = "MPC bound"
 L_WM = "$-w_m$"
 L_ISMBOUND = "$\\pm$ ISM bound"
 L_UPDATE = "MPC update"
+L_ERROR = "tracking error $|x - x_{\\mathrm{ref}}|$"
+L_RMS = "RMS over the run"
 
 
 def new_figure(
@@ -198,9 +200,16 @@ def update_ticks(ax: Axes, t: np.ndarray, trace: Trace) -> None:
         )
 
 
-def envelope(ax: Axes, t: np.ndarray, y: np.ndarray, w: int, w_ms: float) -> None:
-    """u_ism as its moving min-max band and moving mean: the raw signal chatters at the
-    sampling rate and would paint a solid block over everything else."""
+def envelope(
+    ax: Axes,
+    t: np.ndarray,
+    y: np.ndarray,
+    w: int,
+    w_ms: float,
+    symbol: str = "$u_{\\mathrm{ISM}}$",
+) -> None:
+    """u_ism (or ``symbol``'s signal) as its moving min-max band and moving mean: the raw
+    signal chatters at the sampling rate and would paint a solid block over everything else."""
     lo, mean, hi = moving(y, w)
     span = f" ({w_ms:.3g} ms)" if w > 1 else ""
     ax.fill_between(
@@ -210,10 +219,10 @@ def envelope(ax: Axes, t: np.ndarray, y: np.ndarray, w: int, w_ms: float) -> Non
         color=C_ISM,
         alpha=0.22,
         lw=0,
-        label=f"$u_{{\\mathrm{{ISM}}}}$ min–max{span}",
+        label=f"{symbol} min–max{span}",
         zorder=1,
     )
-    ax.plot(t, mean, color=C_ISM, lw=1.3, label=f"$u_{{\\mathrm{{ISM}}}}$ mean{span}", zorder=4)
+    ax.plot(t, mean, color=C_ISM, lw=1.3, label=f"{symbol} mean{span}", zorder=4)
 
 
 def window(t: np.ndarray) -> tuple[int, float]:

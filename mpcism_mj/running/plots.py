@@ -7,14 +7,19 @@ Plotting reads a trace (a dict of arrays, one row per physics sample) and a ``Fi
   (dashed grey), the reference x_ref (dotted), the true state bounds (red) and the innermost
   tightened MPC bounds (dashed orange); the MPC update instants as ticks along the bottom;
   with a sensing stage, the state the controller measured, x_meas (thin, light).
+- ``tracking.png`` (with a reference only): per state the tracking error |x - x_ref| on a log
+  axis with its RMS over the run (the arm's millirad errors beside its radian motion).
 - ``input.png``: one panel per input: the applied u (thin black), u_mpc (blue), u_ism as a
   moving min-max envelope with its moving mean (green), the true input bounds (red) and the
   MPC's own input bound (dashed blue); MPC instants as ticks.
 - ``updates.png``: the deviation |x - x_nom| (or, event-triggered, the sensor's trigger error
   against its threshold on a log axis) above the update / transmission flags.
 - ``sliding.png``: per input channel, the sliding variable sigma and u_ism (moving mean and
-  envelope) against -w_m, with the ISM's allocated bound +-u_ism_bound when given; the
-  multirate residual monitor (residual against its bound, log axis) in a last panel.
+  envelope) against -w_m, with the ISM's allocated bound +-u_ism_bound when given; behind an
+  inner loop (the arm) v_ISM against -eta in the joint's acceleration unit, the whole matched
+  uncertainty it cancels (friction, damping, payload and inertia errors), not the friction
+  alone; the multirate residual monitor (|d - d_hat|, a norm over the state's components,
+  against its bound, log axis) in a last panel.
 
 Every figure carries ``FigureInfo.title`` as its suptitle and one figure legend under the
 t axis, so no legend covers data.
@@ -39,12 +44,14 @@ from mpcism_mj.running.plot_parts import (
     C_TIGHT,
     C_UPDATE,
     DPI,
+    L_ERROR,
     L_ISMBOUND,
     L_MEAS,
     L_MPCBOUND,
     L_NOM,
     L_PLANT,
     L_REF,
+    L_RMS,
     L_TIGHT,
     L_U,
     L_UBOUND,
@@ -70,6 +77,7 @@ from mpcism_mj.running.plot_parts import (
     update_ticks,
     window,
 )
+from mpcism_mj.running.signals import accel_units
 
 
 @dataclass(frozen=True)
@@ -156,6 +164,7 @@ def figures(trace: Trace, info: FigureInfo) -> list[Figure]:
 def _builders() -> dict[str, Callable[[Trace, FigureInfo], Figure | None]]:
     return {
         "states": _states_figure,
+        "tracking": _tracking_figure,
         "input": _inputs_figure,
         "updates": _updates_figure,
         "sliding": _sliding_figure,
@@ -199,6 +208,27 @@ def _states_figure(trace: Trace, info: FigureInfo) -> Figure:
             hlines(ax, tight[j], color=C_TIGHT, lw=0.8, ls="--", label=L_TIGHT)
         update_ticks(ax, t, trace)
         ax.set_ylabel(axis_label(info.state_names[j], info.state_units[j]))
+    return finish_figure(fig, axes, t)
+
+
+def _tracking_figure(trace: Trace, info: FigureInfo) -> Figure | None:
+    """Per state, the tracking error |x - x_ref| on a log axis (the arm's millirad errors are
+    invisible beside its radian motion in the state figure); None without a reference."""
+    x_ref = columns(trace, "x_ref")
+    if x_ref is None:
+        return None
+    t, x = time_axis(trace), columns(trace, "x")
+    n = check_width(x, info.state_names, info.state_units, "x", "state")
+    error = np.abs(x - x_ref)
+    fig, axes = new_figure(n, info.title)
+    for j, ax in enumerate(axes):
+        ax.plot(t, positive(error[:, j]), color=C_PLANT, lw=0.9, label=L_ERROR)
+        rms = float(np.sqrt(np.mean(error[:, j] ** 2)))
+        ax.axhline(rms, color=C_MPC, lw=0.9, ls="--", label=L_RMS)
+        log_if_positive(ax)
+        update_ticks(ax, t, trace)
+        name = info.state_names[j]
+        ax.set_ylabel(axis_label(f"|error| {name}", info.state_units[j]))
     return finish_figure(fig, axes, t)
 
 
@@ -290,20 +320,30 @@ def _sliding_figure(trace: Trace, info: FigureInfo) -> Figure | None:
     sigma, u_ism = columns(trace, "sigma"), columns(trace, "u_ism")
     m = check_width(u_ism, info.input_names, info.input_units, "u_ism", "input")
     w_m, u_ism_bound = columns(trace, "w_m"), columns(trace, "u_ism_bound")
+    # Behind an inner loop the ISM acts on the joint accelerations: v_ISM against -eta, the
+    # whole matched uncertainty it cancels (friction, damping, payload, inertia errors), in
+    # the joints' acceleration units; on a plain plant u_ISM against -w_m.
+    arm = "v_ism" in trace and "eta" in trace
+    if arm:
+        u_ism, w_m = columns(trace, "v_ism"), columns(trace, "eta")
+        u_ism_bound = columns(trace, "v_ism_bound")
+    units = accel_units(info.input_units) if arm else info.input_units
+    ism_symbol = "$v_{\\mathrm{ISM}}$" if arm else "$u_{\\mathrm{ISM}}$"
+    cancelled = "$-\\eta$ (matched uncertainty)" if arm else L_WM
     has_residual = "residual" in trace
     w, w_ms = window(t)
     symbol = info.sigma_label.split("=")[0].strip() or "σ"
     fig, axes = new_figure(2 * m + int(has_residual), info.title)
     for j in range(m):
-        name, unit = info.input_names[j], info.input_units[j]
+        name, unit = info.input_names[j], units[j]
         ax_s, ax_u = axes[2 * j], axes[2 * j + 1]
         ax_s.plot(t, sigma[:, j], color=C_PLANT, lw=0.9, label=info.sigma_label)
         ax_s.axhline(0.0, color="0.6", lw=0.5, zorder=1)
         # The unit of sigma depends on G (or C), which the trace does not carry.
         ax_s.set_ylabel(symbol if m == 1 else f"{symbol}\n({name})")
-        envelope(ax_u, t, u_ism[:, j], w, w_ms)
+        envelope(ax_u, t, u_ism[:, j], w, w_ms, ism_symbol)
         if w_m is not None:
-            ax_u.plot(t, -w_m[:, j], color=C_PLANT, lw=1.0, ls="--", label=L_WM, zorder=5)
+            ax_u.plot(t, -w_m[:, j], color=C_PLANT, lw=1.0, ls="--", label=cancelled, zorder=5)
         if u_ism_bound is not None:
             for sign in (1.0, -1.0):
                 ax_u.plot(
@@ -315,7 +355,7 @@ def _sliding_figure(trace: Trace, info: FigureInfo) -> Figure | None:
                     label=L_ISMBOUND,
                     zorder=3,
                 )
-        ax_u.set_ylabel(axis_label(f"$u_{{\\mathrm{{ISM}}}}$ {name}", unit))
+        ax_u.set_ylabel(axis_label(f"{ism_symbol} {name}", unit))
     if has_residual:
         ax = axes[-1]
         # 0 before the first ISM estimate: masked so the log axis keeps the observed values
@@ -336,5 +376,6 @@ def _sliding_figure(trace: Trace, info: FigureInfo) -> Figure | None:
                 label="residual bound",
             )
         log_if_positive(ax)
-        ax.set_ylabel(axis_label("residual", common_unit(info.input_units)))
+        # |d - d_hat| is a norm over the state's components (d: the one-step state residual)
+        ax.set_ylabel(axis_label("residual $|d - \\hat{d}|$", common_unit(info.state_units)))
     return finish_figure(fig, axes, t)
