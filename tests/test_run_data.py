@@ -76,7 +76,9 @@ def test_the_loaded_run_plots_with_its_stored_bounds_and_units(arm_folder):
         states = figures[0]
         assert "[rad]" in states.axes[0].get_ylabel()
         assert states.get_suptitle().startswith("arm_tracking · scheme ism_mpc")
-        assert "N m" in figures[1].axes[0].get_ylabel()
+        ylabels = [fig.axes[0].get_ylabel() for fig in figures]
+        assert any("|error|" in label and "[rad]" in label for label in ylabels)  # tracking
+        assert any(label.endswith("[N m]") for label in ylabels)  # the inputs
     finally:
         import matplotlib.pyplot as plt
 
