@@ -59,9 +59,10 @@ VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
 # [network]: ``config.sections_of``), else these settings
 # (those of controllers/arm_multirate.toml and arm_event_triggered.toml, with U_ism =
 # ism.Umax per joint: an allocation table is per joint count).
-# The multirate design's gamma on the arm is stated, as in arm_multirate.toml: its derived
-# bound leaves no box (docs/manipulator.md).
-ARM_MULTIRATE = ("assume.matched_change=2.0", "mpc.gamma=0.03", "mpc.tightening='ball'")
+# The multirate design on the arm: eta's change per ISM step is stated, as in
+# arm_multirate.toml; gamma is derived per component with arm_tracking's box tightening
+# (control/discrete_ism_box.py, docs/manipulator.md).
+ARM_MULTIRATE = ("assume.matched_change=2.0",)
 ARM_EVENT_TRIGGERED = ("trigger.eps1=0.02", "trigger.eps2=0.002", "trigger.nominal_input='mpc'")
 ARM_VARIANTS: tuple[tuple[str, str, tuple[str, ...]], ...] = (
     ("computed-torque PD", "ism_mpc", ("inner_loop.outer='pd'",)),

@@ -252,9 +252,10 @@ class AllocationLevel:
 
     threshold: float  # |x| from which this level applies
     U_ism: np.ndarray  # (m,) ISM authority per input
-    gamma: float  # one-MPC-period residual bound for the tightening
+    gamma: float | np.ndarray  # one-MPC-period residual bound: a ball radius, or (n,) a box
     design: MPCDesign  # u_bar = u_bar_true - U_ism
     mpc: LinearMPC
+    terms: dict[str, np.ndarray] | None = None  # the box bound's parts (n,) each, when derived
 
 
 class AllocatedMPC:
@@ -359,17 +360,20 @@ class AllocatedMPC:
 
     def describe(self) -> list[dict]:
         """The levels as JSON-able rows for the metrics."""
-        return [
-            {
+        rows = []
+        for lv, count in zip(self.levels, self.level_counts, strict=True):
+            row = {
                 "threshold": lv.threshold,
                 "U_ism": _scalar_or_list(lv.U_ism),
                 "u_bar_mpc": _scalar_or_list(lv.design.u_bounds[:, 1]),
-                "gamma": lv.gamma,
+                "gamma": lv.gamma if np.ndim(lv.gamma) == 0 else np.asarray(lv.gamma).tolist(),
                 "radii": lv.design.radii.tolist(),
                 "mpc_instants": count,
             }
-            for lv, count in zip(self.levels, self.level_counts, strict=True)
-        ]
+            if lv.terms is not None:
+                row["gamma_terms"] = {k: v.tolist() for k, v in lv.terms.items()}
+            rows.append(row)
+        return rows
 
     def level_of(self, x0: np.ndarray) -> int:
         """The level |x0| selects, without changing the state."""

@@ -30,6 +30,7 @@ from mpcism_mj.control.base import (
     mpc_design_metrics,
 )
 from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
+from mpcism_mj.control.discrete_ism_box import residual_box
 from mpcism_mj.control.monitor import TOLERANCE, PeriodMonitor, bound_ratio
 from mpcism_mj.control.mpc import MPCDesign, design_mpc, make_mpc
 from mpcism_mj.control.parts import Parts
@@ -182,7 +183,10 @@ class MultirateController(Controller):
         every = self.schedule.mpc_every
         if i > 0:
             dev = x - self._x_end
-            self.monitor.mpc_period(float(math.sqrt(dev.dot(dev))), self._gamma)
+            if np.ndim(self._gamma):  # per component (mpc.tightening = 'box')
+                self.monitor.period.observe_box(dev, self._gamma)
+            else:
+                self.monitor.mpc_period(float(math.sqrt(dev.dot(dev))), self._gamma)
         self.trace["update"][i] = 1
         self.n_up += 1
         self.mpc.select(x)
@@ -323,27 +327,35 @@ def build_multirate(config: Config, parts: Parts) -> MultirateController:
     check_terminal(config, parts)
     if not ism_on:
         ism = None
-    residual = residual_design(
-        residual_problem(parts),
-        C=C,
-        ism_period=tau,
-        mpc_every_ism=schedule.mpc_every // schedule.ism_every,
-        delta_m=delta_m,
-        estimate=cfg.estimate,
-        ism=ism_on,
-        jumps=jumps,
-        jump=jump,
-    )
+    bound_args = {
+        "C": C,
+        "ism_period": tau,
+        "mpc_every_ism": schedule.mpc_every // schedule.ism_every,
+        "delta_m": delta_m,
+        "estimate": cfg.estimate,
+        "ism": ism_on,
+        "jumps": jumps,
+        "jump": jump,
+    }
+    residual = residual_design(residual_problem(parts), **bound_args)
+    # 'box': the per-component bound (control.discrete_ism_box), unless gamma is stated
+    box = None
+    if config.mpc.tightening == "box" and config.mpc.gamma < 0 and config.mpc.tighten:
+        box = residual_box(residual_problem(parts), **bound_args)
     rows, key = _levels(config, m, parts.u_bounds)
     levels = []
     for j, (threshold, U_ism) in enumerate(rows):
-        # the discrete ISM's bound is a Euclidean one: a box takes it for every component
-        gamma = config.mpc.select_gamma(lambda U=U_ism: residual.gamma(U))
         name = f"{key}[{j}]" if key == "allocation.table" else key
-        sup = residual.gamma_sup(gamma, U_ism) if intersample(config) else None
-        design = _level_design(config, parts, U_ism, per_component(config, parts, gamma), name, sup)
+        if box is not None:
+            gamma, terms = box.gamma(U_ism), box.terms(U_ism)
+            sup = box.gamma_sup(gamma, U_ism) if intersample(config) else None
+        else:  # the Euclidean bound (or a stated gamma): a box takes it for every component
+            gamma, terms = config.mpc.select_gamma(lambda U=U_ism: residual.gamma(U)), None
+            sup = residual.gamma_sup(gamma, U_ism) if intersample(config) else None
+            gamma = per_component(config, parts, gamma)
+        design = _level_design(config, parts, U_ism, gamma, name, sup)
         mpc = make_mpc(design, config.mpc.solver, reference=not parts.reference.is_zero)
-        levels.append(AllocationLevel(threshold, U_ism, gamma, design, mpc))
+        levels.append(AllocationLevel(threshold, U_ism, gamma, design, mpc, terms))
     allocated = AllocatedMPC(levels, config.allocation.rule)
     x0 = np.array(config.sim.x0, dtype=float) if config.sim.x0 else np.zeros(nominal.n)
     return MultirateController(
