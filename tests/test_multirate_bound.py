@@ -139,7 +139,7 @@ def _search_worst(p: Period, level, rounds: int = 3) -> np.ndarray:
 
     def value(targets, w_sign, u_sign, i):
         eta = _rate_limited((targets * p.W)[None], p.change)[0]
-        return abs(p.gap(level.U_ism, eta, w_sign * p.w_bar, u_sign * u_mpc_bar, u_sign * 0)[i])
+        return abs(p.gap(level.U_ism, eta, w_sign * p.w_bar, u_sign * u_mpc_bar, np.zeros(m))[i])
 
     signs = [np.array(s) for s in np.array(np.meshgrid(*[[-1.0, 1.0]] * m)).reshape(m, -1).T]
     for i in range(p.n):
