@@ -1,5 +1,5 @@
 """A finished campaign's figures: histograms.png of the headline metrics and, over a
-``--grid``, tradeoff.png (``docs/campaigns.md``).
+``--grid``, tradeoff.png; a margin search's margin_boundary.png (``docs/campaigns.md``).
 
 Any values are drawn, a diverged run's too: each axis shows the bulk of its values
 (``AxisRange``: Tukey's fences), the others at its edge, and says so in a note on the panel.
@@ -11,11 +11,14 @@ from __future__ import annotations
 import io
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
 from mpcism_mj.campaign.worker import write_atomic
+
+if TYPE_CHECKING:
+    from mpcism_mj.campaign.margin_search import Boundary
 
 HISTOGRAMS = ("x_rms", "min_state_margin", "max_dev_nominal", "mpc_solve_us.median")
 FENCE = 3.0  # a figure's axis shows the values within 3 interquartile ranges of the quartiles
@@ -221,4 +224,46 @@ def tradeoff(
     return "tradeoff.png"
 
 
-__all__ = ["AxisRange", "histograms", "labels", "tradeoff", "tradeoff_metrics"]
+def margin_boundary(boundary: Boundary, folder: Path, name: str) -> Any:
+    """margin_boundary.png: the failure boundary of the ``--margin`` key (y) over the
+    ``--over`` key (x): at each x the smallest failing value and the largest passing one
+    (the boundary lies between them), no failure up to the search's cap drawn as a triangle
+    at the largest value tried; the assumed values (the references) as dashed lines.
+    Returns the figure."""
+    fig = _figure(6.4, 4.4)
+    ax = fig.add_subplot()
+    margins = boundary.margins
+    key, on = margins[0].key, margins[0].on
+    x = np.array(boundary.values, dtype=float)
+
+    def values(name: str) -> np.ndarray:
+        return np.array([np.nan if getattr(m, name) is None else getattr(m, name) for m in margins])
+
+    failing, passing = values("failing"), values("passing")
+    ax.fill_between(x, passing, failing, color="tab:red", alpha=0.2, label="boundary between")
+    ax.plot(x, failing, "o-", color="tab:red", label="smallest failing value")
+    ax.plot(x, passing, "s--", color="tab:green", ms=4, label="largest passing value")
+    open_top = np.isnan(failing)
+    if open_top.any():
+        tops = np.array([m.bracket[1] for m in margins], dtype=float)
+        ax.plot(x[open_top], tops[open_top], "^", color="tab:gray", label="no failure up to")
+    ax.plot(x, values("reference"), ":", color="black", label=f"assumed {key}")
+    ax.axvline(boundary.reference, color="tab:blue", ls=":", label=f"assumed {boundary.key}")
+    unit_y, unit_x = margins[0].unit, boundary.unit
+    ax.set_xlabel(f"{boundary.key} [{unit_x or 'as in the file'}]")
+    ax.set_ylabel(f"{key} at failure [{unit_y or 'as in the file'}]")
+    failure = "true-constraint violation" if on == "violation" else "residual-monitor alarm"
+    runs = margins[0].runs_per_point
+    ax.set_title(
+        f"{name}: {failure} boundary of {key} over {boundary.key}\n"
+        f"({runs} run{'s' if runs > 1 else ''} per point, a point fails if any run fails)",
+        fontsize=9,
+    )
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7, loc="best")
+    fig.subplots_adjust(left=0.13, right=0.97, bottom=0.12, top=0.88)
+    _save(fig, folder / "margin_boundary.png")
+    return fig
+
+
+__all__ = ["AxisRange", "histograms", "labels", "margin_boundary", "tradeoff", "tradeoff_metrics"]
