@@ -247,17 +247,21 @@ def margin_boundary(boundary: Boundary, folder: Path, name: str) -> Any:
     if open_top.any():
         tops = np.array([m.bracket[1] for m in margins], dtype=float)
         ax.plot(x[open_top], tops[open_top], "^", color="tab:gray", label="no failure up to")
-    ax.plot(x, values("reference"), ":", color="black", label=f"assumed {key}")
-    ax.axvline(boundary.reference, color="tab:blue", ls=":", label=f"assumed {boundary.key}")
+    source_y, source_x = margins[0].reference_source, boundary.reference_source
+    ax.plot(x, values("reference"), ":", color="black", label=f"reference: {source_y}")
+    ax.axvline(boundary.reference, color="tab:blue", ls=":", label=f"reference: {source_x}")
     unit_y, unit_x = margins[0].unit, boundary.unit
-    ax.set_xlabel(f"{boundary.key} [{unit_x or 'as in the file'}]")
-    ax.set_ylabel(f"{key} at failure [{unit_y or 'as in the file'}]")
+    # a per-channel list is scaled as a whole: its axis is the largest channel's value
+    largest_x = " (largest channel)" if isinstance(margins[0].over.get(boundary.key), list) else ""
+    largest_y = " (largest channel)" if isinstance(margins[0].points[0].setting, list) else ""
+    ax.set_xlabel(f"{boundary.key}{largest_x} [{unit_x or 'as in the file'}]")
+    ax.set_ylabel(f"{key}{largest_y} at failure [{unit_y or 'as in the file'}]")
     failure = "true-constraint violation" if on == "violation" else "residual-monitor alarm"
     runs = margins[0].runs_per_point
     ax.set_title(
-        f"{name}: {failure} boundary of {key} over {boundary.key}\n"
-        f"({runs} run{'s' if runs > 1 else ''} per point, a point fails if any run fails)",
-        fontsize=9,
+        f"{name}: {failure} boundary\n{key} over {boundary.key}, "
+        f"{runs} run{'s' if runs > 1 else ''} per point (a point fails if any run fails)",
+        fontsize=8,
     )
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7, loc="best")

@@ -81,6 +81,7 @@ class Options:
             raise ConfigError(f"--margin-on must be one of {list(ON)}, got '{self.on}'")
         if not 0 < self.tol < 1:
             raise ConfigError(f"--margin-tol must be in (0, 1) (relative), got {self.tol:g}")
+        parse_over(self.over)
 
     def namespace(self, out: Path) -> argparse.Namespace:
         """The campaign's arguments of this plan, for its checks (``preflight.prepare``)."""

@@ -268,6 +268,8 @@ def search(
         if hi is not None:
             if at(hi):
                 failing = hi
+            else:
+                passing = hi
         else:
             t = max(1, round(first_hi)) if integer else first_hi
             for _ in range(MAX_DOUBLINGS):
