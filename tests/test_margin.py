@@ -5,7 +5,11 @@ the cart a found margin checked by separate runs at both ends."""
 from __future__ import annotations
 
 import json
+import os
 import shlex
+import signal
+import threading
+import time
 import warnings
 from pathlib import Path
 
@@ -274,3 +278,25 @@ def test_the_threshold_test_notices_a_bisection_that_stops_early(monkeypatch):
     monkeypatch.setattr(margin_search, "_close", lambda *args: True)  # no bisection at all
     with pytest.raises(AssertionError):
         test_bisection_brackets_a_known_threshold_to_its_tolerance(3.3)
+
+
+@pytest.mark.slow  # about 3 s
+def test_sigint_during_the_search_writes_nothing(tmp_path, capsys):
+    out = tmp_path / "m"
+
+    def interrupt_after_the_first_runs() -> None:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:  # the hidden folder holds run files by then
+            if any(tmp_path.glob(".partial-*/runs/*.json")):
+                break
+            time.sleep(0.05)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    killer = threading.Thread(target=interrupt_after_the_first_runs)
+    killer.start()
+    argv = ["cart_ism_mpc", "--margin", W, *SHORT, "--runs", "2", "--workers", "1"]
+    assert run_cli([*argv, "--quiet", "--out", str(out)]) == 130
+    killer.join()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert err == ["mpcism-mj: margin search stopped by SIGINT; nothing was written"]
+    assert not list(tmp_path.iterdir())  # neither DIR nor its hidden folder
