@@ -3,9 +3,9 @@
      joint angle lifts the link; q = 0 is the arm stretched out horizontally, where gravity
      loads the shoulder most. Link 1: 0.5 m, 2 kg; link 2: 0.4 m, 1 kg; explicit <inertial>
      on every body (Pinocchio ignores mass inferred from geoms). Each joint is driven through
-     a gearbox: the motor's reflected rotor inertia is the joint's armature (0.4 and
-     0.15 kg m^2), plus a small joint damping (0.1 N m s/rad); the nominal model (Pinocchio)
-     knows both. Torque motors with ctrlrange: shoulder +-50 N m, elbow +-25 N m. The site
+     a gearbox: the motor's reflected rotor inertia is the joint's armature (0.8 and
+     0.3 kg m^2), plus a small joint damping (0.1 N m s/rad); the nominal model (Pinocchio)
+     knows both. Torque motors with ctrlrange: shoulder +-80 N m, elbow +-40 N m. The site
      "tip" on link 2 is where a payload (plant.payload_mass) is attached, in the plant only.
      Physics step 1 ms, Euler integrator; geoms do not collide. -->
 <mujoco model="planar_arm">
