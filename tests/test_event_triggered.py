@@ -25,8 +25,10 @@ def triggered():
     return run(ET)
 
 
-def _held(m):
-    assert m["status"] == "ok"
+def _held(m, outside: bool = False):
+    # outside: a lossy or delayed network lies outside A4 (docs/guarantees.md), said by status
+    assert m["status"] == ("assumption_violated" if outside else "ok")
+    assert m["within_assumption"] is not outside
     assert m["max_state_violation"] == 0.0
     assert m["max_input_violation"] == 0.0
     assert m["mpc_fallbacks"] == 0
@@ -171,7 +173,7 @@ def test_constraints_hold_under_20_percent_packet_loss(seed, enabled):
         [f"sim.seed={seed}", f"trigger.enabled={str(enabled).lower()}", "network.state_loss=0.2",
          "network.plan_loss=0.2"],
     )  # fmt: skip
-    _held(m)
+    _held(m, outside=True)
     assert m["state_packets_sent"] == m["n_up"]
     lost = m["state_packets_lost"] + m["plan_packets_lost"]
     # Every lost packet is noticed by the sensor's timeout, and nothing else times out.

@@ -182,3 +182,21 @@ def test_sensor_candidate_copy_is_confirmed_by_the_plan_or_dropped_at_the_timeou
     sensor.expire()  # lost: back to the confirmed copy, which (29) now finds violated
     assert sensor.timeouts == 1 and sensor.pending == -1
     assert sensor.check(4, np.array([3.0, 0.0]))
+
+
+@pytest.mark.parametrize(
+    "overrides, within",
+    [
+        ([], True),
+        (["network.state_loss=0.1"], False),
+        (["network.delay='uniform'", "network.plan_delay_max=0.005"], False),
+    ],
+)
+def test_a_lossy_or_delayed_network_is_outside_the_assumption(overrides, within):
+    # A4 of docs/guarantees.md: the guarantee assumes an ideal network
+    _, _, m = run("cart_event_triggered", ["sim.duration=0.3", *overrides])
+    row = m["assumption_report"]["network"]
+    assert row["bound"] == [0.0, 0.0, 0.0, 0.0]
+    assert row["within"] is within and m["within_assumption"] is within
+    if not within:
+        assert "assumption_violated" in m["status"]

@@ -14,6 +14,9 @@ way on both sides (``design_bounds`` on the truth's parameters and on the declar
 * ``unmatched`` (nq,): the bound of w_u on the position derivatives;
 * ``matched_felt``: the largest matched force the run met (the trace's ``w_m``) against the
   design's bound: a user's disturbance that exceeds its own bounds shows here;
+* ``network`` (event-triggered only): [state loss, plan loss, largest state delay [s],
+  largest plan delay [s]] against 0: the guarantee assumes an ideal network (A4 of
+  docs/guarantees.md), so a run with losses or delays lies outside it;
 * ``residual_alarms``: MPC periods and ISM steps whose measured residual exceeded the design's
   bound (the monitors' counts): evidence that the truth left the belief, whatever the
   parameters say.
@@ -46,6 +49,7 @@ from typing import Any
 
 import numpy as np
 
+from mpcism_mj import config as config_mod
 from mpcism_mj.config.fields import per_channel
 from mpcism_mj.control.belief import Belief, design_bounds
 from mpcism_mj.control.guarantees import sliding_margin
@@ -160,10 +164,26 @@ def report(stack: Stack, result: Result, metrics: dict[str, Any]) -> dict[str, A
         noise, delay = truth if truth is not None else (np.zeros(info.n), 0.0)
         rows["noise"] = params["noise"] = entry(noise, b.noise)
         rows["delay"] = params["delay"] = entry(delay, b.delay)
+    network = network_truth(stack)
+    if network is not None:
+        rows["network"] = entry(network, 0.0)
     alarms = sum(int(metrics.get(key, 0) or 0) for key in ALARMS)
     rows["residual_alarms"] = entry(alarms, 0)
     within = all(row["within"] for row in rows.values())
     return {"within_assumption": within, "assumption_report": {**rows, "parameters": params}, **out}
+
+
+def network_truth(stack: Stack) -> list[float] | None:
+    """The event-triggered scheme's network against A4's ideal one (docs/guarantees.md):
+    [state loss, plan loss, largest state delay [s], largest plan delay [s]], each of which
+    the guarantee takes as 0; None for a scheme without a network."""
+    if "network" not in config_mod.sections_of(stack.config.scheme):
+        return None
+    net = stack.config.network
+    uniform = net.delay == "uniform"
+    state = max(net.state_delay, net.state_delay_max) if uniform else net.state_delay
+    plan = max(net.plan_delay, net.plan_delay_max) if uniform else net.plan_delay
+    return [float(net.state_loss), float(net.plan_loss), float(state), float(plan)]
 
 
 def _ism_umax(stack: Stack) -> np.ndarray | None:
@@ -198,4 +218,4 @@ def violated_line(report: dict[str, Any]) -> str:
     return "outside the design's assumption: " + ", ".join(parts) + why
 
 
-__all__ = ["entry", "report", "sensing_truth", "truth_belief", "violated_line"]
+__all__ = ["entry", "network_truth", "report", "sensing_truth", "truth_belief", "violated_line"]
