@@ -328,9 +328,12 @@ def test_the_unmatched_term_is_attained(key):
 # -- the deficit term ------------------------------------------------------------------------
 
 
-def test_the_deficit_term_bounds_and_reaches_the_worst_unrejected_force():
-    # The cart: U_max = 1 N < W + c = 1.02 N; the deficit (0.02 N through B, any sign at any
-    # time) moves x(T) by at most the term, and a bang-bang deficit reaches it.
+def test_the_deficit_term_bounds_the_worst_unrejected_force_as_a_rate():
+    # The cart: U_max = 1 N < W + c = 1.02 N. The deficit term bounds every input error e(s)
+    # whose integral q keeps |q(s)| <= deficit s, through the integration by parts; a force
+    # of 0.02 N through B, any sign at any time, is one of them. Not attained by it (0.790):
+    # the term is the drift of z's band, whose own worst case the ISM's simulation finds
+    # with the chattering (below).
     case = _case("cart")
     loop = case.loop
     u_eq = _equivalent_control_bound(case)
@@ -340,7 +343,7 @@ def test_the_deficit_term_bounds_and_reaches_the_worst_unrejected_force():
     worst = worst_norm(M, np.tile(deficit, loop.steps)).value
     term = case.residual.deficit
     assert worst <= term * (1 + QUADRATURE)
-    assert worst >= TIGHT * term, worst / term  # measured 0.998
+    assert worst >= 0.75 * term, worst / term  # measured 0.790: 0.00360 of 0.00456
 
 
 def _equivalent_control_bound(case: Case) -> np.ndarray:
@@ -398,46 +401,64 @@ def _ism_worst(case: Case, thorough: bool = False, component: int | None = None)
 _FOUND: dict = {}
 
 
-def test_deficit_and_chattering_together_are_bounded_by_their_sum_on_the_cart():
+def test_deficit_and_chattering_together_bound_the_simulated_ism_on_the_cart():
     """The cart's ISM part: the sign law sampled every 0.5 ms with U_max = 1 N below
-    W + c = 1.02 N. The derivation adds the deficit (a rate through B) and the chattering
-    (|z| <= z_bar); the simulated worst case is held to their sum."""
+    W + c = 1.02 N. The derivation bounds the deficit and the chattering together (the band
+    |z(s)| <= z_bar + deficit s by parts); the simulated worst case is held to their sum."""
     case = _case("cart")
     found = _ism_worst(case)
     term = case.residual.chattering + case.residual.deficit
     assert found.value <= term, (found.value, term)
-    assert found.value >= TIGHT * term, found.value / term  # measured 0.902
+
+
+@pytest.mark.xfail(
+    strict=True,
+    reason="deficit with chattering on the cart: worst 0.004414 of 0.005843 (0.756): the band "
+    "z_bar + deficit s needs z at its edge with the kernel's sign at every instant, the "
+    "sawtooth and the drift's one sign cannot hold both",
+)
+def test_deficit_and_chattering_together_are_attained_on_the_cart():
+    case = _case("cart")
+    found = _ism_worst(case)
+    term = case.residual.chattering + case.residual.deficit
+    assert found.value >= TIGHT * term, found.value / term
 
 
 def test_the_split_premise_fails_in_the_deficit_and_the_joint_bound_holds():
     """The review's claim: bounding the deficit and the chattering together gives gamma =
-    0.01403 instead of 0.01308 on the paper's cart.
+    0.01403 on the paper's cart (0.01308 with the split that bounded them apart).
 
-    The split rests on |z| <= z_bar = tau (U + W + c) for the chattering part. With a deficit
-    the sign law cannot hold z in that band: z drifts at the deficit's rate, |z(s)| <= z_bar +
-    deficit s, and the simulation shows it leaving z_bar. The joint bound takes exactly that
-    band into the integration by parts, B q(T) + int A e^{A (T - s)} B q(s) ds with |q(s)| <=
-    z_bar + deficit s, computed here by quadrature on the physics steps."""
+    The split rested on |z| <= z_bar = tau (U + W + c) for the chattering part. With a
+    deficit the sign law cannot hold z in that band: z drifts at the deficit's rate,
+    |z(s)| <= z_bar + deficit s, and the simulation shows it leaving z_bar. The joint bound
+    takes exactly that band into the integration by parts, B q(T) + int A e^{A (T - s)} B q(s)
+    ds with |q(s)| <= z_bar + deficit s: computed here by the midpoint rule on the physics
+    steps with Van Loan's exponentials, z_bar and the deficit from the linear programme of
+    max |u_eq| (``ism_residual``: trapezoids of e^{A u} on 201 instants), and the package's
+    gamma must be that number."""
     case = _case("cart")
     loop, r = case.loop, case.residual
     found = _ism_worst(case)
     z = np.abs(found.parts.z[0, :, 0])
-    z_bar = loop.tau * (loop.U + case.W + r.reinjected)
-    deficit = float(-r.margin[0])
+    u_eq = float(_equivalent_control_bound(case)[0])  # W + c = 1.02 N
+    z_bar = loop.tau * (loop.U[0] + u_eq)
+    deficit = u_eq - loop.U[0]
     s = loop.dt * np.arange(loop.steps + 1)
-    assert z.max() > 3 * z_bar[0]  # the split's premise |z| <= z_bar does not hold ...
-    assert np.all(z <= z_bar[0] + deficit * s + 1e-15)  # ... the joint one does
+    assert z.max() > 3 * z_bar  # the split's premise |z| <= z_bar does not hold ...
+    assert np.all(z <= z_bar + deficit * s + 1e-15)  # ... the joint one does
     # the joint bound: sum over the steps of |A e^{A (T - s)} B| (z_bar + deficit s) ds
     T, K = loop.dt * loop.steps, loop.steps
     mids = (np.arange(K) + 0.5) * loop.dt
     kernel = [np.linalg.norm(loop.A @ van_loan(loop.A, loop.B, T - t)[0] @ loop.B) for t in mids]
-    band = z_bar[0] + deficit * mids
-    joint = np.linalg.norm(loop.B) * (z_bar[0] + deficit * T) + loop.dt * np.dot(kernel, band)
+    band = z_bar + deficit * mids
+    joint = np.linalg.norm(loop.B) * (z_bar + deficit * T) + loop.dt * np.dot(kernel, band)
     gamma_joint = r.unmatched + r.integration + joint
     assert gamma_joint == pytest.approx(0.01403, abs=5e-6)  # the review's number: confirmed
-    # Both bound the worst ISM part found (0.004414): the split sum 0.004893 (gamma 0.013077)
-    # with 10 % to spare, the joint 0.005846 with 24 %; only the joint has a proof.
-    assert found.value <= r.chattering + r.deficit < joint
+    # the package's joint part and gamma are that number (the two quadratures agree to 1e-9)
+    assert r.chattering + r.deficit == pytest.approx(joint, abs=1e-6)
+    assert r.gamma == pytest.approx(gamma_joint, abs=1e-6)
+    # it bounds the worst ISM part found: 0.004414 of 0.005843, 24 % to spare
+    assert found.value <= joint
 
 
 def test_the_chattering_term_alone_on_the_cart_with_a_dominating_ism():
@@ -631,7 +652,7 @@ def test_a_thorough_search_finds_no_part_above_its_terms(key):
         _xfail(
             "cart",
             "gamma",
-            "worst residual found 0.006515 of gamma 0.013077 (0.498): each "
+            "worst residual found 0.006515 of gamma 0.014027 (0.464): each "
             "term's own worst case needs another direction and another disturbance, the "
             "terms are added in norm",
         ),

@@ -52,11 +52,11 @@ def _halve(monkeypatch) -> None:
 #
 # Where a halved gamma can be caught at all: the worst one-period residual must exceed half
 # the derived bound. On the shipped cart no admissible disturbance found does (the search of
-# tests/test_gamma_terms.py reaches 0.498 gamma, the adversarial kinds 0.44 gamma): gamma is 2x
+# tests/test_gamma_terms.py reaches 0.464 gamma, the adversarial kinds 0.39 gamma): gamma is 2x
 # conservative there (xfail below). The two cases were found by a grid over the adversarial
 # kinds x disturbance.sign x disturbance.switch_period in {0.005, ..., 0.3} s with the
 # file's x0, 2 s each, keeping the largest mpc_residual_worst_ratio of the un-mutated design:
-# the cart with its ISM sampled every 10 ms (the chattering term dominates gamma; 0.605 with
+# the cart with its ISM sampled every 10 ms (the chattering term dominates gamma; 0.590 with
 # switching every 0.15 s) and the arm's inner loop with the sign law (the derived band, which
 # the velocity residual z(T) attains; 0.568 with switching every 10 ms, the torque at the
 # friction's bound as in the guarantee grid).
@@ -84,7 +84,7 @@ def test_a_halved_gamma_is_caught(case, monkeypatch):
     np.testing.assert_allclose(mutated["gamma"], 0.5 * np.asarray(honest["gamma"]))
     assert mutated["mpc_fallbacks"] == 0  # the same start is feasible for the mutant
     # caught: some period's residual exceeds the gamma the MPC was tightened with (measured
-    # 1.21 on the cart, 1.14 on the arm: the un-mutated ratio doubled)
+    # 1.18 on the cart, 1.14 on the arm: the un-mutated ratio doubled)
     assert mutated["mpc_residual_periods_above"] > 0, mutated
     assert "mpc_residual_periods_above" in " ".join(broken(mutated))
 
@@ -92,7 +92,7 @@ def test_a_halved_gamma_is_caught(case, monkeypatch):
 @pytest.mark.xfail(
     strict=True,
     reason="gamma x 0.5 is not caught on the shipped cart: the coarse grid's worst residual is "
-    "0.44 gamma and the worst found over admissible disturbance sequences 0.498 gamma "
+    "0.39 gamma and the worst found over admissible disturbance sequences 0.464 gamma "
     "(tests/test_gamma_terms.py): the derived gamma is 2x conservative there",
 )
 def test_a_halved_gamma_is_caught_on_the_shipped_cart(monkeypatch):
@@ -141,7 +141,8 @@ def test_a_zero_intersample_margin_is_caught_on_the_two_cart_plant(monkeypatch):
 #
 # docs/guarantees.md (section 1) measured it under worst_margin; a grid over the four kinds on
 # cart_ism_mpc, cart_event_triggered and two_carts_ism_mpc found it caught only there (ratio
-# 1.76, 2 periods above; the next largest: 0.81 under switching).
+# 1.64, 1 period above, since the deficit and the chattering are bounded together; with the
+# split's smaller gamma 1.76, 2 periods above, and the next largest 0.81 under switching).
 
 
 def test_the_realignment_off_is_caught(monkeypatch):

@@ -13,14 +13,19 @@
   re-injects the part P B_perp w_u of the unmatched term through B (zero only when
   G B_perp = 0, e.g. G = B'). The sliding condition is U_max_j >= |u_eq_j|, guaranteed
   when U_max_j >= W_j + c_j, c = |(G B)^-1 G B_perp| w_bar_u; where it fails the deficit
-  (W + c - U_max)_+ is left to the MPC. A sampled sign law keeps z = (G B)^-1 Sigma within
-  z_bar = tau (U_max + W + c) of 0 (tau the ISM period); phi is realigned at every MPC
-  instant (Sigma = 0 there), and by parts int e^{A(T-s)} B (u_ISM - u_eq) ds =
-  B q(T) + int A e^{A(T-s)} B q(s) ds with q(s) = z(s), |q_j| <= z_bar_j: the chattering's
-  effect on x(T). The plant's first-
-  order integrator (physics step dt) adds e_int = T dt / 2 || |A| v ||, v a bound of |x'|.
-  gamma = sum_j rate_j int_0^T |e^{A s} e_j| ds + chattering + e_int, rate the
-  componentwise bound of |(I - P) B_perp w_u| + |B| deficit.
+  d = (W + c - U_max)_+ is left to the MPC. A sampled sign law keeps z = (G B)^-1 Sigma
+  within z_bar = tau (U_max + W + c) of 0 (tau the ISM period) when it dominates, and within
+  z_bar + d s at the time s since the MPC instant when it does not (z drifts at the
+  deficit's rate): phi is realigned at every MPC instant (Sigma = 0 there), and by parts
+  int e^{A(T-s)} B (u_ISM - u_eq) ds = B q(T) + int A e^{A(T-s)} B q(s) ds with q(s) = z(s),
+  |q_j(s)| <= z_bar_j + d_j s: the chattering (the z_bar part) and the deficit (the d s
+  part) bounded together, their effect on x(T). The plant's first-order integrator
+  (physics step dt) adds e_int = T dt / 2 || |A| v ||, v a bound of |x'|.
+  gamma = sum_j rate_j int_0^T |e^{A s} e_j| ds + chattering + deficit + e_int, rate the
+  componentwise bound of |(I - P) B_perp w_u|. The integrals are trapezoids on 201
+  instants of the period, not a closed form: on the cart gamma = 0.0140269 differs from
+  the same on 4001 instants by 1.4e-9 (measured; ``tests/test_gamma_terms.py`` holds it
+  to an independent midpoint rule on the physics steps).
 * ``robust_admissible_set``: a terminal polytope X_f with the margin the shifted-plan
   argument needs: every z within rho = gamma L^{N-1} of X_f keeps the auxiliary law's
   input and the state constraints and is mapped into X_f (Kolmanovsky and Gilbert 1998).
@@ -51,8 +56,8 @@ class ISMResidual:
 
     gamma: float  # the one-period bound used by the tightening
     unmatched: float  # (I - P) B_perp w_u over T
-    deficit: float  # the matched part the ISM cannot reject, over T
-    chattering: float  # the sampled sign law's effect on x(T)
+    deficit: float  # the deficit's share of the ISM's band: d s in |z(s)| <= z_bar + d s, by parts
+    chattering: float  # the sampled sign law's band z_bar, by parts (all of it when dominating)
     integration: float  # MuJoCo's integrator against the exact nominal map over T
     dominates: bool  # U_max_j >= W_j + c_j for every input
     margin: np.ndarray  # (m,) U_max - (W + c): the sliding condition's margin
@@ -67,18 +72,23 @@ def _exp_grid(A: np.ndarray, period: float, points: int = 201):
     return s, [scipy.linalg.expm(A * si) for si in s]
 
 
-def _integral_of_columns(grid, M: np.ndarray) -> np.ndarray:
-    """int_0^T |e^{A s} M e_j| ds per column j of M on ``grid`` (``_exp_grid``): (k,)."""
+def _integral_of_columns(grid, M: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+    """int_0^T |e^{A s} M e_j| w(s) ds per column j of M on ``grid`` (``_exp_grid``): (k,);
+    ``weight`` w (points,) on the grid's instants, 1 when None."""
     s, maps = grid
     norms = np.array([np.linalg.norm(E @ M, axis=0) for E in maps])
+    if weight is not None:
+        norms = norms * weight[:, None]
     return np.trapezoid(norms, s, axis=0)
 
 
-def _integral_of_entries(grid, M: np.ndarray) -> np.ndarray:
-    """int_0^T |e^{A s} M| ds entrywise on ``grid``: (n, k), the componentwise gain of a
-    bounded rate."""
+def _integral_of_entries(grid, M: np.ndarray, weight: np.ndarray | None = None) -> np.ndarray:
+    """int_0^T |e^{A s} M| w(s) ds entrywise on ``grid``: (n, k), the componentwise gain of a
+    bounded rate (``weight`` as in ``_integral_of_columns``)."""
     s, maps = grid
     values = np.array([np.abs(E @ M) for E in maps])
+    if weight is not None:
+        values = values * weight[:, None, None]
     return np.trapezoid(values, s, axis=0)
 
 
@@ -161,25 +171,36 @@ def ism_residual(
     P = B @ GB_inv @ G
     margin, c = sliding_margin(B, G, Umax, W, w_u, nq)
     deficit = np.maximum(0.0, -margin)
-    rate = np.abs((np.eye(n) - P) @ E_u) @ w_u + np.abs(B) @ deficit
+    rate = np.abs((np.eye(n) - P) @ E_u) @ w_u  # the deficit is in the band of z, below
     grid = _exp_grid(A, period)
     columns = _integral_of_columns(grid, np.eye(n))
-    unmatched_part = float(columns @ (np.abs((np.eye(n) - P) @ E_u) @ w_u))
-    deficit_part = float(columns @ (np.abs(B) @ deficit))
+    unmatched_part = float(columns @ rate)
     z_bar = ism_period * (Umax + W + c)
     if variant != "sign":
         z_bar = z_bar + delta
+    # Sigma restarts from 0 at every MPC instant (``ContinuousISM.realign``): q(0) = 0, and
+    # |q_j(s)| = |z_j(s)| <= z_bar_j + deficit_j s (the sign law opposes z from the last
+    # sample on, u_eq outruns it by at most the deficit). By parts, with u = T - s:
+    # |B e_j| (z_bar_j + deficit_j T) + int_0^T |e^{A u} A B e_j| (z_bar_j + deficit_j (T - u)) du.
+    s_grid = grid[0]
+    to_end = period - s_grid
     by_parts = np.linalg.norm(B, axis=0) + _integral_of_columns(grid, A @ B)
-    # Sigma restarts from 0 at every MPC instant (``ContinuousISM.realign``): q(0) = 0 and
-    # |q(s)| = |z(s)| <= z_bar while the sliding condition holds (the deficit is a rate).
+    drift = period * np.linalg.norm(B, axis=0) + _integral_of_columns(grid, A @ B, to_end)
     chattering = float(z_bar @ by_parts)
+    deficit_part = float(deficit @ drift)
     v = np.abs(A) @ x_max + np.abs(B) @ (u_bar + W + c)
     integration = 0.5 * period * physics_dt * float(np.linalg.norm(np.abs(A) @ v))
-    gamma = float(columns @ rate) + chattering + integration
+    gamma = unmatched_part + chattering + deficit_part + integration
     # Per component: the same terms with |.| entrywise instead of the Euclidean norm.
     entries = _integral_of_entries(grid, np.eye(n))
     by_parts_entries = np.abs(B) + _integral_of_entries(grid, A @ B)
-    bound = entries @ rate + by_parts_entries @ z_bar + 0.5 * period * physics_dt * (np.abs(A) @ v)
+    drift_entries = period * np.abs(B) + _integral_of_entries(grid, A @ B, to_end)
+    bound = (
+        entries @ rate
+        + by_parts_entries @ z_bar
+        + drift_entries @ deficit
+        + 0.5 * period * physics_dt * (np.abs(A) @ v)
+    )
     return ISMResidual(
         gamma=gamma,
         unmatched=unmatched_part,
