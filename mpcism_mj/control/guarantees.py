@@ -63,6 +63,14 @@ class ISMResidual:
     margin: np.ndarray  # (m,) U_max - (W + c): the sliding condition's margin
     reinjected: np.ndarray  # (m,) c = |(G B)^-1 G B_perp| w_bar_u
     bound: np.ndarray  # (n,) the same bound per state component (``mpc.tightening = 'box'``)
+    # The band of the measured z = (G B)^-1 Sigma the bound rests on, |z_j(s)| <= band_j +
+    # drift_j s at the time s [s] since the MPC instant (checked on every run,
+    # ``control.monitor.band_check``): z_bar and the deficit d of the derivation, widened by
+    # what the two first-order integrations (the plant's step, phi's Euler) add to Sigma's
+    # rate, at most e_j = (|(G B)^-1 G| |A| v)_j max(dt, tau): band = z_bar + tau e,
+    # drift = d + (e - (U_max - W - c)_+)_+ (a dominating margin absorbs e).
+    band: np.ndarray  # (m,) [input units s]
+    drift: np.ndarray  # (m,) [input units]
 
 
 def _exp_grid(A: np.ndarray, period: float, points: int = 201):
@@ -191,6 +199,7 @@ def ism_residual(
     v = np.abs(A) @ x_max + np.abs(B) @ (u_bar + W + c)
     integration = 0.5 * period * physics_dt * float(np.linalg.norm(np.abs(A) @ v))
     gamma = unmatched_part + chattering + deficit_part + integration
+    sigma_rate = np.abs(GB_inv @ G) @ (np.abs(A) @ v) * max(physics_dt, ism_period)
     # Per component: the same terms with |.| entrywise instead of the Euclidean norm.
     entries = _integral_of_entries(grid, np.eye(n))
     by_parts_entries = np.abs(B) + _integral_of_entries(grid, A @ B)
@@ -211,6 +220,8 @@ def ism_residual(
         margin=margin,
         reinjected=c,
         bound=bound,
+        band=z_bar + ism_period * sigma_rate,
+        drift=deficit + np.maximum(0.0, sigma_rate - np.maximum(margin, 0.0)),
     )
 
 

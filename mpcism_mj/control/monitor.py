@@ -9,6 +9,11 @@ hold on this plant (the constraints may still have been kept, by margin or by lu
 gamma of 0 means no design bound (no tightening): there is nothing to hold the residual
 to, so no alarm is raised and the ratio is reported as NaN (null in metrics.json). With a
 per-component bound (``mpc.tightening = 'box'``) the ratio is the worst component's.
+
+``band_check`` holds the continuous ISM's sliding variable to the band its gamma rests on
+(``control.guarantees.ISMResidual``: |z_j(s)| <= band_j + drift_j s, z = (G B)^-1 Sigma, s
+the time since the MPC instant), from the run's trace: derived for the sign law, a stated
+assumption for the filtered law (z_bar + ``ism.delta``), so measured on every run.
 """
 
 from __future__ import annotations
@@ -81,3 +86,31 @@ class PeriodMonitor:
             "mpc_residual_periods_above": self.periods_above,
             "mpc_residual_periods": self.periods,
         }
+
+
+def band_check(
+    sigma: np.ndarray,
+    GB: np.ndarray,
+    band: np.ndarray,
+    drift: np.ndarray,
+    mpc_every: int,
+    dt: float,
+) -> np.ndarray:
+    """max over the run of |z_j| / (band_j + drift_j s) per input (m,), z = (G B)^-1 Sigma.
+
+    ``sigma`` (rows, m): the trace's Sigma, row i the one the ISM computed at physics step i
+    (at an MPC instant before phi's realignment: the end of the previous period, s = T);
+    GB (m, m); band, drift (m,) as ``ISMResidual`` has them; ``mpc_every`` physics steps of
+    ``dt`` [s] per MPC period. s of row i >= 1 is the time since the MPC instant strictly
+    before it (row 0: s = 0). A row between two ISM samples holds the last sample's Sigma
+    and is held to the band at its own, later s: lenient by at most drift tau.
+    """
+    rows = sigma.shape[0]
+    z = np.abs(sigma @ np.linalg.inv(GB).T)
+    i = np.arange(rows)
+    steps = np.where(i > 0, i - mpc_every * ((i - 1) // mpc_every), 0)
+    allowed = band[None, :] + drift[None, :] * (dt * steps)[:, None]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        ratio = np.where(allowed > 0, z / np.where(allowed > 0, allowed, 1.0), 0.0)
+    ratio = np.where((allowed <= 0) & (z > TOLERANCE), np.inf, ratio)
+    return ratio.max(axis=0, initial=0.0)

@@ -16,7 +16,11 @@ way on both sides (``design_bounds`` on the truth's parameters and on the declar
   design's bound: a user's disturbance that exceeds its own bounds shows here;
 * ``residual_alarms``: MPC periods and ISM steps whose measured residual exceeded the design's
   bound (the monitors' counts): evidence that the truth left the belief, whatever the
-  parameters say.
+  parameters say;
+* ``ism_band`` (m,): the continuous ISM's measured sliding variable against the band the
+  robust design's gamma rests on (``ism_band_worst_ratio``, ``control.monitor.band_check``):
+  derived for the sign law, a stated assumption for the filtered law (z_bar + ``ism.delta``),
+  which a reversal of the disturbance can break; a run whose ratio exceeds 1 is outside.
 
 ``parameters`` gives, beside them, each declared ``assume.*`` key against the plant's value
 (the friction is the plant model's own ``dof_frictionloss``, whatever set it; the damping the
@@ -162,6 +166,9 @@ def report(stack: Stack, result: Result, metrics: dict[str, Any]) -> dict[str, A
         rows["delay"] = params["delay"] = entry(delay, b.delay)
     alarms = sum(int(metrics.get(key, 0) or 0) for key in ALARMS)
     rows["residual_alarms"] = entry(alarms, 0)
+    band = metrics.get("ism_band_worst_ratio")
+    if band is not None:  # the continuous ISM's sliding variable against gamma's band
+        rows["ism_band"] = entry(band, 1.0)
     within = all(row["within"] for row in rows.values())
     return {"within_assumption": within, "assumption_report": {**rows, "parameters": params}, **out}
 

@@ -23,6 +23,7 @@ from mpcism_mj.control.guarantees import (
     residual_bound,
 )
 from mpcism_mj.control.ism import ContinuousISM, sliding_rows
+from mpcism_mj.control.monitor import band_check
 from mpcism_mj.control.mpc import LinearMPC, MPCProblem, design_mpc, make_mpc
 from mpcism_mj.control.parts import Parts
 from mpcism_mj.errors import ConfigError, how_many
@@ -148,6 +149,20 @@ def design_metrics_with_guarantee(controller) -> dict:
     if controller.guarantee is not None:
         out.update(guarantee_metrics(controller.guarantee))
     return out
+
+
+def band_metrics(controller, trace: dict[str, np.ndarray]) -> dict:
+    """``ism_band_worst_ratio`` (a float for one input, else (m,)): the measured sliding
+    variable against the band the robust design's gamma rests on (``control.monitor.
+    band_check``); {} without a continuous ISM or its robust bound."""
+    residual, ism = controller.guarantee, controller.ism
+    if not isinstance(residual, ISMResidual) or ism is None or "sigma" not in trace:
+        return {}
+    schedule = controller.schedule
+    ratio = band_check(
+        trace["sigma"], ism.GB, residual.band, residual.drift, schedule.mpc_every, schedule.dt
+    )
+    return {"ism_band_worst_ratio": float(ratio[0]) if ratio.size == 1 else ratio.tolist()}
 
 
 def warn_if_not_dominating(residual, names: tuple[str, ...]) -> None:

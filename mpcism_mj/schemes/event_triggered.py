@@ -64,6 +64,7 @@ from mpcism_mj.rates import Schedule, whole_steps
 from mpcism_mj.registry import SCHEMES
 from mpcism_mj.schemes.common import (
     attach_guarantee,
+    band_metrics,
     design_metrics_with_guarantee,
     mpc_and_ism,
     reference_window,
@@ -369,6 +370,9 @@ class EventTriggeredController(Controller):
 
     def design_metrics(self) -> dict:
         return design_metrics_with_guarantee(self)
+
+    def run_metrics(self, trace: dict[str, np.ndarray]) -> dict:
+        return band_metrics(self, trace)
 
     @property
     def solve_us(self) -> list[float]:

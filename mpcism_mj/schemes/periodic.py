@@ -29,6 +29,7 @@ from mpcism_mj.registry import SCHEMES
 from mpcism_mj.schemes.common import (
     Parts,
     attach_guarantee,
+    band_metrics,
     design_metrics_with_guarantee,
     mpc_and_ism,
     reference_window,
@@ -174,6 +175,9 @@ class HierarchicalController(Controller):
 
     def design_metrics(self) -> dict:
         return design_metrics_with_guarantee(self)
+
+    def run_metrics(self, trace: dict[str, np.ndarray]) -> dict:
+        return band_metrics(self, trace)
 
     @property
     def solve_us(self) -> list[float]:
