@@ -35,12 +35,15 @@ def test_band_check_holds_each_row_to_the_band_at_its_time_since_the_mpc_instant
     z[4] = [0.5, 0.1]  # an MPC instant: Sigma before the realignment, s = T = 0.4 s
     z[5] = [0.15, 0.3]  # 0.1 s after it: allowed [0.2, 0.2]
     sigma = z @ GB.T  # Sigma = G B z
-    ratio = band_check(sigma, GB, band, drift, mpc_every=4, dt=0.1)
+    ratio = band_check(sigma, GB, band, drift, every=(1, 4), dt=0.1)
     np.testing.assert_allclose(ratio, [max(0.5 / 0.5, 0.15 / 0.2), 0.3 / 0.2], rtol=1e-12)
     # a band of 0 allows nothing but 0
-    zero = band_check(sigma, GB, np.zeros(2), np.zeros(2), mpc_every=4, dt=0.1)
+    zero = band_check(sigma, GB, np.zeros(2), np.zeros(2), every=(1, 4), dt=0.1)
     assert np.all(np.isinf(zero))
-    assert np.all(band_check(0.0 * sigma, GB, np.zeros(2), np.zeros(2), 4, 0.1) == 0.0)
+    assert np.all(band_check(0.0 * sigma, GB, np.zeros(2), np.zeros(2), (1, 4), 0.1) == 0.0)
+    # sampled every 2 steps: row 5 holds the Sigma of step 4, the MPC instant (s = T)
+    held = band_check(sigma, GB, band, drift, every=(2, 4), dt=0.1)
+    np.testing.assert_allclose(held, [0.5 / 0.5, 0.3 / 0.2], rtol=1e-12)
 
 
 def test_the_sign_laws_derived_band_holds_and_is_nearly_reached():
@@ -61,10 +64,18 @@ def test_a_halved_band_is_seen_on_the_same_trace():
     result = simulate(stack)
     controller = stack.controller
     residual, schedule = controller.guarantee, controller.schedule
-    args = (controller.ism.GB, residual.band, residual.drift, schedule.mpc_every, schedule.dt)
-    honest = band_check(result.trace["sigma"], *args)
-    halved = band_check(result.trace["sigma"], controller.ism.GB, 0.5 * residual.band,
-                        0.5 * residual.drift, schedule.mpc_every, schedule.dt)  # fmt: skip
+    every = (schedule.ism_every, schedule.mpc_every)
+    honest = band_check(
+        result.trace["sigma"], controller.ism.GB, residual.band, residual.drift, every, schedule.dt
+    )
+    halved = band_check(
+        result.trace["sigma"],
+        controller.ism.GB,
+        0.5 * residual.band,
+        0.5 * residual.drift,
+        every,
+        schedule.dt,
+    )
     assert np.all(honest <= 1.0) and np.all(halved > 1.5), (honest, halved)
 
 

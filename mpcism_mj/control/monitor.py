@@ -93,22 +93,23 @@ def band_check(
     GB: np.ndarray,
     band: np.ndarray,
     drift: np.ndarray,
-    mpc_every: int,
+    every: tuple[int, int],
     dt: float,
 ) -> np.ndarray:
     """max over the run of |z_j| / (band_j + drift_j s) per input (m,), z = (G B)^-1 Sigma.
 
-    ``sigma`` (rows, m): the trace's Sigma, row i the one the ISM computed at physics step i
-    (at an MPC instant before phi's realignment: the end of the previous period, s = T);
-    GB (m, m); band, drift (m,) as ``ISMResidual`` has them; ``mpc_every`` physics steps of
-    ``dt`` [s] per MPC period. s of row i >= 1 is the time since the MPC instant strictly
-    before it (row 0: s = 0). A row between two ISM samples holds the last sample's Sigma
-    and is held to the band at its own, later s: lenient by at most drift tau.
+    ``sigma`` (rows, m): the trace's Sigma, row i the one the ISM computed at its last sample
+    u <= i (``every`` = (ism_every, mpc_every) physics steps of ``dt`` [s]); at an MPC instant
+    the ISM reads Sigma before phi's realignment, the end of the previous period. So s of a
+    row is the time from the MPC instant strictly before its sample u to u (s = T at an MPC
+    instant; s = 0 at u = 0, Sigma(0) = 0). GB (m, m); band, drift (m,) as ``ISMResidual``
+    has them.
     """
+    ism_every, mpc_every = every
     rows = sigma.shape[0]
     z = np.abs(sigma @ np.linalg.inv(GB).T)
-    i = np.arange(rows)
-    steps = np.where(i > 0, i - mpc_every * ((i - 1) // mpc_every), 0)
+    sample = ism_every * (np.arange(rows) // ism_every)
+    steps = np.where(sample > 0, sample - mpc_every * ((sample - 1) // mpc_every), 0)
     allowed = band[None, :] + drift[None, :] * (dt * steps)[:, None]
     with np.errstate(divide="ignore", invalid="ignore"):
         ratio = np.where(allowed > 0, z / np.where(allowed > 0, allowed, 1.0), 0.0)

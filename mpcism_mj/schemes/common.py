@@ -159,9 +159,8 @@ def band_metrics(controller, trace: dict[str, np.ndarray]) -> dict:
     if not isinstance(residual, ISMResidual) or ism is None or "sigma" not in trace:
         return {}
     schedule = controller.schedule
-    ratio = band_check(
-        trace["sigma"], ism.GB, residual.band, residual.drift, schedule.mpc_every, schedule.dt
-    )
+    every = (schedule.ism_every, schedule.mpc_every)
+    ratio = band_check(trace["sigma"], ism.GB, residual.band, residual.drift, every, schedule.dt)
     return {"ism_band_worst_ratio": float(ratio[0]) if ratio.size == 1 else ratio.tolist()}
 
 
