@@ -255,6 +255,17 @@ class ReferenceWindow:
         return r, v
 
 
+def reference_key(kind: str, position: bool) -> str:
+    """The ``reference.*`` key that sets a reference's positions (``position``) or its
+    speeds: the amplitude or the frequency of a sinusoid, the value or the duration of a
+    min-jerk move, the value otherwise."""
+    if position:
+        return {"sinusoid": "reference.amplitude"}.get(kind, "reference.value")
+    return {"sinusoid": "reference.frequency", "min_jerk": "reference.duration"}.get(
+        kind, "reference.value"
+    )
+
+
 def check_reference(
     reference: Reference, x_bounds: np.ndarray, times: np.ndarray, names: tuple[str, ...]
 ) -> None:
@@ -265,11 +276,9 @@ def check_reference(
         return
     nq = reference.nq
     x_ref = reference.states(times)
-    position_key = {"sinusoid": "reference.amplitude", "min_jerk": "reference.value"}.get(
-        reference.kind, "reference.value"
-    )
-    speed_key = {"sinusoid": "reference.frequency", "min_jerk": "reference.duration"}.get(
-        reference.kind, "reference.value"
+    position_key, speed_key = (
+        reference_key(reference.kind, True),
+        reference_key(reference.kind, False),
     )
     for j in range(x_ref.shape[1]):
         lo, hi = x_bounds[j]
@@ -282,3 +291,37 @@ def check_reference(
                 f"{key}: the reference of {names[j]} reaches {x_ref[k, j]:.4g} at t = "
                 f"{times[k]:.3f} s, outside the {what} [{lo:g}, {hi:g}]"
             )
+
+
+def continuation_margins(
+    reference: Reference, design: Any, times: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """How far the reference lies inside what following it as the shifted plan's last step
+    needs (docs/guarantees.md, section 8): (state margin (n,), input margin (m,)), the
+    smallest over the periods [t, t + T] that start at ``times`` (k,) [s]; < 0 where it
+    leaves.
+
+    ``design``: the ``MPCDesign`` (A_d, B_d, the horizon N and period T, its radii, gamma,
+    intersample margin and boxes). The feedforward of a period is v = B_d^+ (r(t + T) - A_d
+    r(t)) (the QP's own, ``ReferenceWindow``), e_ff = r(t + T) - A_d r(t) - B_d v what it
+    leaves. Appending v after the shifted plan puts the candidate's last state at r + e_ff
+    + A_d^N e (|e| <= gamma), which lies in X_N when r lies in X_N less |A_d^N| gamma (the
+    ball: gamma L^N) less max |e_ff|; v must lie in the MPC's input box.
+    """
+    d = design
+    N, T = d.horizon, d.period
+    r = reference.states(times)
+    r_next = reference.states(times + T)
+    drift = r_next - r @ d.A_d.T
+    v = drift @ np.linalg.pinv(d.B_d).T
+    residual = np.abs(drift - v @ d.B_d.T).max(axis=0, initial=0.0)
+    if d.box:
+        step = np.abs(np.linalg.matrix_power(d.A_d, N)) @ d.gamma
+    else:
+        step = np.full(r.shape[1], d.gamma * d.lipschitz**N)
+    lo, hi = d.x_box(N)
+    need = step + residual
+    state = np.minimum(hi - need - r.max(axis=0), r.min(axis=0) - (lo + need))
+    u_lo, u_hi = d.u_bounds[:, 0], d.u_bounds[:, 1]
+    inputs = np.minimum(u_hi - v.max(axis=0), v.min(axis=0) - u_lo)
+    return state, inputs

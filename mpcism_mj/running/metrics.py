@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj.control.inner_loop import box_excess
+from mpcism_mj.control.reference import continuation_margins, reference_key
 from mpcism_mj.running import assumption, provenance
 from mpcism_mj.running.loop import Result
 from mpcism_mj.running.stack import Stack
@@ -97,6 +98,7 @@ def _compute(stack: Stack, result: Result) -> dict[str, Any]:
     if "x_nom" in tr:
         out["max_dev_nominal"] = float(np.abs(tr["x"] - tr["x_nom"]).max(initial=0.0))
     out.update(stack.controller.design_metrics())
+    out.update(_continuation(stack))
     # --- sensing and actuation (issue 15): only for a plant with a sensing or actuation stage
     if stack.sensing is not None:
         out.update(stack.sensing.metrics(tr))
@@ -114,6 +116,34 @@ def _compute(stack: Stack, result: Result) -> dict[str, Any]:
 
 
 ASSUMPTION_VIOLATED = "assumption_violated"
+
+
+def _continuation(stack: Stack) -> dict[str, Any]:
+    """A tracking MPC without a terminal set: whether following the reference is a feasible
+    continuation of every plan (``control.reference.continuation_margins``, docs/guarantees.md
+    section 8), for periods starting at every physics step; {} for regulation, without an
+    MPC or with a terminal set."""
+    design = stack.design
+    if stack.reference.is_zero or design is None or design.terminal != "none":
+        return {}
+    sched = stack.schedule
+    # every period a plan may append: from t = 0 to the last MPC instant's horizon
+    times = np.arange(sched.n_steps + design.horizon * sched.mpc_every + 1) * sched.dt
+    reference = stack.reference
+    state, inputs = continuation_margins(reference, design, times)
+    out: dict[str, Any] = {
+        "reference_state_margin": state.tolist(),
+        "reference_input_margin": inputs.tolist(),
+        "reference_feasible_continuation": bool(np.all(state >= 0) and np.all(inputs >= 0)),
+    }
+    if not out["reference_feasible_continuation"]:  # the key that sets the worst value
+        j = int(np.argmin(state))
+        out["reference_continuation_key"] = (
+            reference_key(reference.kind, j < reference.nq)
+            if state[j] < 0
+            else reference_key(reference.kind, False)  # the feedforward: its accelerations
+        )
+    return out
 
 
 def status_flags(status: str) -> set[str]:
