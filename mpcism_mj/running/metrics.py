@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj.control.inner_loop import box_excess
+from mpcism_mj.control.mpc import MPCDesign
 from mpcism_mj.control.reference import continuation_margins, reference_key
 from mpcism_mj.running import assumption, provenance
 from mpcism_mj.running.loop import Result
@@ -124,8 +125,8 @@ def _continuation(stack: Stack) -> dict[str, Any]:
     section 8), for periods starting at every physics step; {} for regulation, without an
     MPC or with a terminal set."""
     design = stack.design
-    if stack.reference.is_zero or design is None or design.terminal != "none":
-        return {}
+    if stack.reference.is_zero or not isinstance(design, MPCDesign) or design.terminal != "none":
+        return {}  # (the nonlinear MPC has no (A_d, B_d): docs/nmpc.md)
     sched = stack.schedule
     # every period a plan may append: from t = 0 to the last MPC instant's horizon
     times = np.arange(sched.n_steps + design.horizon * sched.mpc_every + 1) * sched.dt
