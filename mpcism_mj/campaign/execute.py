@@ -362,6 +362,7 @@ def _report(
         grid_keys=grid_keys,
         figures=drawn,
         search_log=search_log,
+        units=report.Units(p.units, p.input_units),
     )
     report.write_atomic(p.out / "summary.md", text)
     meta["state"] = "done"

@@ -17,6 +17,7 @@ from mpcism_mj.campaign import report
 from mpcism_mj.campaign.margin_search import Boundary, Margin, Point
 from mpcism_mj.campaign.plan import PlannedRun, Spec, reproduce_command
 from mpcism_mj.campaign.worker import write_atomic
+from mpcism_mj.running import metric_units
 
 if TYPE_CHECKING:
     from mpcism_mj.campaign.preflight import Prepared
@@ -28,22 +29,7 @@ FAILURE = {
     "residual_steps_above > 0), a divergence or an error",
 }
 # units of the keys a margin is usually searched over: {u} the input's, {q} the position's
-UNITS = {
-    "plant.payload_mass": "kg",
-    "matched_amplitude": "{u}",
-    "frictionloss": "{u}",
-    "damping": "{u} s/{q}",
-    "unmatched_bound": "{q}/s",
-    "sensing.delay": "physics steps",
-    "actuation.delay": "physics steps",
-    "actuation.lag": "s",
-    "assume.delay": "s",
-    "assume.payload_mass": "kg",
-    "sensing.quantization": "{q}",
-    "rates.mpc_period": "s",
-    "rates.ism_period": "s",
-    "sim.duration": "s",
-}
+UNITS = metric_units.CONFIG_UNITS
 FORCE = {"m": "N", "rad": "N m"}  # the generalized force of a slide / hinge joint
 
 

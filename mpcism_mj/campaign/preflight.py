@@ -47,7 +47,8 @@ class Prepared:
     decided as it goes); ``units``: the state's units, for the figures; ``out``: the
     campaign folder (absolute); ``done``: the indices finished on disk (``--resume``);
     ``notes``: the builds' design warnings, once each; ``tradeoff``: the ``--tradeoff``
-    metrics; ``rerun``: which run files on disk are broken and run again (``--resume``).
+    metrics; ``rerun``: which run files on disk are broken and run again (``--resume``);
+    ``input_units``: the inputs' units, for the summary's units.
     """
 
     args: argparse.Namespace
@@ -61,6 +62,7 @@ class Prepared:
     notes: tuple[str, ...] = ()
     tradeoff: tuple[str, str] | None = None
     rerun: str | None = None
+    input_units: tuple[str, ...] = ()
 
     @property
     def name(self) -> str:
@@ -115,11 +117,11 @@ def prepare(args: argparse.Namespace) -> Prepared:
         warnings.simplefilter("always")
         if objective is None:
             plan: list[PlannedRun] | None = make_plan(spec, base)
-            plan, units = _check_builds(spec, base, plan, range(0, spec.total, spec.runs))
+            plan, units, inputs = _check_builds(spec, base, plan, range(0, spec.total, spec.runs))
             probe = plan[0]
         else:
             plan = None
-            probes, units = _check_builds(spec, base, _probes(spec, base), None)
+            probes, units, inputs = _check_builds(spec, base, _probes(spec, base), None)
             probe = probes[0]
         if objective is not None or tradeoff is not None:
             _check_metrics(objective, args.tradeoff, tradeoff, spec, base, probe)
@@ -135,6 +137,7 @@ def prepare(args: argparse.Namespace) -> Prepared:
         base=base,
         plan=plan,
         units=units,
+        input_units=tuple(inputs),
         out=out,
         done=done,
         notes=tuple(dict.fromkeys(str(w.message) for w in design_warnings)),  # once each
@@ -163,11 +166,12 @@ def _default_folder(name: str) -> Path:
 
 def _check_builds(
     spec: Spec, base: Base, runs: list[PlannedRun], first_of: range | None
-) -> tuple[list[PlannedRun], list[str]]:
+) -> tuple[list[PlannedRun], list[str], list[str]]:
     """Load every run's configuration (``resolve``: its config hash too), build the runs at
     ``first_of`` (each grid point's first; None: all, the search's probes) and check every
-    run's x0 against its state bounds. Returns the runs with their hashes and the state
-    units. Configurations are not kept: a plan of 10^5 runs would hold 10^5 of them."""
+    run's x0 against its state bounds. Returns the runs with their hashes, the state units
+    and the input units. Configurations are not kept: a plan of 10^5 runs would hold 10^5
+    of them."""
     from mpcism_mj.running.build import build
 
     hashed: list[PlannedRun] = []
@@ -177,6 +181,7 @@ def _check_builds(
         hashed.append(run)
         x0s.append(((cfg.plant, cfg.constraints), cfg.sim.x0, cfg.sim.allow_infeasible_x0))
     units: list[str] = []
+    inputs: list[str] = []
     bounds = {}
     for j in first_of if first_of is not None else range(len(runs)):
         _, cfg = resolve(base, hashed[j])
@@ -185,6 +190,7 @@ def _check_builds(
         except ConfigError as exc:
             raise ConfigError(f"{run_label(runs[j])}: {exc}") from None
         units = list(stack.info.state_units)
+        inputs = list(stack.info.input_units)
         bounds[(cfg.plant, cfg.constraints)] = (stack.x_bounds, stack.info)
     for run, (where, x0_list, allow) in zip(hashed, x0s, strict=True):
         known = bounds.get(where)
@@ -203,7 +209,7 @@ def _check_builds(
                 f"bounds [{x_bounds[j, 0]:g}, {x_bounds[j, 1]:g}] of {info.state_names[j]}; "
                 f"narrow the range or --set sim.allow_infeasible_x0=true"
             )
-    return hashed, units
+    return hashed, units, inputs
 
 
 def _probes(spec: Spec, base: Base) -> list[PlannedRun]:

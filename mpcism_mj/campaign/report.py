@@ -19,10 +19,13 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj._json import json_safe
+from mpcism_mj.campaign import summary_tables as tables
+from mpcism_mj.campaign.summary_tables import Units
+from mpcism_mj.campaign.summary_tables import fmt as _fmt
+from mpcism_mj.campaign.summary_tables import md_table as _md_table
 from mpcism_mj.campaign.worker import write_atomic
 
 TIMING = ("wall_s", "run_wall_s", "rtf")  # and every mpc_solve_us.* column
-PERCENTILES = (0, 50, 90, 99, 100)
 ALARMS = ("residual_steps_above", "mpc_residual_periods_above")
 MAX_LISTED = 20
 
@@ -159,35 +162,6 @@ def _positive(frame: Any, column: str) -> int:
 # -- summary.md -----------------------------------------------------------------------------
 
 
-def _fmt(value: Any) -> str:
-    if value is None or _isnan(value):
-        return "-"
-    if isinstance(value, float | np.floating):
-        return f"{value:.6g}"
-    return str(value)
-
-
-def percentile_rows(frame: Any, columns: list[str]) -> list[list[str]]:
-    """summary.md's rows: per column, the ``PERCENTILES`` of its finite values and their n."""
-    rows = []
-    for column in columns:
-        values = frame[column].to_numpy(dtype=float)
-        values = values[np.isfinite(values)]
-        if values.size == 0:
-            rows.append([column, *["-"] * len(PERCENTILES), "0"])
-            continue
-        with np.errstate(over="ignore", invalid="ignore"):  # between -1e308 and 1e308: inf
-            ps = np.percentile(values, PERCENTILES)
-        rows.append([column, *(_fmt(float(p)) for p in ps), str(values.size)])
-    return rows
-
-
-def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
-    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return lines
-
-
 def worst(frame: Any, column: str, largest: bool, k: int = 5) -> Any:
     """The ``k`` rows of ``frame`` with the largest (or smallest) finite ``column``."""
     if column not in frame:
@@ -268,8 +242,12 @@ def summary(
     grid_keys: list[str],
     figures: list[str],
     search_log: list[dict[str, Any]] | None,
+    units: Units | None = None,
 ) -> str:
-    """summary.md: counts, violations, percentiles, worst runs with their commands."""
+    """summary.md: counts, violations, the design and the outcomes with their units
+    (``units``: the plant's; None: every unit '-'), the worst distinct configurations with
+    their commands (``summary_tables``)."""
+    units = units or Units()
     c = counts(frame)
     lines = [f"# Campaign {title}", "", "```", command, "```", ""]
     statuses = frame["status"].astype(str).map(lambda s: "error" if s.startswith("error") else s)
@@ -291,21 +269,31 @@ def summary(
         head = "Runs that violated a true constraint outside the assumption (expected, measured"
         lines += ["", f"{head}; `--fail-on-violation` does not fail on them):", ""]
         lines += _listed(expected, commands)
-    lines += ["", "## Percentiles of the scalar metrics", ""]
-    header = ["metric", *(f"p{p}" for p in PERCENTILES), "n"]
-    lines += _md_table(header, percentile_rows(frame, metric_columns(frame, varied)))
+    design, outcomes = tables.split(frame, metric_columns(frame, varied))
+    lines += ["", *tables.design_section(frame, design, units)]
+    lines += ["", *tables.outcomes_section(frame, outcomes, units)]
     worst_by = [("min_state_margin", False)]
     if objective is not None and objective not in worst_by:
         worst_by.append(objective)
     for column, largest in worst_by:
-        rows = worst(frame, column, largest)
+        rows = tables.worst_distinct(frame, column, largest, varied, grid_keys)
         if not len(rows):
             continue
         word = "largest" if largest else "smallest"
         lines += ["", f"## The 5 worst runs by {column} ({word} first)", ""]
+        if grid_keys:
+            keys = ", ".join(tables.configuration_keys(varied, grid_keys))
+            lines += [
+                f"Distinct configurations ({keys}): a start that runs at every grid point "
+                f"is listed once, at its worst grid point.",
+                "",
+            ]
         header = ["run", "seed", "status", *varied, column]
+        header += ["grid points"] if grid_keys else []
         table_rows = [[_fmt(r[h]) for h in header] for _, r in rows.iterrows()]
-        lines += _md_table(header, table_rows)
+        unit = units.of(column)
+        shown = [f"{h} [{unit}]" if h == column and unit != "-" else h for h in header]
+        lines += _md_table(shown, table_rows)
         lines += ["", "Commands that reproduce them:", "", "```"]
         lines += [commands[int(r["run"])] for _, r in rows.iterrows()]
         lines += ["```"]
@@ -329,7 +317,7 @@ def summary(
     if grid_keys:
         lines += ["", "## Grid points (medians)", ""]
         shown = [m for m in ("n_up", "x_rms", "min_state_margin") if m in frame]
-        header = [*grid_keys, "runs", "ok", *shown]
+        header = [*grid_keys, "runs", "ok", *(f"{m} [{units.of(m)}]" for m in shown)]
         rows = []
         for point, group in frame.groupby(grid_keys, sort=False, dropna=False):
             point = point if isinstance(point, tuple) else (point,)
@@ -344,6 +332,7 @@ def summary(
 
 
 __all__ = [
+    "Units",
     "counts",
     "is_timing",
     "json_safe",

@@ -1,0 +1,123 @@
+"""A campaign's report (issue 18): the design apart from the outcomes with their units, the
+worst runs as distinct configurations, the figures over a grid, the table's provenance, and
+the space-filling designs of ``--design`` (docs/campaigns.md)."""
+
+from __future__ import annotations
+
+import argparse
+
+import pandas as pd
+
+from mpcism_mj.campaign import cli as campaign
+from mpcism_mj.campaign import report
+from mpcism_mj.campaign import summary_tables as tables
+from mpcism_mj.campaign.margin_report import unit as margin_unit
+from mpcism_mj.running import metric_units
+
+CART = tables.Units(["m", "m/s"], ["N"])
+
+
+def parse(argv: list[str]) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(prog="mpcism-mj")
+    campaign.add_parser(parser.add_subparsers(dest="command", required=True))
+    return parser.parse_args(["campaign", *argv])
+
+
+def summary(frame: pd.DataFrame, varied: list[str], grid_keys: list[str]) -> str:
+    return report.summary(
+        frame,
+        title="cart",
+        command="c",
+        varied=varied,
+        commands={int(r): f"cmd {int(r)}" for r in frame["run"]},
+        objective=None,
+        grid_keys=grid_keys,
+        figures=[],
+        search_log=None,
+        units=CART,
+    )
+
+
+def grid_frame(starts: int = 3, grid: tuple = (1, 2), second: tuple | None = None) -> pd.DataFrame:
+    """``starts`` starts (seed, x0) at every grid point, as a --grid campaign's table: the
+    margin depends on the start and a little on the grid point."""
+    points = [(g, h) for g in grid for h in (second or (None,))]
+    rows = []
+    for p, (g, h) in enumerate(points):
+        for i in range(starts):
+            row = {"run": p * starts + i, "seed": 100 + i, "status": "ok", "g": g}
+            if second:
+                row["h"] = h
+            row |= {"sim.x0[0]": -2.0 - 0.1 * i, "min_state_margin": 1.0 - 0.2 * i - 0.01 * p}
+            row |= {"x_rms": 1.5 + 0.1 * i + 0.05 * p, "tightening_gamma": 0.013}
+            rows.append(row)
+    return pd.DataFrame(rows)
+
+
+# -- units and the design section ------------------------------------------------------------
+
+
+def test_units_come_from_the_table_and_an_undeclared_one_is_none():
+    assert metric_units.unit("x_rms", ["m", "m/s"], ["N"]) == "state units (m, m/s)"
+    assert metric_units.unit("x_rms", ["rad", "rad"], ["N m"]) == "rad"
+    assert metric_units.unit("u_tv_per_s", ["rad", "rad/s"], ["N m", "N m"]) == "N m/s"
+    assert metric_units.unit("mpc_solve_us.p99", ["m"], ["N"]) == "us"
+    assert metric_units.unit("eta_max", ["rad", "rad/s"], ["N m"]) == "rad/s^2"
+    assert metric_units.unit("n_up", [], []) == "count" and metric_units.unit("rtf", [], []) == "1"
+    assert metric_units.unit("terminal_rho_f", ["m"], ["N"]) is None  # never guessed
+    assert metric_units.config_unit("plant.payload_mass", [], []) == "kg"
+    assert tables.Units().of("no_such_metric") == "-"
+    # the margin search reads the same table of config keys
+    assert margin_unit("disturbance.matched_amplitude", {"u": ["N"], "q": ["m"]}) == "N"
+
+
+def test_constants_are_listed_once_in_the_design_section_with_their_units():
+    frame = pd.DataFrame(
+        {
+            "run": range(4),
+            "seed": range(4),
+            "status": ["ok"] * 4,
+            "x_rms": [1.0, 1.2, 1.1, 1.3],
+            "tightening_gamma": [0.013] * 4,
+            "mpc_period": [0.2] * 4,
+            "terminal_rho_f": [8.6] * 4,
+            "max_state_violation": [0.0] * 4,  # measured: an outcome though the same everywhere
+        }
+    )
+    text = summary(frame, [], [])
+    design, outcomes = text.split("## Design (the same in every run)")[1].split("## Outcomes")
+    outcomes = outcomes.split("## The 5 worst")[0]
+    assert "| tightening_gamma | 0.013 | state units (m, m/s) |" in design
+    assert "| mpc_period | 0.2 | s |" in design
+    assert "| terminal_rho_f | 8.6 | - |" in design  # no declared unit: '-'
+    assert text.count("tightening_gamma") == 1 and text.count("mpc_period") == 1
+    assert "max_state_violation" not in design and "x_rms" not in design
+    assert "| x_rms | state units (m, m/s) | 1 | 1.15 |" in outcomes
+    assert "| max_state_violation | state units (m, m/s) | 0 | 0 |" in outcomes
+    # a constant that varies with the grid is an outcome: its values are not one
+    assert tables.split(frame.assign(mpc_period=[0.2, 0.2, 0.1, 0.1]), ["mpc_period"]) == (
+        [],
+        ["mpc_period"],
+    )
+
+
+def test_rates_keep_their_wilson_intervals_and_the_assumption_split():
+    text = summary(grid_frame(), ["g", "sim.x0[0]"], ["g"])
+    assert "### Within and outside the assumption" in text
+    assert "| within the assumption | 6 | 0 (0 %, 95 % CI 0-39 %) |" in text
+
+
+# -- the worst runs, distinct configurations -----------------------------------------------------
+
+
+def test_the_worst_runs_are_distinct_starts_each_at_its_worst_grid_point():
+    frame = grid_frame()  # 3 starts x 2 grid points: start 2 is worst, at g = 2
+    rows = tables.worst_distinct(frame, "min_state_margin", False, ["g", "sim.x0[0]"], ["g"])
+    assert list(rows["seed"]) == [102, 101, 100]
+    assert list(rows["g"]) == [2, 2, 2] and list(rows["grid points"]) == [2, 2, 2]
+    text = summary(frame, ["g", "sim.x0[0]"], ["g"])
+    worst = text.split("## The 5 worst runs by min_state_margin")[1].split("Commands")[0]
+    assert worst.count("| ok |") == 3 and "Distinct configurations (seed, sim.x0[0])" in worst
+    # without a grid every run is its own configuration (its own seed, by the seed rule)
+    alone = frame.drop(columns="g").assign(seed=range(6))
+    assert len(tables.worst_distinct(alone, "min_state_margin", False, ["sim.x0[0]"], [])) == 5
