@@ -5,9 +5,13 @@ the space-filling designs of ``--design`` (docs/campaigns.md)."""
 from __future__ import annotations
 
 import argparse
+import json
+from pathlib import Path
 
 import pandas as pd
+import pytest
 
+import mpcism_mj
 from mpcism_mj.campaign import cli as campaign
 from mpcism_mj.campaign import report
 from mpcism_mj.campaign import summary_tables as tables
@@ -121,3 +125,44 @@ def test_the_worst_runs_are_distinct_starts_each_at_its_worst_grid_point():
     # without a grid every run is its own configuration (its own seed, by the seed rule)
     alone = frame.drop(columns="g").assign(seed=range(6))
     assert len(tables.worst_distinct(alone, "min_state_margin", False, ["sim.x0[0]"], [])) == 5
+
+
+@pytest.fixture(scope="module")
+def grid_campaign(tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("report") / "grid"
+    argv = ["cart_ism_mpc", "--runs", "2", "--set", "sim.duration=0.3", "--vary",
+            "sim.x0[0]=uniform(-2.2,-1.8)", "--grid", "disturbance.matched_amplitude=0.5,1.0",
+            "--workers", "2", "--quiet", "--out", str(out)]  # fmt: skip
+    assert campaign.main(parse(argv)) == 0
+    return out
+
+
+@pytest.mark.slow  # a real campaign, about 4 s
+def test_a_grid_campaign_lists_each_start_once_and_stores_its_provenance(grid_campaign):
+    text = (grid_campaign / "summary.md").read_text()
+    worst = text.split("## The 5 worst runs by min_state_margin")[1].split("Commands")[0]
+    rows = [
+        line.split(" | ") for line in worst.splitlines() if line.startswith("| ") and "|" in line
+    ]
+    listed = [(r[1], r[4]) for r in rows[1:] if r[0] != "| ---"]  # (seed, sim.x0[0])
+    assert len(listed) == 2 and len(set(listed)) == 2  # 4 runs, 2 starts: each once
+    frame = pd.read_parquet(grid_campaign / "runs.parquet")
+    assert len(frame) == 4 and list(frame["seed"][:2]) == list(frame["seed"][2:])
+    meta = report.parquet_metadata(grid_campaign / "runs.parquet")
+    stored = json.loads((grid_campaign / "campaign.json").read_text())
+    assert meta["command"] == stored["command"] and meta["spec"] == stored["spec"]
+    assert meta["provenance"]["versions"]["mpcism_mj"] == mpcism_mj.__version__
+    assert "| tightening_gamma |" in text.split("## Outcomes")[0]  # the design section
+
+
+# -- the table's provenance ----------------------------------------------------------------------
+
+
+def test_the_parquet_schema_holds_the_provenance_and_pandas_reads_the_table(tmp_path):
+    frame = grid_frame()
+    provenance = {"command": "mpcism-mj campaign cart --runs 3", "provenance": {"git": None}}
+    report.write_table(frame, tmp_path, provenance)
+    pd.testing.assert_frame_equal(pd.read_parquet(tmp_path / "runs.parquet"), frame)
+    assert report.parquet_metadata(tmp_path / "runs.parquet") == provenance
+    report.write_table(frame, tmp_path)
+    assert report.parquet_metadata(tmp_path / "runs.parquet") is None

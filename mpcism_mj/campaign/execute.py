@@ -345,7 +345,8 @@ def _report(
     varied = p.spec.varied_keys
     grid_keys = [a.key.text for a in p.spec.axes]
     frame = report.table(p.out, range(p.spec.total), varied)
-    report.write_table(frame, p.out)
+    keys = ("command", "argv", "spec", "seed_rule", "backend", "started", "provenance")
+    report.write_table(frame, p.out, {key: meta[key] for key in keys})
     drawn = figures.histograms(frame, p.out, p.name, p.units)
     if grid_keys:
         pair = p.tradeoff or figures.tradeoff_metrics(frame)

@@ -61,9 +61,36 @@ def table(folder: Path, indices: Iterable[int], varied: list[str]) -> Any:
     return frame.sort_values("run", kind="stable").reset_index(drop=True)
 
 
-def write_table(frame: Any, folder: Path) -> None:
-    """runs.parquet and runs.csv, each written whole or not at all (``write_atomic``)."""
-    write_atomic(folder / "runs.parquet", frame.to_parquet(index=False))
+PARQUET_KEY = b"mpcism_mj"  # the parquet schema's metadata key of the campaign's provenance
+
+
+def parquet_bytes(frame: Any, metadata: dict[str, Any] | None = None) -> bytes:
+    """``frame`` as parquet, ``metadata`` as JSON under ``PARQUET_KEY`` in its schema's
+    metadata beside pandas' own (``pandas.read_parquet`` reads it as before)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    arrow = pa.Table.from_pandas(frame, preserve_index=False)
+    if metadata is not None:
+        text = json.dumps(json_safe(metadata), sort_keys=True).encode()
+        arrow = arrow.replace_schema_metadata({**(arrow.schema.metadata or {}), PARQUET_KEY: text})
+    buffer = pa.BufferOutputStream()
+    pq.write_table(arrow, buffer)
+    return buffer.getvalue().to_pybytes()
+
+
+def parquet_metadata(path: Path) -> dict[str, Any] | None:
+    """The campaign's provenance stored in ``path``'s schema (``parquet_bytes``), or None."""
+    import pyarrow.parquet as pq
+
+    stored = (pq.read_schema(path).metadata or {}).get(PARQUET_KEY)
+    return None if stored is None else json.loads(stored)
+
+
+def write_table(frame: Any, folder: Path, metadata: dict[str, Any] | None = None) -> None:
+    """runs.parquet (with ``metadata``, the campaign's provenance, in its schema) and
+    runs.csv, each written whole or not at all (``write_atomic``)."""
+    write_atomic(folder / "runs.parquet", parquet_bytes(frame, metadata))
     write_atomic(folder / "runs.csv", frame.to_csv(index=False))
 
 
@@ -336,6 +363,7 @@ __all__ = [
     "counts",
     "is_timing",
     "json_safe",
+    "parquet_metadata",
     "reason",
     "summary",
     "table",
