@@ -8,12 +8,13 @@ import argparse
 import json
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
 import mpcism_mj
 from mpcism_mj.campaign import cli as campaign
-from mpcism_mj.campaign import report
+from mpcism_mj.campaign import figures, report
 from mpcism_mj.campaign import summary_tables as tables
 from mpcism_mj.campaign.margin_report import unit as margin_unit
 from mpcism_mj.running import metric_units
@@ -166,3 +167,38 @@ def test_the_parquet_schema_holds_the_provenance_and_pandas_reads_the_table(tmp_
     assert report.parquet_metadata(tmp_path / "runs.parquet") == provenance
     report.write_table(frame, tmp_path)
     assert report.parquet_metadata(tmp_path / "runs.parquet") is None
+
+
+# -- the figures ---------------------------------------------------------------------------------
+
+
+def _series(ax) -> list[np.ndarray]:
+    return [p.get_data().values for p in ax.patches if hasattr(p, "get_data")]
+
+
+def test_the_histograms_of_a_grid_count_each_start_once_per_grid_point():
+    frame = grid_frame(starts=3, grid=(1, 2))  # 6 runs, 3 distinct configurations
+    fig = figures.histogram_figure(frame, "cart", ["m", "m/s"], ["g"])
+    for ax in fig.axes:
+        counts = _series(ax)
+        assert len(counts) == 2 and all(c.sum() == 3 for c in counts)
+    assert [t.get_text() for t in fig.axes[0].get_legend().get_texts()] == ["g = 1", "g = 2"]
+    assert "3 starts x 2 grid points" in fig._suptitle.get_text()
+    plain = figures.histogram_figure(frame, "cart", ["m", "m/s"])  # no grid: every run once
+    assert [c.sum() for c in _series(plain.axes[0])] == [6]
+
+
+def test_the_trade_off_with_two_grid_keys_fits_its_title_and_names_every_value():
+    frame = grid_frame(starts=2, grid=(1, 2), second=("x", "y"))
+    fig = figures.tradeoff_figure(frame, "cart_event_triggered", ["g", "h"], ("x_rms",
+                                  "min_state_margin"), ["m", "m/s"])  # fmt: skip
+    fig.canvas.draw()
+    title = fig._suptitle.get_window_extent(fig.canvas.get_renderer())
+    box = fig.bbox
+    assert box.x0 <= title.x0 and title.x1 <= box.x1 and box.y0 <= title.y0 and title.y1 <= box.y1
+    assert "colour by g, marker by h" in fig._suptitle.get_text().replace("\n", " ")
+    texts = [t.get_text() for t in fig.legends[0].get_texts()]
+    for value in ("g = 1", "g = 2", "h = x", "h = y"):
+        assert texts.count(value) == 1
+    labels = sorted(a.get_text() for a in fig.axes[0].texts)
+    assert labels == ["1, x", "1, y", "2, x", "2, y"]  # one median label per grid point

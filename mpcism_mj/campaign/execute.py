@@ -347,7 +347,7 @@ def _report(
     frame = report.table(p.out, range(p.spec.total), varied)
     keys = ("command", "argv", "spec", "seed_rule", "backend", "started", "provenance")
     report.write_table(frame, p.out, {key: meta[key] for key in keys})
-    drawn = figures.histograms(frame, p.out, p.name, p.units)
+    drawn = figures.histograms(frame, p.out, p.name, p.units, grid_keys)
     if grid_keys:
         pair = p.tradeoff or figures.tradeoff_metrics(frame)
         if pair is not None and all(c in frame for c in pair):

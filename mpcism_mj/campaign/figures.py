@@ -9,6 +9,7 @@ Each figure is written atomically, as every campaign file.
 from __future__ import annotations
 
 import io
+import textwrap
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -46,11 +47,11 @@ def labels(state_units: list[str]) -> dict[str, str]:
     }
 
 
-def _figure(width: float = 6.0, height: float = 3.6) -> Any:
+def _figure(width: float = 6.0, height: float = 3.6, layout: str | None = None) -> Any:
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
-    fig = Figure(figsize=(width, height), dpi=120)
+    fig = Figure(figsize=(width, height), dpi=120, layout=layout)
     FigureCanvasAgg(fig)
     return fig
 
@@ -113,46 +114,101 @@ class AxisRange:
         return "; ".join(parts)
 
 
-def histograms(frame: Any, folder: Path, name: str, state_units: list[str]) -> list[str]:
-    """histograms.png: one panel per headline metric present (``HISTOGRAMS``), runs per bin.
+def _grid_points(
+    frame: Any, grid_keys: list[str] | tuple[str, ...], short: bool = False
+) -> list[tuple[str, Any]]:
+    """(label, rows mask) of each grid point in plan order ('key = v, ...', or 'v, ...' when
+    ``short``); one unlabelled group without a grid."""
+    if not grid_keys:
+        return [("", np.ones(len(frame), dtype=bool))]
+    groups = frame.groupby(list(grid_keys), sort=False, dropna=False).indices
+    out = []
+    for point, rows in groups.items():
+        point = point if isinstance(point, tuple) else (point,)
+        mask = np.zeros(len(frame), dtype=bool)
+        mask[rows] = True
+        parts = [str(v) if short else f"{k} = {v}" for k, v in zip(grid_keys, point, strict=True)]
+        out.append((", ".join(parts), mask))
+    return out
 
-    Any values are drawn, a diverged run's too (a margin of -1e17 beside margins of 0.5):
-    each axis shows the bulk of its values (``AxisRange``), the others in its edge bins and
-    said in a note on the panel; non-finite values are left out, also with a note.
+
+LINESTYLES = ("-", "--", ":", "-.")  # outlines that coincide stay visible
+
+
+def histogram_figure(
+    frame: Any, name: str, state_units: list[str], grid_keys: list[str] | tuple[str, ...] = ()
+) -> Any:
+    """The histograms' Figure: one panel per headline metric present (``HISTOGRAMS``).
+
+    Without a grid, one filled histogram of the runs. With ``grid_keys``, one outline per
+    grid point (colour and line style, a legend), each counting that point's runs: the N
+    starts, each once, since every grid point runs the same N starts (common random
+    numbers); the title says so. None when no headline metric has a finite value.
     """
     text = labels(state_units)
+    points = _grid_points(frame, grid_keys)
     panels = []
     for column in HISTOGRAMS:
         if column in frame:
             values = frame[column].to_numpy(dtype=float)
             axis = AxisRange.of(values)
             if axis is not None:
-                panels.append((column, axis, axis.clip(values)))
+                panels.append((column, axis, values))
     if not panels:
-        return []
+        return None
     rows = (len(panels) + 1) // 2
-    height = 0.4 + 2.6 * rows
-    fig = _figure(9.0, height)
+    fig = _figure(9.0, 0.9 + 2.6 * rows, layout="constrained")
+    import matplotlib
+
+    cmap = matplotlib.colormaps["viridis"]
     for j, (column, axis, values) in enumerate(panels):
         ax = fig.add_subplot(rows, 2, j + 1)
-        bins = min(50, max(5, int(np.sqrt(values.size)) * 2))
+        size = max(int(mask.sum()) for _, mask in points)
+        bins = min(50, max(5, int(np.sqrt(size)) * 2))
         edges = np.linspace(axis.lo, axis.hi, bins + 1)
-        ax.hist(values, bins=edges, color="tab:blue", edgecolor="white", linewidth=0.5)
+        for g, (label, mask) in enumerate(points):
+            counts, _ = np.histogram(axis.clip(values[mask]), bins=edges)
+            if not grid_keys:
+                ax.stairs(counts, edges, fill=True, color="tab:blue", edgecolor="white")
+                continue
+            colour = cmap(g / max(1, len(points) - 1))
+            style = LINESTYLES[g % len(LINESTYLES)]
+            width = 2.4 - 1.4 * g / max(1, len(points) - 1)
+            ax.stairs(counts, edges, color=colour, linestyle=style, linewidth=width, label=label)
         ax.set_xlabel(text.get(column, column), fontsize=8)
-        ax.set_ylabel("runs", fontsize=8)
+        ax.set_ylabel("runs" if not grid_keys else "starts", fontsize=8)
         ax.tick_params(labelsize=7)
         ax.yaxis.get_major_locator().set_params(integer=True)
         if axis.note:
             ax.text(0.98, 0.96, axis.note, transform=ax.transAxes, **NOTE, ha="right", va="top")
-    fig.suptitle(f"{name}: {len(frame)} runs", fontsize=10)
-    fig.subplots_adjust(
-        left=0.08,
-        right=0.98,
-        bottom=0.5 / height + 0.06,
-        top=1 - 0.45 / height,
-        hspace=0.45,
-        wspace=0.22,
-    )
+        if grid_keys and j == 0:
+            ax.legend(fontsize=6, title="grid point", title_fontsize=6, loc="upper left")
+    if grid_keys:
+        starts = max(int(mask.sum()) for _, mask in points)
+        title = (
+            f"{name}: {len(frame)} runs = {starts} starts x {len(points)} grid points; one "
+            f"outline per grid point, each counting its {starts} starts once"
+        )
+    else:
+        title = f"{name}: {len(frame)} runs"
+    fig.suptitle(textwrap.fill(title, 110), fontsize=9)
+    return fig
+
+
+def histograms(
+    frame: Any,
+    folder: Path,
+    name: str,
+    state_units: list[str],
+    grid_keys: list[str] | tuple[str, ...] = (),
+) -> list[str]:
+    """histograms.png (``histogram_figure``). Any values are drawn, a diverged run's too (a
+    margin of -1e17 beside margins of 0.5): each axis shows the bulk of its values
+    (``AxisRange``), the others in its edge bins and said in a note on the panel; non-finite
+    values are left out, also with a note."""
+    fig = histogram_figure(frame, name, state_units, grid_keys)
+    if fig is None:
+        return []
     _save(fig, folder / "histograms.png")
     return ["histograms.png"]
 
@@ -170,6 +226,98 @@ def tradeoff_metrics(frame: Any) -> tuple[str, str] | None:
     return None
 
 
+MARKERS = ("o", "s", "^", "v", "P", "X", "*", "h")  # one per value of the second grid key
+
+
+def _stacked(
+    placed: list[tuple[float, float]], x: float, y: float, span: tuple[float, float]
+) -> int:
+    """How many medians already sit within 3 % of the axes' spans of (x, y)."""
+    return sum(abs(x - a) <= 0.03 * span[0] and abs(y - b) <= 0.03 * span[1] for a, b in placed)
+
+
+def tradeoff_figure(
+    frame: Any, name: str, grid_keys: list[str], pair: tuple[str, str], state_units: list[str]
+) -> Any:
+    """The trade-off Figure: metric y against metric x for every run, coloured by the first
+    grid key's value and, with a second grid key, marked by its value; each grid point's
+    median as a large marker with a black edge and a label naming the point, labels of
+    medians that coincide stacked apart, markers shrinking so that each stays visible. The
+    legend has one entry per value of each of the first two grid keys; the full title is
+    wrapped above the axes (a constrained layout)."""
+    import matplotlib
+    from matplotlib.lines import Line2D
+
+    fig = _figure(7.6, 4.8, layout="constrained")
+    ax = fig.add_subplot()
+    text = labels(state_units)
+    first = list(dict.fromkeys(frame[grid_keys[0]].tolist()))
+    second = list(dict.fromkeys(frame[grid_keys[1]].tolist())) if len(grid_keys) > 1 else []
+    cmap = matplotlib.colormaps["viridis"]
+
+    def colour(value: Any) -> Any:
+        return cmap(first.index(value) / max(1, len(first) - 1))
+
+    def marker(value: Any) -> str:
+        return MARKERS[second.index(value) % len(MARKERS)] if second else "o"
+
+    # a run is drawn where both its values are finite, each moved into its axis's range
+    x_all, y_all = (frame[c].to_numpy(dtype=float) for c in pair)
+    both = np.isfinite(x_all) & np.isfinite(y_all)
+    axes = [AxisRange.of(v[both]) for v in (x_all, y_all)]
+    points = _grid_points(frame, grid_keys, short=True)
+    placed: list[tuple[float, float]] = []
+    for label, mask in points:
+        member = mask & both
+        if axes[0] is None or axes[1] is None or not member.any():
+            continue
+        row = frame.iloc[int(np.flatnonzero(mask)[0])]
+        c, m = colour(row[grid_keys[0]]), marker(row[grid_keys[1]] if second else None)
+        x, y = axes[0].clip(x_all[member]), axes[1].clip(y_all[member])
+        ax.scatter(x, y, s=12, alpha=0.35, color=c, marker=m)
+        mx, my = float(np.median(x)), float(np.median(y))
+        span = (axes[0].hi - axes[0].lo, axes[1].hi - axes[1].lo)
+        rank = _stacked(placed, mx, my, span)
+        placed.append((mx, my))
+        size = 150 * 0.7**rank
+        ax.scatter([mx], [my], s=size, marker=m, color=c, edgecolor="black", linewidth=0.8)
+        ax.annotate(
+            label,
+            (mx, my),
+            xytext=(9, 6 + 9 * rank),
+            textcoords="offset points",
+            fontsize=6,
+            arrowprops={"arrowstyle": "-", "lw": 0.4, "color": "0.4"} if rank else None,
+        )
+    ax.set_xlabel(text.get(pair[0], pair[0]))
+    ax.set_ylabel(text.get(pair[1], pair[1]))
+    handles = [
+        Line2D([], [], ls="", marker="o", color=colour(v), label=f"{grid_keys[0]} = {v}")
+        for v in first
+    ]
+    handles += [
+        Line2D([], [], ls="", marker=marker(v), color="0.45", label=f"{grid_keys[1]} = {v}")
+        for v in second
+    ]
+    median = Line2D([], [], ls="", marker="D", color="white", markeredgecolor="black")
+    median.set_label("median of a grid point (labelled)")
+    handles.append(median)
+    if both.any():
+        fig.legend(handles=handles, loc="outside lower center", ncols=2, fontsize=7)
+    title = (
+        f"{name}: {pair[1]} against {pair[0]} per run, colour by {grid_keys[0]}"
+        f"{f', marker by {grid_keys[1]}' if second else ''}; the median of each grid point "
+        f"labelled with its values of {', '.join(grid_keys)}"
+    )
+    fig.suptitle(textwrap.fill(title, 90), fontsize=9)
+    notes = [f"{c}: {a.note}" for c, a in zip(pair, axes, strict=True) if a is not None and a.note]
+    if not both.all():
+        notes.append(f"{int((~both).sum())} runs without finite values of both not drawn")
+    if notes:
+        ax.text(0.01, 0.01, "; ".join(notes), transform=ax.transAxes, **NOTE, va="bottom")
+    return fig
+
+
 def tradeoff(
     frame: Any,
     folder: Path,
@@ -178,49 +326,8 @@ def tradeoff(
     pair: tuple[str, str],
     state_units: list[str],
 ) -> str:
-    """tradeoff.png: metric y against metric x, every run coloured by the first grid key's
-    value, the median of each grid point as a large marker."""
-    import matplotlib
-
-    fig = _figure(6.4, 4.4)
-    ax = fig.add_subplot()
-    key, text = grid_keys[0], labels(state_units)
-    values = list(dict.fromkeys(frame[key].tolist()))
-    cmap = matplotlib.colormaps["viridis"]
-    # a run is drawn where both its values are finite, each moved into its axis's range
-    x_all, y_all = (frame[c].to_numpy(dtype=float) for c in pair)
-    both = np.isfinite(x_all) & np.isfinite(y_all)
-    axes = [AxisRange.of(v[both]) for v in (x_all, y_all)]
-    for j, value in enumerate(values):
-        colour = cmap(j / max(1, len(values) - 1))
-        member = (frame[key] == value).to_numpy() & both
-        if axes[0] is None or axes[1] is None or not member.any():
-            continue
-        x, y = axes[0].clip(x_all[member]), axes[1].clip(y_all[member])
-        ax.scatter(x, y, s=10, alpha=0.35, color=colour)
-        ax.scatter(
-            [np.median(x)],
-            [np.median(y)],
-            s=70,
-            marker="D",
-            color=colour,
-            edgecolor="black",
-            linewidth=0.6,
-            label=f"{key} = {value}",
-        )
-    ax.set_xlabel(text.get(pair[0], pair[0]))
-    ax.set_ylabel(text.get(pair[1], pair[1]))
-    others = f" (other grid keys: {', '.join(grid_keys[1:])})" if len(grid_keys) > 1 else ""
-    ax.set_title(f"{name}: {pair[1]} against {pair[0]} over {key}{others}", fontsize=10)
-    notes = [f"{c}: {a.note}" for c, a in zip(pair, axes, strict=True) if a is not None and a.note]
-    if not both.all():
-        notes.append(f"{int((~both).sum())} runs without finite values of both not drawn")
-    if notes:
-        ax.text(0.01, 0.01, "; ".join(notes), transform=ax.transAxes, **NOTE, va="bottom")
-    if both.any():
-        ax.legend(fontsize=8, title="median per value", title_fontsize=8)
-    fig.subplots_adjust(left=0.12, right=0.97, bottom=0.12, top=0.92)
-    _save(fig, folder / "tradeoff.png")
+    """tradeoff.png (``tradeoff_figure``)."""
+    _save(tradeoff_figure(frame, name, grid_keys, pair, state_units), folder / "tradeoff.png")
     return "tradeoff.png"
 
 
@@ -270,4 +377,13 @@ def margin_boundary(boundary: Boundary, folder: Path, name: str) -> Any:
     return fig
 
 
-__all__ = ["AxisRange", "histograms", "labels", "margin_boundary", "tradeoff", "tradeoff_metrics"]
+__all__ = [
+    "AxisRange",
+    "histogram_figure",
+    "histograms",
+    "labels",
+    "margin_boundary",
+    "tradeoff",
+    "tradeoff_figure",
+    "tradeoff_metrics",
+]
