@@ -17,6 +17,7 @@ from mpcism_mj.campaign import cli as campaign
 from mpcism_mj.campaign import figures, report
 from mpcism_mj.campaign import summary_tables as tables
 from mpcism_mj.campaign.margin_report import unit as margin_unit
+from mpcism_mj.campaign.plan import Base, Spec, make_plan
 from mpcism_mj.running import metric_units
 
 CART = tables.Units(["m", "m/s"], ["N"])
@@ -202,3 +203,72 @@ def test_the_trade_off_with_two_grid_keys_fits_its_title_and_names_every_value()
         assert texts.count(value) == 1
     labels = sorted(a.get_text() for a in fig.axes[0].texts)
     assert labels == ["1, x", "1, y", "2, x", "2, y"]  # one median label per grid point
+
+
+# -- --design lhs / sobol ------------------------------------------------------------------------
+
+BOX = ["sim.x0[0]=uniform(-2.4,-2.0)", "sim.x0[1]=uniform(1.5,1.9)"]
+BOX_KEYS = ["sim.x0[0]", "sim.x0[1]"]
+
+
+@pytest.mark.parametrize("design", ["lhs", "sobol"])
+def test_a_design_puts_each_keys_values_one_per_stratum_and_is_deterministic(design):
+    spec = Spec.make("cart_ism_mpc", 8, seed=5, vary=BOX, design=design)
+    base = Base(spec)
+    plan = make_plan(spec, base)
+    for key, (a, b) in (("sim.x0[0]", (-2.4, -2.0)), ("sim.x0[1]", (1.5, 1.9))):
+        values = np.array([run.values[key] for run in plan])
+        strata = np.floor((values - a) / (b - a) * 8).astype(int)
+        assert sorted(strata) == list(range(8))  # one value in each eighth of [a, b)
+    again = make_plan(Spec.make("cart_ism_mpc", 8, seed=5, vary=BOX, design=design), base)
+    assert [r.to_dict() for r in again] == [r.to_dict() for r in plan]
+    other = make_plan(Spec.make("cart_ism_mpc", 8, seed=6, vary=BOX, design=design), base)
+    assert [r.values for r in other] != [r.values for r in plan]
+    children = np.random.SeedSequence(5).spawn(8)  # sim.seed keeps the seed rule
+    assert [r.seed for r in plan] == [int(c.generate_state(1)[0]) for c in children]
+    assert spec.to_dict()["design"] == design
+
+
+def test_random_sampling_is_not_stratified_so_the_test_above_can_fail():
+    plan = make_plan(Spec.make("cart_ism_mpc", 8, seed=5, vary=BOX), Base(Spec.make(
+        "cart_ism_mpc", 8, seed=5, vary=BOX)))  # fmt: skip
+    values = np.array([run.values["sim.x0[0]"] for run in plan])
+    assert sorted(np.floor((values + 2.4) / 0.4 * 8).astype(int)) != list(range(8))
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--design", "lhs", "--vary", "sim.x0[0]=normal(-2,0.1)"], "is normal; a design"),
+        (["--design", "lhs", "--search", "min:x_rms", "--vary", f"{BOX[0]}"], "--search makes"),
+        (["--design", "sobol", "--runs", "6", "--vary", BOX[0]], "--runs 6 is not a power of 2"),
+        (["--design", "grid", "--vary", BOX[0]], "expected one of lhs, sobol"),
+        (["--design", "lhs"], "needs --vary KEY=uniform(a,b)"),
+        (["--design", "lhs", "--margin", "plant.payload_mass"], "--design (a margin search"),
+    ],
+)
+def test_a_design_that_cannot_be_made_is_one_line_and_exit_2(tmp_path, capsys, args, message):
+    runs = [] if "--runs" in args else ["--runs", "4"]
+    out = tmp_path / "c"
+    assert campaign.main(parse(["cart_ism_mpc", *runs, *args, "--out", str(out)])) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and err[0].startswith("mpcism-mj: error: --") and message in err[0]
+    assert not out.exists()
+
+
+@pytest.mark.slow  # two short campaigns, about 5 s
+def test_a_design_campaign_resumes_onto_the_same_runs(tmp_path, capsys):
+    out = tmp_path / "lhs"
+    argv = ["cart_ism_mpc", "--runs", "4", "--set", "sim.duration=0.3", "--design", "lhs"]
+    argv += ["--vary", BOX[0], "--vary", BOX[1], "--workers", "2", "--quiet", "--out", str(out)]
+    assert campaign.main(parse(argv)) == 0
+    first = pd.read_parquet(out / "runs.parquet")
+    (out / "runs" / "2.json").unlink()
+    capsys.readouterr()
+    assert campaign.main(parse([*argv, "--resume"])) == 0
+    assert "4 runs (1 run now)" in capsys.readouterr().out
+    again = pd.read_parquet(out / "runs.parquet")
+    pd.testing.assert_frame_equal(
+        again[["run", "seed", *BOX_KEYS]], first[["run", "seed", *BOX_KEYS]]
+    )
+    assert "--design lhs" in json.loads((out / "campaign.json").read_text())["command"]

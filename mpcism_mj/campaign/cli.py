@@ -52,6 +52,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
         "KEY may be a list element, sim.x0[0]",
     )
     p.add_argument(
+        "--design",
+        metavar="lhs|sobol",
+        help="the uniform --vary keys together from a Latin hypercube or a scrambled Sobol' "
+        "design of N points (sobol: N a power of 2), seeded from --seed",
+    )
+    p.add_argument(
         "--grid",
         action="append",
         default=[],
@@ -146,6 +152,7 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
 NOT_WITH_MARGIN = {
     "grid": "--grid (the margin's second key is --over KEY2=a:b:n)",
     "search": "--search",
+    "design": "--design (a margin search runs the plan's --vary draws)",
     "resume": "--resume (a margin folder appears only when complete)",
     "tradeoff": "--tradeoff",
     "fail_on_violation": "--fail-on-violation (a margin search looks for failures)",

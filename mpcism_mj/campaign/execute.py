@@ -38,6 +38,10 @@ SEED_RULE = (
     "int(children[i].generate_state(1)[0]), varied values drawn from "
     "numpy.random.default_rng(children[i]) in --vary order; the same at every grid point"
 )
+DESIGN_RULE = (
+    "; with --design {design}: the --vary values instead from scipy.stats.qmc.{method} seeded "
+    "with numpy.random.default_rng(numpy.random.SeedSequence([S, 3])), a + z (b - a) per key"
+)
 POLL_S = 0.2  # how often the waiting loop looks at the stop flag [s]
 
 
@@ -227,7 +231,7 @@ def _run(ctx: Context) -> int:
         "command": p.command,
         "argv": list(sys.argv),
         "spec": p.spec.to_dict(),
-        "seed_rule": SEED_RULE,
+        "seed_rule": SEED_RULE + _design_rule(p.spec.design),
         "base_config": p.base.resolved,
         "plan": [r.to_dict() for r in p.plan] if p.plan is not None else None,
         "search": None,
@@ -305,6 +309,13 @@ def _run(ctx: Context) -> int:
             f"continue with: {p.resume_command}"
         ) from None
     return _verdict(ctx, frame, commands, ran)
+
+
+def _design_rule(design: str | None) -> str:
+    if design is None:
+        return ""
+    method = {"lhs": "LatinHypercube", "sobol": "Sobol (scrambled, random_base2)"}[design]
+    return DESIGN_RULE.format(design=design, method=method)
 
 
 def _interrupted(p: Prepared, meta: dict[str, Any], signum: int, reporting: bool) -> int:

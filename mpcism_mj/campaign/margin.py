@@ -93,6 +93,7 @@ class Options:
             grid=[],
             overrides=list(self.sets),
             search=None,
+            design=None,
             tradeoff=None,
             resume=False,
             out=out,

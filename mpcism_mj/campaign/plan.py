@@ -7,7 +7,9 @@ the order of the command line. So run i's values depend on (S, i, the --vary lis
 campaign of 2N runs starts with the N runs of the campaign of N.
 
 ``--grid KEY=V1,V2,...``: the full factorial of the grid values (first grid argument
-slowest) crossed with the N runs; run index = g N + i for grid point g. **Decision:** the N
+slowest) crossed with the N runs; run index = g N + i for grid point g. ``--design lhs`` /
+``sobol``: the --vary values of the N runs from one space-filling design (``designs``),
+sim.seed by the seed rule still. **Decision:** the N
 seeds and drawn values are the same at every grid point (common random numbers), so the
 difference between two grid points is the grid value's, not the sample's.
 
@@ -36,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj import config as config_mod
+from mpcism_mj.campaign import designs
 from mpcism_mj.campaign.arguments import Dist, GridAxis, Key, toml_value
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.resources import controller_path, model_path, shipped_names
@@ -92,6 +95,7 @@ class Spec:
     grid: tuple[str, ...] = ()
     sets: tuple[str, ...] = ()
     search: str | None = None
+    design: str | None = None  # "lhs" | "sobol": the --vary keys from one design (designs)
     dists: tuple[Dist, ...] = field(default=(), compare=False, repr=False)
     axes: tuple[GridAxis, ...] = field(default=(), compare=False, repr=False)
 
@@ -105,6 +109,7 @@ class Spec:
         grid: list[str] | tuple[str, ...] = (),
         sets: list[str] | tuple[str, ...] = (),
         search: str | None = None,
+        design: str | None = None,
     ) -> Spec:
         """Parse and cross-check the arguments (one-line ``ConfigError`` naming the argument)."""
         if runs < 1:
@@ -135,6 +140,8 @@ class Spec:
                 raise ConfigError("--search needs --vary ranges to search in")
             if axes:
                 raise ConfigError("--search cannot be combined with --grid")
+        if design is not None:
+            designs.check(design, dists, runs, search)
         return cls(
             config=config_name(config),
             runs=runs,
@@ -143,6 +150,7 @@ class Spec:
             grid=tuple(grid),
             sets=tuple(sets),
             search=search,
+            design=design,
             dists=dists,
             axes=axes,
         )
@@ -172,6 +180,7 @@ class Spec:
             "grid": list(self.grid),
             "set": list(self.sets),
             "search": self.search,
+            "design": self.design,
         }
 
 
@@ -271,7 +280,11 @@ def _set_element(target: list, key: Key, value: Any, arg: str) -> None:
 def make_plan(spec: Spec, base: Base) -> list[PlannedRun]:
     """Every run of a sampling campaign, in index order (seed rule in the module docstring)."""
     arg_of = {d.key.text: d.arg for d in spec.dists} | {a.key.text: a.arg for a in spec.axes}
-    draws = [(seed, [d.draw(rng) for d in spec.dists]) for seed, rng in seeds(spec)]
+    if spec.design is None:
+        draws = [(seed, [d.draw(rng) for d in spec.dists]) for seed, rng in seeds(spec)]
+    else:  # sim.seed by the seed rule, the values from the design (``designs``)
+        points = designs.values(spec.design, spec.dists, spec.seed, spec.runs)
+        draws = [(seed, point) for (seed, _), point in zip(seeds(spec), points, strict=True)]
     plan = []
     for g, point in enumerate(spec.grid_points):
         for i, (seed, drawn) in enumerate(draws):
@@ -344,6 +357,8 @@ def canonical_command(spec: Spec) -> str:
             words += [flag, item]
     if spec.search:
         words += ["--search", spec.search]
+    if spec.design:
+        words += ["--design", spec.design]
     return shlex.join(words)
 
 

@@ -97,6 +97,7 @@ def prepare(args: argparse.Namespace) -> Prepared:
         grid=args.grid,
         sets=args.overrides,
         search=args.search,
+        design=args.design,
     )
     objective = Objective.parse(spec.search) if spec.search else None
     _need("pandas", "pyarrow", *(["cma"] if objective else []))
