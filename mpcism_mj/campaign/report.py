@@ -19,10 +19,13 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj._json import json_safe
+from mpcism_mj.campaign import summary_tables as tables
+from mpcism_mj.campaign.summary_tables import Units
+from mpcism_mj.campaign.summary_tables import fmt as _fmt
+from mpcism_mj.campaign.summary_tables import md_table as _md_table
 from mpcism_mj.campaign.worker import write_atomic
 
 TIMING = ("wall_s", "run_wall_s", "rtf")  # and every mpc_solve_us.* column
-PERCENTILES = (0, 50, 90, 99, 100)
 ALARMS = ("residual_steps_above", "mpc_residual_periods_above")
 MAX_LISTED = 20
 
@@ -58,9 +61,36 @@ def table(folder: Path, indices: Iterable[int], varied: list[str]) -> Any:
     return frame.sort_values("run", kind="stable").reset_index(drop=True)
 
 
-def write_table(frame: Any, folder: Path) -> None:
-    """runs.parquet and runs.csv, each written whole or not at all (``write_atomic``)."""
-    write_atomic(folder / "runs.parquet", frame.to_parquet(index=False))
+PARQUET_KEY = b"mpcism_mj"  # the parquet schema's metadata key of the campaign's provenance
+
+
+def parquet_bytes(frame: Any, metadata: dict[str, Any] | None = None) -> bytes:
+    """``frame`` as parquet, ``metadata`` as JSON under ``PARQUET_KEY`` in its schema's
+    metadata beside pandas' own (``pandas.read_parquet`` reads it as before)."""
+    import pyarrow as pa
+    import pyarrow.parquet as pq
+
+    arrow = pa.Table.from_pandas(frame, preserve_index=False)
+    if metadata is not None:
+        text = json.dumps(json_safe(metadata), sort_keys=True).encode()
+        arrow = arrow.replace_schema_metadata({**(arrow.schema.metadata or {}), PARQUET_KEY: text})
+    buffer = pa.BufferOutputStream()
+    pq.write_table(arrow, buffer)
+    return buffer.getvalue().to_pybytes()
+
+
+def parquet_metadata(path: Path) -> dict[str, Any] | None:
+    """The campaign's provenance stored in ``path``'s schema (``parquet_bytes``), or None."""
+    import pyarrow.parquet as pq
+
+    stored = (pq.read_schema(path).metadata or {}).get(PARQUET_KEY)
+    return None if stored is None else json.loads(stored)
+
+
+def write_table(frame: Any, folder: Path, metadata: dict[str, Any] | None = None) -> None:
+    """runs.parquet (with ``metadata``, the campaign's provenance, in its schema) and
+    runs.csv, each written whole or not at all (``write_atomic``)."""
+    write_atomic(folder / "runs.parquet", parquet_bytes(frame, metadata))
     write_atomic(folder / "runs.csv", frame.to_csv(index=False))
 
 
@@ -159,35 +189,6 @@ def _positive(frame: Any, column: str) -> int:
 # -- summary.md -----------------------------------------------------------------------------
 
 
-def _fmt(value: Any) -> str:
-    if value is None or _isnan(value):
-        return "-"
-    if isinstance(value, float | np.floating):
-        return f"{value:.6g}"
-    return str(value)
-
-
-def percentile_rows(frame: Any, columns: list[str]) -> list[list[str]]:
-    """summary.md's rows: per column, the ``PERCENTILES`` of its finite values and their n."""
-    rows = []
-    for column in columns:
-        values = frame[column].to_numpy(dtype=float)
-        values = values[np.isfinite(values)]
-        if values.size == 0:
-            rows.append([column, *["-"] * len(PERCENTILES), "0"])
-            continue
-        with np.errstate(over="ignore", invalid="ignore"):  # between -1e308 and 1e308: inf
-            ps = np.percentile(values, PERCENTILES)
-        rows.append([column, *(_fmt(float(p)) for p in ps), str(values.size)])
-    return rows
-
-
-def _md_table(header: list[str], rows: list[list[str]]) -> list[str]:
-    lines = ["| " + " | ".join(header) + " |", "|" + " --- |" * len(header)]
-    lines += ["| " + " | ".join(r) + " |" for r in rows]
-    return lines
-
-
 def worst(frame: Any, column: str, largest: bool, k: int = 5) -> Any:
     """The ``k`` rows of ``frame`` with the largest (or smallest) finite ``column``."""
     if column not in frame:
@@ -268,8 +269,12 @@ def summary(
     grid_keys: list[str],
     figures: list[str],
     search_log: list[dict[str, Any]] | None,
+    units: Units | None = None,
 ) -> str:
-    """summary.md: counts, violations, percentiles, worst runs with their commands."""
+    """summary.md: counts, violations, the design and the outcomes with their units
+    (``units``: the plant's; None: every unit '-'), the worst distinct configurations with
+    their commands (``summary_tables``)."""
+    units = units or Units()
     c = counts(frame)
     lines = [f"# Campaign {title}", "", "```", command, "```", ""]
     statuses = frame["status"].astype(str).map(lambda s: "error" if s.startswith("error") else s)
@@ -291,21 +296,31 @@ def summary(
         head = "Runs that violated a true constraint outside the assumption (expected, measured"
         lines += ["", f"{head}; `--fail-on-violation` does not fail on them):", ""]
         lines += _listed(expected, commands)
-    lines += ["", "## Percentiles of the scalar metrics", ""]
-    header = ["metric", *(f"p{p}" for p in PERCENTILES), "n"]
-    lines += _md_table(header, percentile_rows(frame, metric_columns(frame, varied)))
+    design, outcomes = tables.split(frame, metric_columns(frame, varied))
+    lines += ["", *tables.design_section(frame, design, units)]
+    lines += ["", *tables.outcomes_section(frame, outcomes, units)]
     worst_by = [("min_state_margin", False)]
     if objective is not None and objective not in worst_by:
         worst_by.append(objective)
     for column, largest in worst_by:
-        rows = worst(frame, column, largest)
+        rows = tables.worst_distinct(frame, column, largest, varied, grid_keys)
         if not len(rows):
             continue
         word = "largest" if largest else "smallest"
         lines += ["", f"## The 5 worst runs by {column} ({word} first)", ""]
+        if grid_keys:
+            keys = ", ".join(tables.configuration_keys(varied, grid_keys))
+            lines += [
+                f"Distinct configurations ({keys}): a start that runs at every grid point "
+                f"is listed once, at its worst grid point.",
+                "",
+            ]
         header = ["run", "seed", "status", *varied, column]
+        header += ["grid points"] if grid_keys else []
         table_rows = [[_fmt(r[h]) for h in header] for _, r in rows.iterrows()]
-        lines += _md_table(header, table_rows)
+        unit = units.of(column)
+        shown = [f"{h} [{unit}]" if h == column and unit != "-" else h for h in header]
+        lines += _md_table(shown, table_rows)
         lines += ["", "Commands that reproduce them:", "", "```"]
         lines += [commands[int(r["run"])] for _, r in rows.iterrows()]
         lines += ["```"]
@@ -329,7 +344,7 @@ def summary(
     if grid_keys:
         lines += ["", "## Grid points (medians)", ""]
         shown = [m for m in ("n_up", "x_rms", "min_state_margin") if m in frame]
-        header = [*grid_keys, "runs", "ok", *shown]
+        header = [*grid_keys, "runs", "ok", *(f"{m} [{units.of(m)}]" for m in shown)]
         rows = []
         for point, group in frame.groupby(grid_keys, sort=False, dropna=False):
             point = point if isinstance(point, tuple) else (point,)
@@ -344,9 +359,11 @@ def summary(
 
 
 __all__ = [
+    "Units",
     "counts",
     "is_timing",
     "json_safe",
+    "parquet_metadata",
     "reason",
     "summary",
     "table",
