@@ -243,13 +243,13 @@ class VideoConfig:
         ``kind``: 'mp4' (imageio-ffmpeg), 'filmstrip' (one PNG of frames side by side), 'none',
         or 'auto' (mp4 if imageio-ffmpeg is installed, else a filmstrip, for a run with an inner
         loop; none otherwise). ``fps`` frames per second of the replay, in (0, ``MAX_FPS``];
-    ``width``, ``height`` [px].
+    ``width``, ``height`` [px], 1280 x 720 by default.
     """
 
     kind: str = "auto"
     fps: float = 30.0
-    width: int = 480
-    height: int = 360
+    width: int = 1280
+    height: int = 720
 
     def __post_init__(self) -> None:
         one_of("video.kind", self.kind, VIDEO_KINDS)
