@@ -40,8 +40,8 @@ from mpcism_mj import config as config_mod
 from mpcism_mj.control.inner_loop import InverseDynamicsLoop
 from mpcism_mj.control.mpc import MPCDesign
 from mpcism_mj.resources import controller_path
+from mpcism_mj.running import compare_plots, provenance, results
 from mpcism_mj.running import metrics as metrics_mod
-from mpcism_mj.running import provenance, results
 from mpcism_mj.running.build import build
 from mpcism_mj.running.loop import Result, simulate
 from mpcism_mj.running.stack import Stack
@@ -229,88 +229,28 @@ def table(rows: list[Row]) -> str:
 
 
 def figure(rows: list[Row], path: Path) -> Path:
-    """Every state of every variant on shared axes, then each variant's applied inputs
-    (the manipulator: ``arm_figure``)."""
+    """comparison.png: every state of every variant above a grid of the applied inputs, a row
+    per variant (``running/compare_plots.py``; the manipulator: ``arm_figure``)."""
     if is_arm(rows):
         return arm_figure(rows, path)
-    from mpcism_mj.running.plots import plt  # the package's headless (Agg) pyplot
-
-    stack = rows[0].stack
-    info, n = stack.info, stack.info.n
-    panels = n + len(rows)
-    fig, axes = plt.subplots(
-        panels, 1, figsize=(8, 1.9 * panels), sharex=True, layout="constrained"
-    )
-    axes = np.atleast_1d(axes)
-    for row in rows:
-        t, x = row.result.trace["t"], row.result.trace["x"]
-        for j in range(n):
-            axes[j].plot(t, x[:, j], lw=1.0, label=row.label)
-    for j in range(n):
-        for bound in stack.x_bounds[j]:
-            axes[j].axhline(bound, color="r", lw=0.8, ls=":")
-        axes[j].set_ylabel(f"{info.state_names[j]} [{info.state_units[j]}]", fontsize=8)
-        axes[j].grid(alpha=0.3)
-    axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
-    u_lo, u_hi = stack.u_bounds[:, 0].min(), stack.u_bounds[:, 1].max()
-    for ax, row in zip(axes[n:], rows, strict=True):
-        tr = row.result.trace
-        for j in range(tr["u"].shape[1]):
-            name = info.input_names[j]
-            ax.plot(tr["t"], tr["u"][:, j], lw=0.5, label=f"u[{name}]")
-            ax.plot(tr["t"], tr["u_mpc"][:, j], lw=1.2, label=f"u_MPC[{name}]")
-        for bound in (u_lo, u_hi):
-            ax.axhline(bound, color="r", lw=0.8, ls=":")
-        ax.set_ylim(1.1 * u_lo, 1.1 * u_hi)
-        ax.set_ylabel(f"u [{info.input_units[0]}]", fontsize=8)
-        ax.set_title(row.label, fontsize=8, loc="left")
-        ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
-        ax.grid(alpha=0.3)
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle(f"{stack.config.name}: ISM variants, seed {stack.config.sim.seed}")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
-    return path
+    return _save(compare_plots.cart_comparison(rows), path)
 
 
 def arm_figure(rows: list[Row], path: Path) -> Path:
-    """The manipulator's comparison: per joint the tracking error q - q_ref of every variant,
-    then per joint the applied torque of every variant (its moving mean over
-    ``TORQUE_WINDOW_S``: the sign ISM's switching would cover the rest; the peaks are in the
-    table) with the limits."""
+    """The manipulator's comparison: per joint the tracking error |q - q_ref| of every
+    variant (log axis), above a grid of the joint torques (their moving mean over
+    ``TORQUE_WINDOW_S``), a row per variant and a column per joint, with the torque limits
+    (``running/compare_plots.py``)."""
+    return _save(compare_plots.arm_comparison(rows, TORQUE_WINDOW_S), path)
+
+
+def _save(fig: Any, path: Path) -> Path:
     from mpcism_mj.running.plots import plt  # the package's headless (Agg) pyplot
 
-    stack = rows[0].stack
-    info, nq = stack.info, stack.info.nq
-    fig, axes = plt.subplots(
-        2 * nq, 1, figsize=(8, 1.9 * 2 * nq), sharex=True, layout="constrained"
-    )
-    for row in rows:
-        tr = row.result.trace
-        t, x = tr["t"], tr["x"]
-        x_ref = tr.get("x_ref", np.zeros_like(x))
-        window = max(1, round(TORQUE_WINDOW_S / stack.schedule.dt))
-        kernel = np.ones(window) / window
-        for j in range(nq):
-            axes[j].plot(t, 1e3 * (x[:, j] - x_ref[:, j]), lw=0.9, label=row.label)
-            mean = np.convolve(tr["u"][:, j], kernel, mode="same")
-            axes[nq + j].plot(t, mean, lw=0.9, label=row.label)
-    for j in range(nq):
-        joint = info.state_names[j].split()[0]
-        axes[j].set_ylabel(f"{joint} error\n[mrad]", fontsize=8)
-        unit = info.input_units[j]
-        axes[nq + j].set_ylabel(
-            f"{joint} torque\n{TORQUE_WINDOW_S * 1e3:.0f} ms mean [{unit}]", fontsize=8
-        )
-        for bound in stack.u_bounds[j]:
-            axes[nq + j].axhline(bound, color="r", lw=0.8, ls=":")
-    for ax in axes:
-        ax.grid(alpha=0.3)
-    axes[0].legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize=7)
-    axes[-1].set_xlabel("t [s]")
-    fig.suptitle(f"{stack.config.name}: manipulator stacks, seed {stack.config.sim.seed}")
-    fig.savefig(path, dpi=110)
-    plt.close(fig)
+    try:
+        fig.savefig(path, dpi=compare_plots.DPI)
+    finally:
+        plt.close(fig)
     return path
 
 

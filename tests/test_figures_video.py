@@ -167,3 +167,139 @@ def test_the_reference_ghost_shows_where_the_arm_is_not(frames):
     arm = plain.max(axis=2) - plain.min(axis=2) > 60  # the links' saturated blue and orange
     assert np.count_nonzero(arm) > 2000
     assert np.mean(np.all(ghost[arm] == plain[arm], axis=1)) > 0.9
+
+
+# ---------------------------------------------------------------------------------------------
+# comparison figures, from fake rows (no simulation)
+
+ARM_INFO = SimpleNamespace(
+    nq=2,
+    state_names=("shoulder position", "elbow position", "shoulder velocity", "elbow velocity"),
+    state_units=("rad", "rad", "rad/s", "rad/s"),
+    input_names=("shoulder", "elbow"),
+    input_units=("N m", "N m"),
+)
+CART_INFO = SimpleNamespace(
+    state_names=("slide position", "slide velocity"),
+    state_units=("m", "m/s"),
+    input_names=("force",),
+    input_units=("N",),
+)
+ARM_LIMITS = np.array([[-80.0, 80.0], [-40.0, 40.0]])  # [N m] planar_arm.xml's ctrlrange
+VARIANTS = ("computed-torque PD", "ID + MPC/ISM", "ID + multirate MPC/ISM")
+
+
+def _rows(info, u_bounds, x_bounds, amplitude, samples=401):
+    """Fake compare rows: sine states and inputs of ``amplitude`` [input units]."""
+    t = np.arange(samples) * 1e-3
+    n, m = len(info.state_names), len(info.input_names)
+    rows = []
+    for k, label in enumerate(VARIANTS):
+        stack = SimpleNamespace(
+            info=info,
+            controller=None,
+            u_bounds=u_bounds,
+            x_bounds=x_bounds,
+            schedule=SimpleNamespace(dt=1e-3),
+            config=SimpleNamespace(name="arm_tracking", sim=SimpleNamespace(seed=0)),
+        )
+        wave = np.sin(2 * np.pi * t + k)[:, None]
+        trace = {
+            "t": t,
+            "x": wave * np.ones(n),
+            "x_ref": (1.0 + 1e-3 * (k + 1)) * wave * np.ones(n),
+            "u": amplitude * wave * np.ones(m),
+            "u_mpc": 0.9 * amplitude * wave * np.ones(m),
+        }
+        rows.append(SimpleNamespace(label=label, stack=stack, result=SimpleNamespace(trace=trace)))
+    return rows
+
+
+def _legend(fig):
+    return [text.get_text() for text in fig.legends[0].get_texts()]
+
+
+def _close(fig):
+    import matplotlib.pyplot as plt
+
+    plt.close(fig)
+
+
+def test_arm_comparison_is_a_panel_per_variant_and_joint_with_units():
+    from mpcism_mj.running.compare_plots import arm_comparison
+
+    rows = _rows(ARM_INFO, ARM_LIMITS, np.full((4, 2), [-3.0, 3.0]), amplitude=10.0)
+    fig = arm_comparison(rows, 0.02)
+    try:
+        upper, lower = fig.subfigs
+        nq = ARM_INFO.nq
+        assert len(upper.axes) == nq and len(lower.axes) == len(VARIANTS) * nq
+        grid = np.array(lower.axes).reshape(len(VARIANTS), nq)
+        for j in range(nq):
+            unit = ARM_INFO.input_units[j]
+            assert all(ax.get_ylabel() == f"torque [{unit}]" for ax in grid[:, j])
+            assert upper.axes[j].get_ylabel().endswith("error| [mrad]")
+            assert upper.axes[j].get_yscale() == "log"
+            # y fitted to the data (|u| <= 10 N m), shared down the column, not +-80
+            lo, hi = grid[0, j].get_ylim()
+            assert -12.0 < lo < -9.0 and 9.0 < hi < 12.0
+            assert all(ax.get_ylim() == (lo, hi) for ax in grid[:, j])
+        assert [ax.get_xlabel() for ax in grid[-1]] == ["t [s]"] * nq
+        assert all(ax.get_xlabel() == "t [s]" for ax in upper.axes)
+        # the limits are far off the fitted axis: named in the column titles, not drawn
+        assert "shoulder torque limit ±80 N m: off the axis" in grid[0, 0].get_title()
+        assert "elbow torque limit ±40 N m: off the axis" in grid[0, 1].get_title()
+        assert _legend(fig) == list(VARIANTS)
+        # each row names its variant
+        assert [ax.texts[0].get_text() for ax in grid[:, 0]] == list(VARIANTS)
+    finally:
+        _close(fig)
+
+
+def test_arm_comparison_draws_the_limits_in_range_and_names_them():
+    from mpcism_mj.running.compare_plots import arm_comparison
+
+    rows = _rows(ARM_INFO, ARM_LIMITS, np.full((4, 2), [-3.0, 3.0]), amplitude=70.0)
+    fig = arm_comparison(rows, 0.02)
+    try:
+        legend = _legend(fig)
+        assert "shoulder torque limit ±80 N m" in legend  # 70 N m: +-80 within reach
+        assert "elbow torque limit ±40 N m" in legend  # 70 N m beyond +-40
+        grid = np.array(fig.subfigs[1].axes).reshape(len(VARIANTS), 2)
+        for ax, limit in ((grid[1, 0], 80.0), (grid[1, 1], 40.0)):
+            levels = sorted({line.get_ydata()[0] for line in ax.get_lines()[1:]})
+            assert levels == [-limit, limit]
+            lo, hi = ax.get_ylim()
+            assert lo < -limit and hi > limit
+        assert "off the axis" not in grid[0, 0].get_title()
+    finally:
+        _close(fig)
+
+
+def test_cart_comparison_is_a_panel_per_variant_and_input(tmp_path):
+    from PIL import Image
+
+    from mpcism_mj import compare
+    from mpcism_mj.running.compare_plots import cart_comparison
+
+    rows = _rows(CART_INFO, np.array([[-2.0, 2.0]]), np.full((2, 2), [-1.2, 1.2]), 1.5)
+    fig = cart_comparison(rows)
+    try:
+        upper, lower = fig.subfigs
+        assert len(upper.axes) == 2 and len(lower.axes) == len(VARIANTS) * 1
+        assert [ax.get_ylabel() for ax in upper.axes] == [
+            "slide position [m]",
+            "slide velocity [m/s]",
+        ]
+        assert all(ax.get_ylabel() == "force [N]" for ax in lower.axes)
+        legend = _legend(fig)
+        assert "force limit ±2 N" in legend
+        assert "slide position limit ±1.2 m" in legend
+        assert "applied $u$ (grey)" in legend and set(VARIANTS) <= set(legend)
+    finally:
+        _close(fig)
+    path = compare.figure(rows, tmp_path / "comparison.png")
+    assert path.name == "comparison.png"
+    with Image.open(path) as image:
+        assert image.format == "PNG"
+        assert np.allclose(image.info["dpi"], 110, atol=0.5)
