@@ -167,6 +167,9 @@ def _timed_stack(overrides: list[str]):
             mpc._warm = _CpuTimed(mpc._warm, cpu)
     else:
         mpc._evaluate = _CpuTimed(mpc._evaluate, cpu)
+        if mpc._fixed is not None:  # the periodic MPC's solves go through its fixed-T function
+            buffer, evaluate = mpc._fixed
+            mpc._fixed = (buffer, _CpuTimed(evaluate, cpu))
     return stack, cpu
 
 

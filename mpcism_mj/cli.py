@@ -28,12 +28,22 @@ from mpcism_mj.errors import ConfigError, OneLineParser
 
 
 @contextlib.contextmanager
-def _run_warnings() -> Iterator[None]:
-    """A run's own warnings (MPC fallbacks) as one ``warning: ...`` line each on stderr;
-    the previous warning settings come back afterwards."""
+def _run_warnings(said: list[str] | None = None, quiet: bool = False) -> Iterator[None]:
+    """A run's own warnings (the design's, MPC fallbacks) as one ``warning: ...`` line each
+    on stderr, each once, kept in ``said`` too; with ``quiet`` only kept (the run folder's
+    metrics.json holds them). The previous warning settings come back afterwards."""
+    kept = said if said is not None else []
+
+    def show(message: Warning | str, *_args: object, **_kw: object) -> None:
+        if str(message) in kept:  # once per command, whichever run of it said it
+            return
+        kept.append(str(message))
+        if not quiet:
+            print(f"warning: {message}", file=sys.stderr)
+
     with warnings.catch_warnings():
         warnings.simplefilter("once", RuntimeWarning)  # each message once per command
-        warnings.showwarning = lambda msg, *_args, **_kw: print(f"warning: {msg}", file=sys.stderr)
+        warnings.showwarning = show
         yield
 
 
@@ -45,7 +55,12 @@ def _add_common(
         "--set", dest="overrides", action="append", default=[], metavar="KEY=VALUE", help=set_help
     )
     if quiet:
-        parser.add_argument("--quiet", action="store_true", help="no progress bar")
+        parser.add_argument(
+            "--quiet",
+            action="store_true",
+            help="print nothing on success (no table, progress bar or warnings; the warnings "
+            "are kept in metrics.json)",
+        )
         parser.add_argument(
             "--progress",
             action="store_true",
@@ -180,12 +195,13 @@ def _reproduce(args: argparse.Namespace) -> int:
 
     out = args.out or results.default_folder(args.target)
     results.check_target(out)
-    with _run_warnings():
+    with _run_warnings(quiet=args.quiet):
         text = reproduce.table1(
             out, args.overrides, progress=_progress(args, True), with_sweeps=args.sweeps
         )
-    print(text, end="")
-    print(f"output folder: {out.resolve()}")
+    if not args.quiet:  # the table is table1.md in the output folder
+        print(text, end="")
+        print(f"output folder: {out.resolve()}")
     failed = reproduce.failed_rows(out)
     if failed:
         print(f"mpcism-mj: reproduce: runs not ok: {failed}", file=sys.stderr)
@@ -209,10 +225,12 @@ def _run(args: argparse.Namespace) -> int:
     cfg = config_mod.load(args.config, args.overrides)
     out = args.out or results.default_folder(cfg.name)
     results.check_target(out)
-    stack = build(cfg)
-    with _run_warnings():
+    said: list[str] = []
+    with _run_warnings(said, quiet=args.quiet):
+        stack = build(cfg)
         result = simulate(stack, progress=_progress(args, cfg.sim.progress))
     metrics = metrics_mod.compute(stack, result)
+    metrics["warnings"] = said  # what the command said (or, with --quiet, kept silent)
     folder = results.write(stack, result, metrics, out, figures, args.dpi)
     if not args.quiet:  # --quiet: nothing on stdout (the run folder has it all)
         print(f"{cfg.name}: {cfg.sim.duration:g} s simulated, scheme {cfg.scheme}")

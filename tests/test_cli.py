@@ -49,7 +49,11 @@ def test_quiet_prints_nothing_and_figures_take_the_formats_asked(tmp_path, capsy
     out = tmp_path / "run"
     argv = ["run", "cart_ism_mpc", "--out", str(out), "--quiet", "--set", "sim.duration=0.2"]
     assert main([*argv, "--figures", "pdf,svg"]) == 0
-    assert capsys.readouterr().out == ""
+    printed = capsys.readouterr()
+    assert printed.out == "" and printed.err == ""  # a run that succeeds says nothing at all
+    # ... and what it did not say is in the folder: the paper cart's deficit warning
+    said = json.loads((out / "metrics.json").read_text())["warnings"]
+    assert len(said) == 1 and "the ISM does not dominate" in said[0]
     figures = sorted(p.name for p in out.iterdir() if p.suffix in (".png", ".pdf", ".svg"))
     names = ("input", "sliding", "states", "updates")
     assert figures == sorted(f"{n}.{ext}" for n in names for ext in ("pdf", "svg"))
@@ -57,7 +61,8 @@ def test_quiet_prints_nothing_and_figures_take_the_formats_asked(tmp_path, capsy
     assert b"<svg" in (out / "states.svg").read_bytes()[:2000]
     bare = tmp_path / "bare"
     assert main([*argv[:3], str(bare), *argv[4:], "--figures", "none"]) == 0
-    assert {p.name for p in bare.iterdir()} == {"config.toml", "metrics.json", "trace.npz"}
+    data = {"config.toml", "metrics.json", "trace.npz", "trace.json", "trace.parquet"}
+    assert {p.name for p in bare.iterdir()} == data
     low, high = tmp_path / "low", tmp_path / "high"
     assert main([*argv[:3], str(low), *argv[4:], "--dpi", "40"]) == 0
     assert main([*argv[:3], str(high), *argv[4:], "--dpi", "200"]) == 0

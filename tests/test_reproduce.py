@@ -12,13 +12,14 @@ from mpcism_mj.reproduce import PAPER, min_x_rms
 def test_reproduce_table1_writes_both_runs_the_table_and_the_figures(tmp_path, capsys):
     out = tmp_path / "t1"
     assert main(["reproduce", "table1", "--out", str(out), "--quiet"]) == 0
-    printed = capsys.readouterr().out
+    said = capsys.readouterr()
+    assert said.out == "" and said.err == ""  # --quiet: nothing on success
+    printed = (out / "table1.md").read_text()
     assert "| on | 8 |" in printed and "| off | 51 | 51 |" in printed
     table = json.loads((out / "table1.json").read_text())
     assert table["paper"] == PAPER
     on, off = table["this"]["on"], table["this"]["off"]
     assert off["n_up"] == 51 and on["n_up"] < 51
-    assert (out / "table1.md").read_text() in printed
     for row in ("trigger_on", "trigger_off"):
         metrics = json.loads((out / row / "metrics.json").read_text())
         assert metrics["n_up"] == table["this"][row.split("_")[1]]["n_up"]
