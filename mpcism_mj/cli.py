@@ -238,6 +238,9 @@ def _run(args: argparse.Namespace) -> int:
         print(f"run folder: {folder}")
     status = metrics["status"]
     flags = metrics_mod.status_flags(status)
+    if args.quiet and status != "ok":  # not a success: what --quiet kept back is said now
+        for message in said:
+            print(f"warning: {message}", file=sys.stderr)
     if metrics_mod.ASSUMPTION_VIOLATED in flags:
         line = assumption.violated_line(metrics["assumption_report"])
         print(f"mpcism-mj: {line}", file=sys.stderr)
