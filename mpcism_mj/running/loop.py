@@ -144,12 +144,17 @@ def simulate(stack: Stack, progress: bool = False) -> Result:
         mujoco.set_mju_user_warning(previous)
 
 
-def _bad_state(stack: Stack, messages: list[str]) -> str | None:
-    """The reason if one of MuJoCo's bad-state warnings was raised, else None."""
-    counts = stack.plant.data.warning.number
+def bad_state(data: mujoco.MjData, messages: list[str]) -> str | None:
+    """The reason if one of MuJoCo's bad-state warnings was raised on ``data``, else None."""
+    counts = data.warning.number
     if any(counts[w] for w in BAD_STATE_WARNINGS):
         return messages[-1]
     return None
+
+
+def diverged(i: int, dt: float, reason: str) -> str:
+    """The status of a run whose physics step i (dt [s]) ended in MuJoCo's bad state."""
+    return f"diverged before t = {(i + 1) * dt:.4f} s: MuJoCo: {reason}"
 
 
 def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result:
@@ -202,9 +207,9 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
                 actuate(u)
                 if len(messages) > said:  # MuJoCo said something during this step
                     said = len(messages)
-                    reason = _bad_state(stack, messages)
+                    reason = bad_state(stack.plant.data, messages)
                     if reason is not None:
-                        status = f"diverged before t = {(i + 1) * sched.dt:.4f} s: MuJoCo: {reason}"
+                        status = diverged(i, sched.dt, reason)
                         samples = i + 1  # the state after this step is MuJoCo's reset: drop it
                         break
             if show and i % chunk == 0:
@@ -214,7 +219,27 @@ def _simulate(stack: Stack, progress: bool | str, messages: list[str]) -> Result
         bar.close()
     wall = time.perf_counter() - start
     ctrl.finish(samples)
-    if samples < rows:
+    return finished(stack, trace, Ending(status, samples, wall, messages))
+
+
+@dataclass(frozen=True)
+class Ending:
+    """How a run's loop ended: its status, the rows it simulated, the loop's wall time [s]
+    and MuJoCo's messages during it."""
+
+    status: str
+    samples: int
+    wall_s: float
+    messages: list[str]
+
+
+def finished(stack: Stack, trace: dict[str, np.ndarray], end: Ending) -> Result:
+    """The ``Result`` of a run whose loop ended as ``end`` says, its controller finished:
+    the trace cut to the simulated rows, with the applied input, w_m and x_ref (also the
+    batched loop's, ``running.batch``)."""
+    sched, plant, ctrl = stack.schedule, stack.plant, stack.controller
+    samples, status, wall, messages = end.samples, end.status, end.wall_s, end.messages
+    if samples < sched.n_steps + 1:
         trace = {k: v[:samples] for k, v in trace.items()}
     # The applied input: the command saturated at the true bounds, as MuJoCo's ctrlrange does
     # (delayed and lagged as the actuators did, with an actuation stage).

@@ -1,0 +1,181 @@
+"""Runs simulated as a batch (issue 19, docs/campaigns.md "Batched runs"): every batched run
+equals its single run bit for bit (trace, counters, status, signals, metrics; timing aside),
+for every shipped controller file (the unbatchable ones through the fallback), for the cart's
+ISM variants and disturbance kinds, with a run diverging inside the batch; the batch's ISM
+step against the scalar law on random states; the predicate."""
+
+from __future__ import annotations
+
+import json
+import warnings
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import mpcism_mj
+from mpcism_mj.campaign.report import is_timing
+from mpcism_mj.campaign.worker import flatten
+from mpcism_mj.control.base import SimpleController
+from mpcism_mj.plant.disturbances import Bounds, MatchedForce
+from mpcism_mj.running import metrics as metrics_mod
+from mpcism_mj.running.batch import batchable, simulate_batch
+from mpcism_mj.schemes.periodic_batch import PeriodicISMBatch
+
+SHIPPED = sorted(p.stem for p in (Path(__file__).parent.parent / "controllers").glob("*.toml"))
+FAST = {"cart_ism_mpc", "cart_tube_mpc"}  # the others build in 0.1-0.9 s each: CI (-m slow)
+CART_X0 = ["sim.x0=[-2.2,1.7]", "sim.x0=[-2.0,1.5]", "sim.x0=[-1.9,1.6]"]
+
+
+def stacks(name: str, runs: list[list[str]], **kw) -> list:
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return [mpcism_mj.build(mpcism_mj.load_config(name, ov), **kw) for ov in runs]
+
+
+def quiet(function, *args):
+    with warnings.catch_warnings():  # MPC fallbacks, the ISM's dominance note
+        warnings.simplefilter("ignore")
+        return function(*args)
+
+
+def timeless(metrics: dict) -> dict:
+    return {k: v for k, v in flatten(metrics).items() if not is_timing(k)}
+
+
+def assert_same_runs(name: str, runs: list[list[str]], **kw) -> list:
+    """Build the runs twice, simulate one set alone and one as a batch: identical results."""
+    single_stacks, batch_stacks = stacks(name, runs, **kw), stacks(name, runs, **kw)
+    supported = [batchable(s) for s in batch_stacks]
+    single = [quiet(mpcism_mj.simulate, s) for s in single_stacks]
+    batched = quiet(simulate_batch, batch_stacks)
+    for a, b, sa, sb in zip(single, batched, single_stacks, batch_stacks, strict=True):
+        assert list(a.trace) == list(b.trace)
+        for key in a.trace:
+            assert a.trace[key].dtype == b.trace[key].dtype, key
+            np.testing.assert_array_equal(a.trace[key], b.trace[key], err_msg=key, strict=True)
+        assert (a.status, a.samples, a.sim_s) == (b.status, b.samples, b.sim_s)
+        assert a.counters == b.counters and a.warnings == b.warnings
+        assert a.signals == b.signals and len(a.solve_us) == len(b.solve_us)
+        ma, mb = quiet(metrics_mod.compute, sa, a), quiet(metrics_mod.compute, sb, b)
+        assert json.dumps(timeless(ma)) == json.dumps(timeless(mb))  # NaN == NaN here
+    return supported
+
+
+@pytest.mark.parametrize(
+    "name", [n if n in FAST else pytest.param(n, marks=pytest.mark.slow) for n in SHIPPED]
+)
+def test_every_shipped_file_runs_the_same_batched_as_alone(name):
+    runs = [[f"sim.seed={seed}", "sim.duration=0.3"] for seed in (1, 2, 3)]
+    if name == "cart_ism_mpc":
+        runs = [[*ov, x0] for ov, x0 in zip(runs, CART_X0, strict=True)]
+    supported = assert_same_runs(name, runs)
+    assert all(supported) == (name == "cart_ism_mpc")  # the others: the fallback, guarded
+
+
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["ism.variant='boundary'"],
+        ["ism.variant='filtered'", "ism.realign=true"],
+        ["ism.realign=true"],
+        ["rates.ism_period=0.002"],
+        ["disturbance.kind='constant'", "disturbance.matched_amplitude=0.5"],
+        ["disturbance.kind='friction'", "disturbance.frictionloss=0.3"],
+        ["disturbance.kind='none'"],
+    ],
+)
+def test_cart_variants_and_disturbance_kinds_run_the_same_batched(overrides):
+    runs = [
+        [f"sim.seed={j}", "sim.duration=0.4", x0, *overrides] for j, x0 in enumerate(CART_X0[:2])
+    ]
+    assert all(assert_same_runs("cart_ism_mpc", runs))
+
+
+def test_a_batch_of_mixed_kinds_and_schemes_gives_each_its_own_run():
+    runs = [
+        ["sim.duration=0.5"],
+        ["sim.duration=0.5", "disturbance.kind='friction'", "disturbance.frictionloss=0.2"],
+        ["sim.duration=0.5", "disturbance.kind='aligned'"],  # not batchable: alone
+        ["sim.duration=0.4"],  # another schedule: its own batch
+    ]
+    assert assert_same_runs("cart_ism_mpc", runs) == [True, True, False, True]
+
+
+def test_a_diverging_run_leaves_the_batch_and_the_others_finish_identically():
+    far = "sim.allow_infeasible_x0=true"
+    runs = [
+        ["sim.duration=0.5", "sim.seed=1"],
+        ["sim.duration=0.5", "sim.x0=[9.9e9,1e9]", far],  # QPOS huge at step 285, mid-period
+        ["sim.duration=0.5", "sim.x0=[1e300,0.0]", far],  # at the first step
+        ["sim.duration=0.5", "sim.seed=2"],
+    ]
+    single = [quiet(mpcism_mj.simulate, s) for s in stacks("cart_ism_mpc", runs)]
+    assert [r.samples for r in single] == [1001, 286, 1, 1001]
+    assert single[1].status.startswith("diverged before t = 0.1430 s: MuJoCo: Nan, Inf or huge")
+    assert all(assert_same_runs("cart_ism_mpc", runs))
+
+
+def test_batch_ism_step_is_the_scalar_law_on_random_states():
+    """``PeriodicISMBatch.between`` against ``ContinuousISM.update_float`` run by run, over
+    many random states and held inputs, for every variant; and the check can fail: the
+    elementwise r0 x0 + r1 x1 the batch does not use differs from the law's gemv."""
+    rng = np.random.default_rng(19)
+    for variant in ("sign", "boundary", "filtered"):
+        built = stacks("cart_ism_mpc", [[f"ism.variant='{variant}'", "sim.duration=0.1"]] * 3)
+        ctrls = [s.controller for s in built]
+        x0 = np.array([-2.2, 1.7])
+        for c in ctrls:
+            c.reset(x0, {"t": np.zeros(3), "x": np.zeros((3, 2)), "u_cmd": np.zeros((3, 1))})
+        batch = PeriodicISMBatch(ctrls, rows=2)
+        batch.u_mpc[:] = rng.uniform(-1, 1, 3)
+        elementwise_differs = False
+        for _ in range(300):
+            x = rng.normal(size=(3, 2)) * rng.choice([1e-6, 1.0, 1e3], size=(3, 1))
+            u = batch.between(1, x)
+            for b, c in enumerate(ctrls):
+                u_ism = c.ism.update_float(x[b], float(batch.u_mpc[b]))
+                assert (u_ism, c.ism.last_sigma) == (batch.u_ism[b], batch.sigma[b])
+                assert c.ism._s_phi == batch.phi[b] and u[b] == batch.u_mpc[b] + u_ism
+                r, gemv = c.ism._rows, c.ism._rows.dot(x[b])
+                elementwise = r[:, 0] * x[b, 0] + r[:, 1] * x[b, 1]
+                elementwise_differs |= bool(np.any(elementwise != gemv))
+        assert elementwise_differs
+
+
+class Hold(SimpleController):
+    def law(self, t, x):
+        return np.zeros(1)
+
+
+class Push(MatchedForce):
+    def force(self, t, x):
+        return np.zeros(1)
+
+    def bounds(self):
+        return Bounds(np.zeros(1), np.zeros(1))
+
+
+def test_the_predicate_says_which_stacks_the_batch_runs():
+    def one(name, overrides=(), **kw):
+        return stacks(name, [["sim.duration=0.1", *overrides]], **kw)[0]
+
+    assert batchable(one("cart_ism_mpc"))
+    for kind in ("constant", "friction", "none"):
+        assert batchable(one("cart_ism_mpc", [f"disturbance.kind='{kind}'"]))
+    refused = [
+        one("cart_ism_mpc", ["ism.enabled=false"]),
+        one("cart_ism_mpc", ["disturbance.kind='aligned'"]),
+        one("cart_ism_mpc", ["sensing.noise=0.001"]),
+        one("cart_ism_mpc", ["actuation.lag=0.002"]),
+        one("cart_ism_mpc", extra_disturbances=[Push()]),
+        one("cart_ism_mpc", controller=Hold(1)),
+        one("cart_tube_mpc"),
+        one("cart_multirate"),
+        one("cart_event_triggered"),
+        one("two_carts_ism_mpc"),
+    ]
+    assert not any(batchable(s) for s in refused)
+    ran = one("cart_ism_mpc")
+    quiet(mpcism_mj.simulate, ran)
+    assert not batchable(ran)
