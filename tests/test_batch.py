@@ -2,7 +2,7 @@
 equals its single run bit for bit (trace, counters, status, signals, metrics; timing aside),
 for every shipped controller file (the unbatchable ones through the fallback), for the cart's
 ISM variants and disturbance kinds, with a run diverging inside the batch; the batch's ISM
-step against the scalar law on random states; the predicate."""
+step against the scalar law on random states; the predicate; ``campaign --batch``."""
 
 from __future__ import annotations
 
@@ -11,11 +11,13 @@ import warnings
 from pathlib import Path
 
 import numpy as np
+import pandas as pd
 import pytest
 
 import mpcism_mj
 from mpcism_mj.campaign.report import is_timing
-from mpcism_mj.campaign.worker import flatten
+from mpcism_mj.campaign.worker import flatten, run_batch, run_one
+from mpcism_mj.cli import main as cli
 from mpcism_mj.control.base import SimpleController
 from mpcism_mj.plant.disturbances import Bounds, MatchedForce
 from mpcism_mj.running import metrics as metrics_mod
@@ -179,3 +181,72 @@ def test_the_predicate_says_which_stacks_the_batch_runs():
     ran = one("cart_ism_mpc")
     quiet(mpcism_mj.simulate, ran)
     assert not batchable(ran)
+
+
+def test_run_batch_gives_the_rows_of_run_one(tmp_path):
+    runs = [
+        {"overrides": ["sim.duration=0.3", x0], "seed": 7 + j, "index": j, "values": {"k": j}}
+        for j, x0 in enumerate([*CART_X0, "sim.x0=[9.0,0.0]"])  # the last: a ConfigError
+    ]
+    batched = run_batch("cart_ism_mpc", runs, True, str(tmp_path / "b"))
+    alone = [
+        run_one(
+            "cart_ism_mpc",
+            r["overrides"],
+            r["seed"],
+            True,
+            str(tmp_path / "a"),
+            index=r["index"],
+            values=r["values"],
+        )
+        for r in runs
+    ]
+    assert batched[3]["status"].startswith("error: ConfigError: sim.x0[0] = 9 is outside")
+    for a, b in zip(alone, batched, strict=True):
+        assert list(a) == list(b)
+        assert {k: v for k, v in a.items() if not is_timing(k)} == {
+            k: v for k, v in b.items() if not is_timing(k)
+        }
+    with (
+        np.load(tmp_path / "a" / "traces" / "2.npz") as a,
+        np.load(tmp_path / "b" / "traces" / "2.npz") as b,
+    ):
+        assert a.files == b.files and all(np.array_equal(a[k], b[k]) for k in a.files)
+
+
+def table(folder: Path) -> pd.DataFrame:
+    frame = pd.read_parquet(folder / "runs.parquet")
+    return frame[[c for c in frame.columns if not is_timing(c)]]
+
+
+@pytest.mark.slow  # two 40-run campaigns and a resume: about 10 s
+def test_campaign_batch_gives_the_table_of_the_unbatched_campaign_and_resumes(tmp_path, capsys):
+    argv = ["campaign", "cart_ism_mpc", "--runs", "40", "--seed", "1", "--quiet",
+            "--set", "sim.duration=1.0", "--vary", "sim.x0[0]=uniform(-2.4,-2.0)"]  # fmt: skip
+    assert cli([*argv, "--out", str(tmp_path / "one")]) == 0
+    assert cli([*argv, "--batch", "10", "--out", str(tmp_path / "ten")]) == 0
+    pd.testing.assert_frame_equal(table(tmp_path / "one"), table(tmp_path / "ten"))
+    for j in (3, 17, 39):  # resume per run: each missing run once, in batches of 10
+        (tmp_path / "ten" / "runs" / f"{j}.json").unlink()
+    capsys.readouterr()
+    assert cli([*argv, "--batch", "10", "--out", str(tmp_path / "ten"), "--resume"]) == 0
+    assert "40 runs (3 run now)" in capsys.readouterr().out
+    pd.testing.assert_frame_equal(table(tmp_path / "one"), table(tmp_path / "ten"))
+
+
+@pytest.mark.parametrize("value", ["0", "-3", "2.5", "many"])
+def test_a_bad_batch_size_exits_2_with_one_line_and_writes_nothing(tmp_path, capsys, value):
+    out = tmp_path / "c"
+    argv = ["campaign", "cart_ism_mpc", "--runs", "2", "--batch", value, "--out", str(out)]
+    try:
+        status = cli(argv)
+    except SystemExit as exc:  # argparse's own: not an integer
+        status = exc.code
+    err = capsys.readouterr().err.strip().splitlines()
+    assert status == 2 and len(err) == 1 and not out.exists()
+    if value in ("0", "-3"):
+        assert (
+            err[0] == f"mpcism-mj: error: --batch must be >= 1 (runs per worker task), got {value}"
+        )
+    else:
+        assert err[0] == f"mpcism-mj: error: argument --batch: invalid int value: '{value}'"

@@ -106,6 +106,14 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     )
     p.add_argument("--keep-traces", action="store_true", help="write DIR/traces/<index>.npz")
     p.add_argument(
+        "--batch",
+        type=int,
+        default=1,
+        metavar="N",
+        help="runs per worker task, simulated together where the scheme allows it, with the "
+        "same rows (default 1: one run per task; docs/campaigns.md, Batched runs)",
+    )
+    p.add_argument(
         "--search",
         metavar="OBJECTIVE",
         help="min:<metric> or max:<metric>: CMA-ES over the --vary box for the "
@@ -201,6 +209,8 @@ def _margin(args: argparse.Namespace, stopper: Stopper) -> int:
     for name, flag in NOT_WITH_MARGIN.items():
         if getattr(args, name):
             raise ConfigError(f"--margin {args.margin}: {flag} does not apply to a margin search")
+    if args.batch != 1:
+        raise ConfigError(f"--margin {args.margin}: --batch does not apply to a margin search")
     started = time.perf_counter()
     options = margin.Options(
         config=args.config,

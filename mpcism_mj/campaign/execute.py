@@ -30,7 +30,7 @@ from mpcism_mj.campaign.plan import PlannedRun, Spec, reproduce_command
 from mpcism_mj.campaign.preflight import Prepared, prepare
 from mpcism_mj.campaign.search import search
 from mpcism_mj.campaign.stop import CampaignFailure, Interrupted, Stopper, signal_name
-from mpcism_mj.campaign.worker import PROVENANCE, one_line, run_one
+from mpcism_mj.campaign.worker import PROVENANCE, one_line, run_batch, run_one
 from mpcism_mj.running import provenance
 
 SEED_RULE = (
@@ -121,31 +121,24 @@ def execute(
     keep_traces: bool,
     stopper: Stopper,
     on_row: Callable[[PlannedRun, dict[str, Any]], None],
+    batch: int = 1,
 ) -> dict[int, dict[str, Any]]:
-    """Submit ``runs``, store each row as it arrives; ``Interrupted`` after a stop signal,
+    """Submit ``runs``, ``batch`` per task (``--batch``; 1: one ``run_one`` each, else
+    ``run_batch``), store each row as it arrives; ``Interrupted`` after a stop signal,
     ``CampaignFailure`` when a worker failed or the backend cannot run them any more."""
-    futures: dict[cf.Future, PlannedRun] = {}
-    for run in runs:
+    futures: dict[cf.Future, list[PlannedRun]] = {}
+    for start in range(0, len(runs), batch):
         if stopper.requested:
             break
-        future = backend.executor.submit(
-            run_one,
-            config,
-            list(run.overrides),
-            run.seed,
-            keep_traces,
-            str(out),
-            index=run.index,
-            values=run.values,
-        )
-        futures[future] = run
+        chunk = runs[start : start + batch]
+        futures[_submit(backend, chunk, config, out, keep_traces, batch > 1)] = chunk
     rows: dict[int, dict[str, Any]] = {}
     pending = set(futures)
     cancelled = False
     while pending:
         if stopper.requested and not cancelled:
             for future in pending:
-                future.cancel()  # a run already in a worker finishes and is kept
+                future.cancel()  # a batch already in a worker finishes and is kept
             cancelled = True
         if stopper.hard:
             backend.stop_now()
@@ -159,24 +152,47 @@ def execute(
                 raise CampaignFailure(reason)
         done, pending = cf.wait(pending, timeout=POLL_S, return_when=cf.FIRST_COMPLETED)
         for future in done:
-            run = futures[future]
+            chunk = futures[future]
+            what = f"run {chunk[0].index}" + (f" (of {len(chunk)} batched)" if batch > 1 else "")
             if future.cancelled():
                 if stopper.requested:
                     continue
                 backend.stop_now()
-                raise CampaignFailure(f"run {run.index} was cancelled by the cluster")
+                raise CampaignFailure(f"{what} was cancelled by the cluster")
             exc = future.exception()
             if exc is not None:
                 if stopper.requested:
                     continue
                 backend.stop_now()
-                raise CampaignFailure(f"run {run.index}: the worker failed ({one_line(exc)})")
-            row = _store(out, config, run, future.result())
-            rows[run.index] = row
-            on_row(run, row)
+                raise CampaignFailure(f"{what}: the worker failed ({one_line(exc)})")
+            got = future.result()
+            for run, row in zip(chunk, got if batch > 1 else [got], strict=True):
+                rows[run.index] = _store(out, config, run, row)
+                on_row(run, rows[run.index])
     if stopper.requested:
         raise Interrupted(stopper.signum or signal.SIGINT)
     return rows
+
+
+def _submit(
+    backend: backends.Backend,
+    chunk: list[PlannedRun],
+    config: str,
+    out: Path,
+    keep: bool,
+    batched: bool,
+) -> cf.Future:
+    """One task: ``run_one`` (its row) for an unbatched campaign's run, else ``run_batch``
+    (a list of rows, also for a last chunk of one run)."""
+    if not batched:
+        (run,) = chunk
+        args = (config, list(run.overrides), run.seed, keep, str(out))
+        return backend.executor.submit(run_one, *args, index=run.index, values=run.values)
+    plain = [
+        {"overrides": list(r.overrides), "seed": r.seed, "index": r.index, "values": r.values}
+        for r in chunk
+    ]
+    return backend.executor.submit(run_batch, config, plain, keep, str(out))
 
 
 def _stored_row(out: Path, run: PlannedRun) -> dict[str, Any]:
@@ -272,6 +288,7 @@ def _run(ctx: Context) -> int:
             keep_traces=p.args.keep_traces,
             stopper=ctx.stopper,
             on_row=counted,
+            batch=p.args.batch,
         )
 
     search_log = None

@@ -102,6 +102,7 @@ class Options:
             scheduler_timeout=self.scheduler_timeout,
             keep_traces=self.keep_traces,
             quiet=self.quiet,
+            batch=1,
         )
 
 

@@ -106,6 +106,8 @@ def prepare(args: argparse.Namespace) -> Prepared:
         raise ConfigError("--resume needs --out DIR (the campaign folder to continue)")
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
+    if args.batch < 1:
+        raise ConfigError(f"--batch must be >= 1 (runs per worker task), got {args.batch}")
     if args.scheduler is not None:
         backends.check_address(args.scheduler)
         backends.check_timeout(args.scheduler_timeout)

@@ -120,6 +120,79 @@ def run_one(
     return row
 
 
+def run_batch(
+    config_name: str, runs: list[dict[str, Any]], keep_trace: bool, out_dir: str
+) -> list[dict[str, Any]]:
+    """The rows of several runs, each the one ``run_one`` returns (timing aside), simulated
+    together where ``running.batch`` can (``campaign --batch N``, ``docs/campaigns.md``).
+
+    ``runs``: one dict per run with ``overrides``, ``seed``, ``index`` and ``values`` (the
+    keywords of ``run_one``). Each run is loaded and built on its own (a failure is its row's
+    error); the built ones are simulated by ``simulate_batch``, which runs any stack it
+    cannot batch alone. Should the batch itself fail, every run is run again by
+    ``run_one``: the rows are then the single path's. ``run_wall_s``: the run's load, build
+    and metrics plus its share of the batch's loop [s].
+    """
+    from mpcism_mj import api
+    from mpcism_mj.running import batch, provenance
+    from mpcism_mj.running import metrics as metrics_mod
+
+    def single() -> list[dict[str, Any]]:
+        return [
+            run_one(
+                config_name,
+                list(r["overrides"]),
+                r["seed"],
+                keep_trace,
+                out_dir,
+                index=r["index"],
+                values=r["values"],
+            )
+            for r in runs
+        ]
+
+    if len(runs) == 1:
+        return single()
+    rows, stacks, own_s = [], [], []
+    with warnings.catch_warnings():  # MPC fallbacks and design notes warn; metrics count them
+        warnings.simplefilter("ignore")
+        for r in runs:
+            start = time.perf_counter()
+            row: dict[str, Any] = {"run": r["index"], "seed": r["seed"], "status": "ok"}
+            row.update(r["values"] or {})
+            stack = None
+            try:
+                cfg = api.load_config(config_name, [f"sim.seed={r['seed']}", *r["overrides"]])
+                row[f"{PROVENANCE}config_hash"] = provenance.config_hash(cfg.to_dict())
+                stack = api.build(cfg)
+            except Exception as exc:
+                row["status"] = f"error: {one_line(exc)}"
+            rows.append(row)
+            stacks.append(stack)
+            own_s.append(time.perf_counter() - start)
+        built = [s for s in stacks if s is not None]
+        start = time.perf_counter()
+        try:
+            results = iter(batch.simulate_batch(built))
+        except Exception:  # one run's failure must not decide the others': the single path
+            return single()
+        share = (time.perf_counter() - start) / max(len(built), 1)
+        for j, (row, stack) in enumerate(zip(rows, stacks, strict=True)):
+            if stack is None:
+                row["run_wall_s"] = own_s[j]
+                continue
+            start = time.perf_counter()
+            result = next(results)
+            try:
+                row.update(flatten(metrics_mod.compute(stack, result)))
+                if keep_trace:
+                    _write_trace(out_dir, row["run"], result.trace)
+            except Exception as exc:
+                row["status"] = f"error: {one_line(exc)}"
+            row["run_wall_s"] = own_s[j] + share + time.perf_counter() - start
+    return rows
+
+
 def init_worker(campaign_pid: int | None = None) -> None:
     """A pool process: Ctrl-C goes to the campaign (which stops the pool), not to the runs;
     one BLAS thread (small matrices, ``docs/campaigns.md``); the package imported once,
@@ -171,6 +244,7 @@ __all__ = [
     "flatten",
     "init_worker",
     "one_line",
+    "run_batch",
     "run_one",
     "write_atomic",
 ]
