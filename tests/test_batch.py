@@ -20,8 +20,9 @@ from mpcism_mj.campaign.worker import flatten, run_batch, run_one
 from mpcism_mj.cli import main as cli
 from mpcism_mj.control.base import SimpleController
 from mpcism_mj.plant.disturbances import Bounds, MatchedForce
+from mpcism_mj.running import batch as batch_mod
 from mpcism_mj.running import metrics as metrics_mod
-from mpcism_mj.running.batch import batchable, simulate_batch
+from mpcism_mj.running.batch import MIN_SIZE, batchable, simulate_batch
 from mpcism_mj.schemes.periodic_batch import PeriodicISMBatch
 
 SHIPPED = sorted(p.stem for p in (Path(__file__).parent.parent / "controllers").glob("*.toml"))
@@ -50,7 +51,7 @@ def assert_same_runs(name: str, runs: list[list[str]], **kw) -> list:
     single_stacks, batch_stacks = stacks(name, runs, **kw), stacks(name, runs, **kw)
     supported = [batchable(s) for s in batch_stacks]
     single = [quiet(mpcism_mj.simulate, s) for s in single_stacks]
-    batched = quiet(simulate_batch, batch_stacks)
+    batched = quiet(simulate_batch, batch_stacks, 1)  # the batched loop for 2 or 3 runs too
     for a, b, sa, sb in zip(single, batched, single_stacks, batch_stacks, strict=True):
         assert list(a.trace) == list(b.trace)
         for key in a.trace:
@@ -145,6 +146,17 @@ def test_batch_ism_step_is_the_scalar_law_on_random_states():
         assert elementwise_differs
 
 
+def test_fewer_runs_than_a_batch_is_worth_run_alone(monkeypatch):
+    def refuse(stacks):
+        raise AssertionError(f"batched {len(stacks)} runs")
+
+    monkeypatch.setattr(batch_mod, "_simulate_group", refuse)
+    built = stacks("cart_ism_mpc", [["sim.duration=0.05", f"sim.seed={j}"] for j in range(3)])
+    assert [r.status for r in quiet(simulate_batch, built)] == ["ok"] * 3
+    with pytest.raises(AssertionError, match="batched 4 runs"):
+        simulate_batch(stacks("cart_ism_mpc", [["sim.duration=0.05"]] * 4))
+
+
 class Hold(SimpleController):
     def law(self, t, x):
         return np.zeros(1)
@@ -186,7 +198,8 @@ def test_the_predicate_says_which_stacks_the_batch_runs():
 def test_run_batch_gives_the_rows_of_run_one(tmp_path):
     runs = [
         {"overrides": ["sim.duration=0.3", x0], "seed": 7 + j, "index": j, "values": {"k": j}}
-        for j, x0 in enumerate([*CART_X0, "sim.x0=[9.0,0.0]"])  # the last: a ConfigError
+        # 4 built runs: a batch (MIN_SIZE); the last a ConfigError
+        for j, x0 in enumerate([*CART_X0, "sim.x0=[-2.1,1.4]", "sim.x0=[9.0,0.0]"])
     ]
     batched = run_batch("cart_ism_mpc", runs, True, str(tmp_path / "b"))
     alone = [
@@ -201,7 +214,8 @@ def test_run_batch_gives_the_rows_of_run_one(tmp_path):
         )
         for r in runs
     ]
-    assert batched[3]["status"].startswith("error: ConfigError: sim.x0[0] = 9 is outside")
+    assert MIN_SIZE == 4
+    assert batched[4]["status"].startswith("error: ConfigError: sim.x0[0] = 9 is outside")
     for a, b in zip(alone, batched, strict=True):
         assert list(a) == list(b)
         assert {k: v for k, v in a.items() if not is_timing(k)} == {

@@ -44,6 +44,11 @@ from mpcism_mj.running.loop import Ending, Result, bad_state, diverged, finished
 from mpcism_mj.running.stack import Stack
 from mpcism_mj.schemes import periodic_batch
 
+#: the smallest batch worth its loop: measured on the cart (benchmarks/bench_campaign.py,
+#: 1 s runs), per run-step 3.7-4.2x a bare mj_step alone against 5.9x batched for 2 runs,
+#: 4.4x for 3, 3.3x for 5 and 2.6x for 8
+MIN_SIZE = 4
+
 
 def _physics(plant: Plant) -> tuple | None:
     """(W or None, friction record or None, unmatched increments or None) of a one-joint,
@@ -87,14 +92,23 @@ def _key(stack: Stack) -> tuple:
     return (s.dt, s.n_steps, s.ism_every, s.mpc_every, *periodic_batch.group_key(stack.controller))
 
 
-def simulate_batch(stacks: list[Stack]) -> list[Result]:
-    """One ``Result`` per stack, in order, each equal to ``simulate(stack)``'s (timing aside)."""
+def simulate_batch(stacks: list[Stack], min_size: int = MIN_SIZE) -> list[Result]:
+    """One ``Result`` per stack, in order, each equal to ``simulate(stack)``'s (timing aside).
+
+    Batchable stacks of one key form a batch when there are at least ``min_size`` of them;
+    fewer run alone (the batched loop's fixed cost per physics step, about 15 us, is more
+    than the single loop costs for one to three runs: ``MIN_SIZE``)."""
     results: list[Result | None] = [None] * len(stacks)
     groups: dict[tuple, list[int]] = defaultdict(list)
     for j, stack in enumerate(stacks):
         if batchable(stack):
             groups[_key(stack)].append(j)
-        else:
+    for members in list(groups.values()):
+        if len(members) < min_size:
+            del groups[_key(stacks[members[0]])]
+    batched = {j for members in groups.values() for j in members}
+    for j, stack in enumerate(stacks):
+        if j not in batched:
             results[j] = simulate(stack)
     for members in groups.values():
         for j, result in zip(members, _simulate_group([stacks[j] for j in members]), strict=True):
@@ -173,7 +187,6 @@ def _loop(stacks: list[Stack], messages: list[str]) -> list[Result]:
         steps.append((p.model, d, *views, w0, record, noise))
     qs = [float(p.data.qpos[0]) for p in plants]  # the states after the last step
     vs = [float(p.data.qvel[0]) for p in plants]
-    X = np.zeros((B, n))
     U = np.zeros(B)
     status, samples = ["ok"] * B, [rows] * B
     active = list(range(B))
@@ -190,9 +203,9 @@ def _loop(stacks: list[Stack], messages: list[str]) -> list[Result]:
 
     start = time.perf_counter()
     for i in range(rows):
+        X = xs[i]  # (B, n), C-contiguous: every run's state of sample i
         X[:, 0] = qs
         X[:, 1] = vs
-        xs[i] = X
         if i % every == 0:
             for b in active:
                 x = xs[i, b]  # read-only, as the single loop's view of its trace row
