@@ -1,12 +1,16 @@
-"""Campaign throughput: 200 cart rollouts of 10 s on 1 and 2 local workers and on a 2-worker
-Dask cluster on loopback, and each run's overhead outside its simulation loop.
+"""Campaign throughput: 200 cart rollouts of 10 s on 1 and 2 local workers, batched
+(``--batch``) on 2 workers and on a 2-worker Dask cluster on loopback, and each run's overhead
+outside its simulation loop; then the batched loop's cost model (issue 19): the per run-step
+cost of the single loop (``simulate``) and of the batched loop (``simulate_batch``) against a
+bare ``mj_step`` of the cart, for batches of 1, 10, 100 (and 1000 with ``--sizes``) runs.
 
 All three campaigns run the same plan (``cart_ism_mpc``, seed 0, x0 varied), one after the
 other in this run; the Dask scheduler and its worker are started here on 127.0.0.1 and
 stopped at the end. Per-run overhead: ``run_wall_s`` (the worker's whole run: build,
 simulate, metrics) against ``wall_s`` (the simulation loop alone), from the table.
 
-    python benchmarks/bench_campaign.py [--runs 200]
+    python benchmarks/bench_campaign.py [--runs 200] [--batch 100] [--sizes 1,10,100]
+        [--duration 2.0] [--no-campaigns]
 
 Targets (README, Speed): 1 -> 2 local workers >= 1.7x; Dask on loopback <= 1.2x the local pool's
 time; per-run overhead outside the loop below the loop's own time.
@@ -24,7 +28,10 @@ from pathlib import Path
 
 import pandas as pd
 
+import mpcism_mj
+from mpcism_mj._mujoco import mujoco
 from mpcism_mj.cli import main as cli
+from mpcism_mj.running.batch import simulate_batch
 
 
 def _free_port() -> int:
@@ -41,14 +48,73 @@ def campaign(out: Path, runs: int, backend: list[str]) -> float:
     return time.perf_counter() - start
 
 
+def _stacks(runs: int, duration: float) -> list:
+    """``runs`` cart stacks (``cart_ism_mpc``), seeds 0.. and x0[0] spread over [-2.4, -2.0]."""
+    return [
+        mpcism_mj.build(
+            mpcism_mj.load_config(
+                "cart_ism_mpc",
+                [f"sim.seed={j}", f"sim.duration={duration}",
+                 f"sim.x0=[{-2.4 + 0.4 * j / max(runs - 1, 1)!r},1.7]"],
+            )
+        )
+        for j in range(runs)
+    ]  # fmt: skip
+
+
+def _bare_step_s(steps: int = 200_000) -> float:
+    """One bare ``mj_step`` of the cart's model [s]: a tight loop over one MjData."""
+    model = _stacks(1, 0.1)[0].plant.model
+    data = mujoco.MjData(model)
+    data.qpos[0] = -2.2
+    start = time.perf_counter()
+    for _ in range(steps):
+        mujoco.mj_step(model, data)
+    return (time.perf_counter() - start) / steps
+
+
+def cost_model(sizes: list[int], duration: float) -> None:
+    """Per run-step cost of the single and the batched loop against a bare mj_step."""
+    bare = _bare_step_s()
+    steps = round(duration / 0.0005)
+    print(f"cost model: cart_ism_mpc, {duration:g} s runs ({steps} steps), loop only (no build)")
+    print(f"  bare mj_step {bare * 1e6:.2f} us")
+    for size in sizes:
+        alone = _stacks(size, duration)
+        start = time.perf_counter()
+        for stack in alone:
+            mpcism_mj.simulate(stack)
+        single = (time.perf_counter() - start) / (size * steps)
+        together = _stacks(size, duration)
+        start = time.perf_counter()
+        simulate_batch(together)
+        batched = (time.perf_counter() - start) / (size * steps)
+        print(
+            f"  batch of {size:5d}: single {single * 1e6:5.2f} us = {single / bare:4.2f}x, "
+            f"batched {batched * 1e6:5.2f} us = {batched / bare:4.2f}x bare mj_step per run-step"
+        )
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=200)
+    parser.add_argument("--batch", type=int, default=100, help="--batch of the batched campaign")
+    parser.add_argument("--sizes", default="1,10,100", help="batch sizes of the cost model")
+    parser.add_argument("--duration", type=float, default=2.0, help="cost model runs [s]")
+    parser.add_argument("--no-campaigns", action="store_true", help="the cost model only")
     args = parser.parse_args()
+    if not args.no_campaigns:
+        campaigns(args.runs, args.batch)
+    cost_model([int(v) for v in args.sizes.split(",")], args.duration)
+    return 0
+
+
+def campaigns(runs: int, batch: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        one = campaign(root / "one", args.runs, ["--workers", "1"])
-        two = campaign(root / "two", args.runs, ["--workers", "2"])
+        one = campaign(root / "one", runs, ["--workers", "1"])
+        two = campaign(root / "two", runs, ["--workers", "2"])
+        batched = campaign(root / "batched", runs, ["--workers", "2", "--batch", str(batch)])
         port = _free_port()
         address = f"tcp://127.0.0.1:{port}"
         scheduler = subprocess.Popen(
@@ -63,26 +129,31 @@ def main() -> int:
         )  # fmt: skip
         try:
             time.sleep(5.0)  # the worker registers with the scheduler
-            dask = campaign(root / "dask", args.runs, ["--scheduler", address])
+            dask = campaign(root / "dask", runs, ["--scheduler", address])
         finally:
             for proc in (worker, scheduler):
                 proc.terminate()
                 proc.wait(timeout=30)
-        frames = {
-            name: pd.read_parquet(root / name / "runs.parquet") for name in ("one", "two", "dask")
-        }
+        names = ("one", "two", "batched", "dask")
+        frames = {name: pd.read_parquet(root / name / "runs.parquet") for name in names}
     timing = ("wall_s", "rtf", "run_wall_s")
-    same = all(
-        frames["two"]
-        .drop(columns=[c for c in frames["two"] if c in timing or c.startswith("mpc_solve_us")])
-        .equals(f.drop(columns=[c for c in f if c in timing or c.startswith("mpc_solve_us")]))
-        for f in (frames["one"], frames["dask"])
-    )
-    runs = frames["one"]
-    loop, whole = runs["wall_s"].median(), runs["run_wall_s"].median()
-    print(f"{args.runs} cart rollouts of 10 s (cart_ism_mpc), one campaign after the other")
+
+    def fixed(f: pd.DataFrame) -> pd.DataFrame:
+        return f.drop(columns=[c for c in f if c in timing or c.startswith("mpc_solve_us")])
+
+    same = all(fixed(frames["two"]).equals(fixed(frames[n])) for n in ("one", "batched", "dask"))
+    table = frames["one"]
+    loop, whole = table["wall_s"].median(), table["run_wall_s"].median()
+    bare = _bare_step_s()
+    physics = runs * round(10.0 / 0.0005) * bare / 2  # the same mj_step calls on 2 workers
+    print(f"{runs} cart rollouts of 10 s (cart_ism_mpc), one campaign after the other")
     print(f"  local, 1 worker   {one:7.1f} s")
     print(f"  local, 2 workers  {two:7.1f} s   scaling {one / two:.2f}x (target >= 1.7x)")
+    print(
+        f"  local, 2 workers, --batch {batch}  {batched:7.1f} s   {two / batched:.2f}x faster; "
+        f"{batched / physics:.2f}x the bare mj_step calls on 2 workers ({physics:.1f} s; "
+        f"unbatched {two / physics:.2f}x)"
+    )
     print(f"  Dask, 2 workers   {dask:7.1f} s   {dask / two:.2f}x the local pool (target <= 1.2x)")
     print(f"  tables identical (timing columns aside): {same}")
     outside = whole - loop
@@ -90,7 +161,6 @@ def main() -> int:
         f"  per run (median, 1 worker): whole run {whole * 1e3:.0f} ms, loop {loop * 1e3:.0f} "
         f"ms, outside the loop {outside * 1e3:.0f} ms ({outside / loop:.2f}x the loop)"
     )
-    return 0
 
 
 if __name__ == "__main__":
