@@ -264,3 +264,19 @@ def test_a_bad_batch_size_exits_2_with_one_line_and_writes_nothing(tmp_path, cap
         )
     else:
         assert err[0] == f"mpcism-mj: error: argument --batch: invalid int value: '{value}'"
+
+
+@pytest.mark.slow  # a Dask LocalCluster's start and two campaigns: about 10 s
+def test_a_dask_cluster_runs_the_batches_with_the_same_table(tmp_path):
+    distributed = pytest.importorskip("distributed")
+    argv = ["campaign", "cart_ism_mpc", "--runs", "8", "--seed", "2", "--quiet",
+            "--set", "sim.duration=0.5", "--vary", "sim.x0[0]=uniform(-2.4,-2.0)"]  # fmt: skip
+    assert cli([*argv, "--workers", "2", "--out", str(tmp_path / "local")]) == 0
+    with distributed.LocalCluster(
+        n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
+    ) as cluster:
+        address = cluster.scheduler_address
+        assert (
+            cli([*argv, "--batch", "4", "--scheduler", address, "--out", str(tmp_path / "d")]) == 0
+        )
+    pd.testing.assert_frame_equal(table(tmp_path / "local"), table(tmp_path / "d"))
