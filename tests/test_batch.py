@@ -86,6 +86,7 @@ def test_every_shipped_file_runs_the_same_batched_as_alone(name):
         ["disturbance.kind='constant'", "disturbance.matched_amplitude=0.5"],
         ["disturbance.kind='friction'", "disturbance.frictionloss=0.3"],
         ["disturbance.kind='none'"],
+        ["ism.G=[1.3,0.7]"],  # G x a sum the gemv fuses
     ],
 )
 def test_cart_variants_and_disturbance_kinds_run_the_same_batched(overrides):
@@ -125,7 +126,10 @@ def test_batch_ism_step_is_the_scalar_law_on_random_states():
     elementwise r0 x0 + r1 x1 the batch does not use differs from the law's gemv."""
     rng = np.random.default_rng(19)
     for variant in ("sign", "boundary", "filtered"):
-        built = stacks("cart_ism_mpc", [[f"ism.variant='{variant}'", "sim.duration=0.1"]] * 3)
+        # G = [1.3, 0.7]: G x itself is a sum the gemv fuses (with the file's G = [1, 1] only
+        # period G A x is, whose last bits phi mostly absorbs)
+        ov = [f"ism.variant='{variant}'", "ism.G=[1.3,0.7]", "sim.duration=0.1"]
+        built = stacks("cart_ism_mpc", [ov] * 3)
         ctrls = [s.controller for s in built]
         x0 = np.array([-2.2, 1.7])
         for c in ctrls:
@@ -280,3 +284,40 @@ def test_a_dask_cluster_runs_the_batches_with_the_same_table(tmp_path):
             cli([*argv, "--batch", "4", "--scheduler", address, "--out", str(tmp_path / "d")]) == 0
         )
     pd.testing.assert_frame_equal(table(tmp_path / "local"), table(tmp_path / "d"))
+
+
+# -- mutations (python -m pytest -m mutation): the equality checks notice a broken batch ----
+
+
+class _EinsumNumPy:
+    """NumPy with ``matmul`` as ``einsum`` (no gemv: its own sums, no fused multiply-add)."""
+
+    def __getattr__(self, name):
+        return getattr(np, name)
+
+    @staticmethod
+    def matmul(a, b):
+        return np.einsum("bij,bjk->bik", a, b)
+
+
+@pytest.mark.mutation
+def test_the_equality_check_catches_a_batch_ism_without_the_gemv(monkeypatch):
+    from mpcism_mj.schemes import periodic_batch
+
+    monkeypatch.setattr(periodic_batch, "np", _EinsumNumPy())
+    with pytest.raises(AssertionError):
+        test_batch_ism_step_is_the_scalar_law_on_random_states()
+    runs = [
+        [f"sim.seed={j}", "sim.duration=0.4", "ism.G=[1.3,0.7]", x0] for j, x0 in enumerate(CART_X0)
+    ]
+    with pytest.raises(AssertionError):
+        assert_same_runs("cart_ism_mpc", runs)
+
+
+@pytest.mark.mutation
+def test_the_divergence_check_catches_a_batch_that_keeps_a_diverged_run(monkeypatch):
+    monkeypatch.setattr(batch_mod, "bad_state", lambda data, messages: None)
+    runs = [["sim.duration=0.2"], ["sim.duration=0.2", "sim.x0=[9.99e9,1e9]",
+                                   "sim.allow_infeasible_x0=true"]]  # fmt: skip
+    with pytest.raises(AssertionError):
+        assert_same_runs("cart_ism_mpc", runs)
