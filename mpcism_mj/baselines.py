@@ -177,7 +177,7 @@ def input_statistics(u: np.ndarray) -> tuple[list[float], list[float]]:
 def measure(row: Any, name_or_path: str, overrides: list[str], grid: np.ndarray) -> None:
     """Add the baseline columns to ``row.metrics`` (a ``compare.Row``)."""
     stack, m = row.stack, row.metrics
-    scheme = row.overrides[0].split("=", 1)[1].strip("'")
+    scheme = stack.config.scheme
     m["tightening"] = tightening(stack)
     m["region_fraction"] = region_fraction(stack, grid)
     m["peak_u"], m["rms_u"] = input_statistics(row.result.trace["u"])

@@ -73,14 +73,8 @@ class Result:
 
         described = self.signals
         if set(described) != set(self.trace):  # a Result made by hand: the names it carries
-            channels = signals_mod.Channels(
-                self.state_names,
-                self.state_units,
-                self.input_names,
-                self.input_units,
-                signals_mod.accel_units(self.input_units),
-            )
-            described = signals_mod.describe(self.trace, channels)
+            names = (self.state_names, self.state_units, self.input_names, self.input_units)
+            described = signals_mod.describe(self.trace, signals_mod.channels(*names))
         columns: dict[str, np.ndarray] = {}
         for key, value in self.trace.items():
             signal = described[key]
@@ -106,9 +100,8 @@ class Result:
 def channels_of(stack: Stack) -> signals_mod.Channels:
     """The model's names and units the trace's signals take (``running.signals``)."""
     info = stack.info
-    units = info.input_units
-    return signals_mod.Channels(
-        info.state_names, info.state_units, info.input_names, units, signals_mod.accel_units(units)
+    return signals_mod.channels(
+        info.state_names, info.state_units, info.input_names, info.input_units
     )
 
 

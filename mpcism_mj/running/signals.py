@@ -102,6 +102,17 @@ class Channels:
     accel_units: tuple[str, ...]
 
 
+def channels(
+    state_names: tuple[str, ...],
+    state_units: tuple[str, ...],
+    input_names: tuple[str, ...],
+    input_units: tuple[str, ...],
+) -> Channels:
+    """The ``Channels`` of a model's names and units, the acceleration units from the
+    inputs' (``accel_units``)."""
+    return Channels(state_names, state_units, input_names, input_units, accel_units(input_units))
+
+
 def accel_units(input_units: tuple[str, ...]) -> tuple[str, ...]:
     """A joint's acceleration unit from its actuator's: N m (a hinge) -> rad/s^2, N (a
     slide) -> m/s^2."""
@@ -147,4 +158,4 @@ def describe(
     return out
 
 
-__all__ = ["FIELDS", "KINDS", "Channels", "Signal", "accel_units", "describe"]
+__all__ = ["FIELDS", "KINDS", "Channels", "Signal", "accel_units", "channels", "describe"]
