@@ -58,10 +58,10 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from mpcism_mj.control.discrete_ism import sliding_projection
 from mpcism_mj.control.guarantees import ResidualProblem, residual_bound
 from mpcism_mj.control.mpc import LinearMPC, MPCDesign, MPCSolution
 from mpcism_mj.errors import SolverError
-from mpcism_mj.nominal.linear import zoh
 
 
 @dataclass(frozen=True)
@@ -173,11 +173,7 @@ def residual_design(
     C = np.atleast_2d(np.asarray(C, dtype=float))
     W, delta_m = np.atleast_1d(np.asarray(W, float)), np.atleast_1d(np.asarray(delta_m, float))
     u_bar = np.atleast_1d(np.asarray(u_bar, float))
-    A_d, B_d = zoh(A_c, B_c, ism_period)
-    if m == 1:
-        P_B = np.outer(B_d[:, 0], C[0]) / float(C[0] @ B_d[:, 0])
-    else:
-        P_B = B_d @ np.linalg.solve(C @ B_d, C)
+    A_d, B_d, P_B = sliding_projection(A_c, B_c, C, ism_period)
     Pi = np.eye(n) - P_B
     step = Pi @ A_d
     power, growth, powers = np.eye(n), 0.0, []

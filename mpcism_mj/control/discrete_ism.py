@@ -29,6 +29,21 @@ from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
 
 
+def sliding_projection(
+    A_c: np.ndarray, B_c: np.ndarray, C: np.ndarray, ism_period: float
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(A_d, B_d, P_B) over one ISM period tau [s]: the zero-order-hold maps of (A_c (n, n),
+    B_c (n, m)) and P_B = B_d (C B_d)^-1 C (n, n), the part of a one-step residual the sliding
+    rows C (m, n) see (Pi = I - P_B leaves it: the residual bounds of ``control.allocation``
+    and ``control.discrete_ism_box``)."""
+    A_d, B_d = zoh(A_c, B_c, ism_period)
+    if B_d.shape[1] == 1:
+        P_B = np.outer(B_d[:, 0], C[0]) / float(C[0] @ B_d[:, 0])
+    else:
+        P_B = B_d @ np.linalg.solve(C @ B_d, C)
+    return A_d, B_d, P_B
+
+
 class LinearNominalMap:
     """The nominal map over one ISM period for a linear nominal: h_d(x) = A_d x, B_d.
 

@@ -50,8 +50,8 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from mpcism_mj.control.discrete_ism import sliding_projection
 from mpcism_mj.control.guarantees import ResidualProblem, open_loop_bound
-from mpcism_mj.nominal.linear import zoh
 
 
 @dataclass(frozen=True)
@@ -141,8 +141,7 @@ def residual_box(
     W = np.atleast_1d(np.asarray(problem.W, dtype=float))
     delta_m = np.atleast_1d(np.asarray(delta_m, dtype=float))
     u_bar = np.atleast_1d(np.asarray(problem.u_bar, dtype=float))
-    A_d, B_d = zoh(A, B, ism_period)
-    P_B = B_d @ np.linalg.solve(C @ B_d, C)
+    A_d, B_d, P_B = sliding_projection(A, B, C, ism_period)
     step = (np.eye(n) - P_B) @ A_d
     power, powers = np.eye(n), []
     for _ in range(mpc_every_ism):
