@@ -17,6 +17,7 @@ from typing import TYPE_CHECKING, Any
 import numpy as np
 
 from mpcism_mj.campaign.worker import write_atomic
+from mpcism_mj.running import metric_units
 
 if TYPE_CHECKING:
     from mpcism_mj.campaign.margin_search import Boundary
@@ -28,23 +29,23 @@ RESOLUTION = 1e-9  # a relative range below this is one value to a figure
 NOTE = {"fontsize": 6, "color": "tab:red", "wrap": True}  # what a figure could not show
 
 
-def _units(state_units: list[str]) -> str:
-    unique = list(dict.fromkeys(u for u in state_units if u))
-    return ", ".join(unique) if unique else "state units"
-
-
 def labels(state_units: list[str]) -> dict[str, str]:
-    """Axis labels of the headline metrics, with the state's units (``state_units``)."""
-    u = _units(state_units)
-    return {
-        "x_rms": f"x_RMS per run [{u}]",
-        "min_state_margin": f"min over t and j of the distance of x_j to its bound [{u}]",
-        "max_dev_nominal": f"max |x − x_nom| per run [{u}]",
-        "mpc_solve_us.median": "median MPC solve time per run [µs]",
-        "n_up": "n_up: MPC updates / transmissions per run [count]",
+    """Axis labels of the headline metrics, each with its unit from the one table of units
+    (``running.metric_units``) for the plant's ``state_units``."""
+    words = {
+        "x_rms": "x_RMS per run",
+        "min_state_margin": "min over t and j of the distance of x_j to its bound",
+        "max_dev_nominal": "max |x − x_nom| per run",
+        "mpc_solve_us.median": "median MPC solve time per run",
+        "n_up": "n_up: MPC updates / transmissions per run",
         "sigma_rms": "Σ_RMS per run",
-        "tracking_rms": f"tracking RMS per run [{u}]",
+        "tracking_rms": "tracking RMS per run",
     }
+    out = {}
+    for name, text in words.items():
+        unit = metric_units.unit(name, state_units)
+        out[name] = text if unit is None else f"{text} [{unit}]"
+    return out
 
 
 def _figure(width: float = 6.0, height: float = 3.6, layout: str | None = None) -> Any:
