@@ -87,8 +87,9 @@ class Result:
 
     def plot(self, info: Any = None) -> list[Any]:
         """The run's figures as open matplotlib figures, for a notebook (states, inputs, and
-        where the trace has them updates and sliding): ``info`` a ``plots.FigureInfo`` (the
-        bounds and title), by default the one the run folder stored (``mpcism_mj.load``)."""
+        where the trace has them tracking, updates and sliding): ``info`` a
+        ``plots.FigureInfo`` (the bounds and title), by default the one the run folder stored
+        (``mpcism_mj.load``)."""
         from mpcism_mj.running import plots
 
         info = info if info is not None else self.figure_info
