@@ -100,10 +100,11 @@ def test_a_batch_of_mixed_kinds_and_schemes_gives_each_its_own_run():
     runs = [
         ["sim.duration=0.5"],
         ["sim.duration=0.5", "disturbance.kind='friction'", "disturbance.frictionloss=0.2"],
-        ["sim.duration=0.5", "disturbance.kind='aligned'"],  # not batchable: alone
+        ["sim.duration=0.5", "sensing.noise=0.001"],  # not batchable: alone
         ["sim.duration=0.4"],  # another schedule: its own batch
+        ["sim.duration=0.5", "disturbance.kind='aligned'"],  # through its own Plant.step
     ]
-    assert assert_same_runs("cart_ism_mpc", runs) == [True, True, False, True]
+    assert assert_same_runs("cart_ism_mpc", runs) == [True, True, False, True, True]
 
 
 def test_a_diverging_run_leaves_the_batch_and_the_others_finish_identically():
@@ -179,14 +180,17 @@ def test_the_predicate_says_which_stacks_the_batch_runs():
         return stacks(name, [["sim.duration=0.1", *overrides]], **kw)[0]
 
     assert batchable(one("cart_ism_mpc"))
-    for kind in ("constant", "friction", "none"):
+    for kind in ("constant", "friction", "none"):  # the cart's fast path
         assert batchable(one("cart_ism_mpc", [f"disturbance.kind='{kind}'"]))
+        assert batch_mod._physics(one("cart_ism_mpc", [f"disturbance.kind='{kind}'"]).plant)
+    # any other disturbance through each run's own Plant.step
+    for other in (one("cart_ism_mpc", ["disturbance.kind='aligned'"]),
+                  one("cart_ism_mpc", extra_disturbances=[Push()])):  # fmt: skip
+        assert batchable(other) and batch_mod._physics(other.plant) is None
     refused = [
         one("cart_ism_mpc", ["ism.enabled=false"]),
-        one("cart_ism_mpc", ["disturbance.kind='aligned'"]),
         one("cart_ism_mpc", ["sensing.noise=0.001"]),
         one("cart_ism_mpc", ["actuation.lag=0.002"]),
-        one("cart_ism_mpc", extra_disturbances=[Push()]),
         one("cart_ism_mpc", controller=Hold(1)),
         one("cart_tube_mpc"),
         one("cart_multirate"),

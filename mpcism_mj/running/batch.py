@@ -3,22 +3,24 @@
 ``simulate_batch(stacks)`` returns one ``Result`` per stack, the same as ``simulate(stack)``
 gives (trace, counters, status, samples, signals, MuJoCo's messages; the wall time is the
 batch loop's divided among its runs). Stacks that ``batchable`` accepts and that share a
-schedule (dt, n_steps, ISM and MPC periods) and a ``periodic_batch.group_key`` form one
-batch; every other stack runs alone through ``simulate``, so any mix gives the same results.
+schedule (dt, n_steps, ISM and MPC periods), a controller kind and its ``group_key`` form
+one batch; every other stack runs alone through ``simulate``, so any mix gives the same
+results.
 
 One batch's loop, per physics sample i (the single loop's order, run by run):
 
 * every run's state x (B, n) is in one array, recorded into each run's trace row i;
-* at an MPC instant each run's own ``Controller.step`` (its MPC solve, as today); between
-  instants the ISM of all runs as NumPy expressions over the batch (``periodic_batch``);
+* the controllers of all runs step at once (a ``ControllerBatch`` of one of ``KINDS``): each
+  run's own solve at its own MPC instants, the fast laws between them as NumPy expressions
+  over the batch (``schemes/periodic_batch.py``);
 * every run's MuJoCo step in a Python loop over its own ``MjData`` (one ``MjModel`` per
-  run: a run may change its model), with the disturbance's arithmetic of ``Plant.step``:
-  the cart's W sin(v) before the step, its Coulomb friction record and unmatched position
-  increment after it.
+  run: a run may change its model): the cart's fast path with the disturbance's arithmetic
+  of ``Plant.step`` inlined (``_CartPhysics``), or each run's own ``Plant.step`` for any
+  other plant (``_PlantPhysics``).
 
 A run whose step raises one of MuJoCo's bad-state warnings leaves the batch at that step with
 the single path's status (``loop.diverged``); the others go on unaffected (their data are
-their own). Exactness: bit for bit, the reason in ``periodic_batch`` (tested for every
+their own). Exactness: bit for bit, the reason in each kind's module (tested for every
 shipped controller file in ``tests/test_batch.py``).
 
 Decision: the per-data loop, not ``mujoco.rollout``. The command of step i depends on the
@@ -31,12 +33,12 @@ from __future__ import annotations
 import math
 import time
 from collections import defaultdict
+from typing import Protocol
 
 import numpy as np
 from threadpoolctl import threadpool_limits
 
 from mpcism_mj._mujoco import mujoco
-from mpcism_mj.control.base import check_command
 from mpcism_mj.control.belief import warn_if_outside_guarantee
 from mpcism_mj.plant.disturbances import CoulombFriction, UnmatchedNoise
 from mpcism_mj.plant.mujoco_plant import Plant
@@ -52,8 +54,9 @@ MIN_SIZE = 4
 
 def _physics(plant: Plant) -> tuple | None:
     """(W or None, friction record or None, unmatched increments or None) of a one-joint,
-    one-input plant whose disturbances the batch steps as ``Plant.step`` does; None for any
-    other (an adversary, a user's disturbance, more joints)."""
+    one-input plant whose disturbances the batch steps as ``Plant.step`` does (the cart's
+    fast path); None for any other (an adversary, a user's disturbance, more joints), which
+    the batch steps through each run's own ``Plant.step``."""
     if not (plant._one_joint and plant._scalar_input):
         return None
     if plant._fused is not None:  # the paper's W sin(v) and the unmatched noise
@@ -73,23 +76,50 @@ def _physics(plant: Plant) -> tuple | None:
     return None, record, noise
 
 
+class ControllerBatch(Protocol):
+    """The controllers of B runs of one batch, stepped together (a ``KINDS`` module's
+    ``make(controllers, rows)``; the controllers already ``reset``)."""
+
+    def step(self, i: int, X: np.ndarray, active: list[int]) -> np.ndarray:
+        """Physics sample i at the states X (B, n) (read-only, C-contiguous): the commands
+        (B, m) of every run; only the rows of ``active`` (the runs not diverged) are used.
+        At i = 0 each run's command is checked as the single loop checks it."""
+
+    def finish(self, b: int, samples: int) -> None:
+        """Run b's ``Controller.finish(samples)``, with whatever of its trace the batch kept."""
+
+
+#: the controller batches, each a module with ``batchable(controller) -> bool``,
+#: ``group_key(controller) -> tuple`` (what runs of one batch share besides the schedule)
+#: and ``make(controllers, rows) -> ControllerBatch``; the first that accepts a controller
+#: batches it
+KINDS: tuple = (periodic_batch,)
+
+
+def _kind(controller: object):
+    return next((k for k in KINDS if k.batchable(controller)), None)
+
+
 def batchable(stack: Stack) -> bool:
-    """Whether the batched loop runs this stack (else ``simulate_batch`` runs it alone): the
-    periodic scheme with the continuous ISM on one input (``periodic_batch.batchable``) on a
-    one-joint plant, no sensing or actuation stage, and a disturbance of the kinds
-    ``paper``, ``constant``, ``friction`` or ``none`` (with their unmatched noise)."""
+    """Whether the batched loop runs this stack (else ``simulate_batch`` runs it alone): a
+    controller one of ``KINDS`` batches (the periodic scheme with the continuous ISM on one
+    input, ``periodic_batch``), and no sensing or actuation stage. Any plant: a one-joint,
+    one-input plant with a disturbance of the kinds ``paper``, ``constant``, ``friction``
+    or ``none`` through the cart's fast path (``_physics``), any other through its own
+    ``Plant.step``."""
     return (
         not stack.ran
         and stack.sensing is None
         and stack.actuation is None
-        and periodic_batch.batchable(stack.controller)
-        and _physics(stack.plant) is not None
+        and _kind(stack.controller) is not None
     )
 
 
 def _key(stack: Stack) -> tuple:
-    s = stack.schedule
-    return (s.dt, s.n_steps, s.ism_every, s.mpc_every, *periodic_batch.group_key(stack.controller))
+    s, kind = stack.schedule, _kind(stack.controller)
+    fast = _physics(stack.plant) is not None
+    return (s.dt, s.n_steps, s.ism_every, s.mpc_every, kind.__name__, fast, stack.plant.n,
+            stack.plant.nu, *kind.group_key(stack.controller))  # fmt: skip
 
 
 def simulate_batch(stacks: list[Stack], min_size: int = MIN_SIZE) -> list[Result]:
@@ -154,75 +184,37 @@ class _Messages:
         return False
 
 
-def _loop(stacks: list[Stack], messages: list[str]) -> list[Result]:
-    first = stacks[0]
-    sched = first.schedule
-    n_steps, every, dt = sched.n_steps, sched.mpc_every, sched.dt
-    rows, B, n = n_steps + 1, len(stacks), first.plant.n
-    # Every run's x and u_cmd, one row per sample (each row written at once); each run's
-    # trace gets its own contiguous copy at the end.
-    xs = np.zeros((rows, B, n))
-    us = np.zeros((rows, B))
-    said = _Messages(messages, B)
-    traces = []
-    for b, stack in enumerate(stacks):
-        trace = {"t": np.arange(rows) * dt, "x": xs[:, b], "u_cmd": us[:, b, None]}
-        if stack.belief is not None and stack.design_bounds is not None:
-            warn_if_outside_guarantee(stack.belief)
-        x0 = stack.x0.view()
-        x0.flags.writeable = False
-        stack.plant.reset(stack.x0)
-        stack.controller.reset(x0, trace)
-        said.claim(b)
-        said.said[b] = 0  # the single loop looks at messages from its first step on
-        traces.append(trace)
-    batch = periodic_batch.PeriodicISMBatch([s.controller for s in stacks], rows)
-    plants = [s.plant for s in stacks]
-    steps = []
-    for p in plants:
-        w0, record, noise = _physics(p)  # type: ignore[misc]
-        d = p.data
-        # memoryviews: a Python float in or out costs a third less than a NumPy scalar's
-        views = [memoryview(a) for a in (d.qpos, d.qvel, d.ctrl, d.qfrc_applied, d.qfrc_constraint)]
-        steps.append((p.model, d, *views, w0, record, noise))
-    qs = [float(p.data.qpos[0]) for p in plants]  # the states after the last step
-    vs = [float(p.data.qvel[0]) for p in plants]
-    U = np.zeros(B)
-    status, samples = ["ok"] * B, [rows] * B
-    active = list(range(B))
-    name = type(first.controller).__name__
-    step, sin = mujoco.mj_step, math.sin
-    fused = all(e[7] is not None and e[8] is None and e[9] is not None for e in steps)
+class _CartPhysics:
+    """The physics of B one-joint, one-input plants (``_physics``): each run's MuJoCo step
+    in a Python loop over its own ``MjData`` with ``Plant.step``'s disturbance arithmetic,
+    the cart's W sin(v) before the step, its Coulomb friction record and unmatched position
+    increment after it; the states after the step kept as Python floats."""
 
-    def _check(b: int, i: int, d: mujoco.MjData) -> None:
-        reason = bad_state(d, said.own[b])
-        if reason is not None:
-            status[b] = diverged(i, dt, reason)
-            samples[b] = i + 1  # the state after this step is MuJoCo's reset: drop it
-            gone.append(b)
+    def __init__(self, plants: list[Plant]) -> None:
+        self.steps = []
+        for p in plants:
+            w0, record, noise = _physics(p)  # type: ignore[misc]
+            d = p.data
+            # memoryviews: a Python float in or out costs a third less than a NumPy scalar's
+            arrays = (d.qpos, d.qvel, d.ctrl, d.qfrc_applied, d.qfrc_constraint)
+            views = [memoryview(a) for a in arrays]
+            self.steps.append((p.model, d, *views, w0, record, noise))
+        self.qs = [float(p.data.qpos[0]) for p in plants]  # the states after the last step
+        self.vs = [float(p.data.qvel[0]) for p in plants]
+        self.fused = all(e[7] is not None and e[8] is None and e[9] is not None for e in self.steps)
+        self.plants = plants
 
-    start = time.perf_counter()
-    for i in range(rows):
-        X = xs[i]  # (B, n), C-contiguous: every run's state of sample i
-        X[:, 0] = qs
-        X[:, 1] = vs
-        if i % every == 0:
-            for b in active:
-                x = xs[i, b]  # read-only, as the single loop's view of its trace row
-                x.flags.writeable = False
-                u = batch.instant(b, i, x)
-                if i == 0:
-                    check_command(u, 1, f"{name}.step(i, x)")
-                U[b] = u[0]
-        else:
-            U = batch.between(i, X)
-        us[i] = U
-        if i == n_steps:
-            break
-        commands = U.tolist()
-        gone = []
-        first_step = i == 0
-        if fused:  # every run the paper's cart: Plant.step's fused arithmetic, no branches
+    def read(self, X: np.ndarray) -> None:
+        X[:, 0] = self.qs
+        X[:, 1] = self.vs
+
+    def step(self, i: int, U: np.ndarray, active: list[int], check, said: _Messages) -> None:
+        """Step every active run with its command U[b, 0]; ``check(b, i, data)`` after a
+        step that made MuJoCo say something (or the first)."""
+        commands = U[:, 0].tolist()
+        messages, first = said.all, i == 0
+        qs, vs, steps, step, sin = self.qs, self.vs, self.steps, mujoco.mj_step, math.sin
+        if self.fused:  # every run the paper's cart: Plant.step's fused arithmetic, no branches
             for b in active:
                 model, d, qpos, qvel, ctrl, qfrc, _, w0, _, noise = steps[b]
                 qfrc[0] = w0 * sin(vs[b])
@@ -232,8 +224,8 @@ def _loop(stacks: list[Stack], messages: list[str]) -> list[Result]:
                 qpos[0] = q
                 qs[b] = q
                 vs[b] = qvel[0]
-                if (len(messages) > said.seen or first_step) and said.claim(b):
-                    _check(b, i, d)
+                if len(messages) > said.seen or first:
+                    check(b, i, d)
         else:
             for b in active:
                 model, d, qpos, qvel, ctrl, qfrc, qfrc_c, w0, record, noise = steps[b]
@@ -250,21 +242,94 @@ def _loop(stacks: list[Stack], messages: list[str]) -> list[Result]:
                 else:
                     qs[b] = qpos[0]
                 vs[b] = qvel[0]
-                if (len(messages) > said.seen or first_step) and said.claim(b):
-                    _check(b, i, d)
+                if len(messages) > said.seen or first:
+                    check(b, i, d)
+
+    def finish(self, b: int, steps: int) -> None:
+        self.plants[b]._step_index = steps  # the physics steps run b took, as Plant.step counts
+
+
+class _PlantPhysics:
+    """The physics of B plants of any kind: each run's own ``Plant.step`` and its
+    ``Plant.recorder`` into a (B, n) row, as the single loop does."""
+
+    def __init__(self, plants: list[Plant]) -> None:
+        self.plants = plants
+
+    def read(self, X: np.ndarray) -> None:
+        for b, plant in enumerate(self.plants):
+            plant.read(X[b])
+
+    def finish(self, b: int, steps: int) -> None:
+        pass  # each plant counted its own steps
+
+    def step(self, i: int, U: np.ndarray, active: list[int], check, said: _Messages) -> None:
+        for b in active:
+            self.plants[b].step(U[b])
+            check(b, i, self.plants[b].data)
+
+
+def _loop(stacks: list[Stack], messages: list[str]) -> list[Result]:
+    first = stacks[0]
+    sched = first.schedule
+    n_steps, dt = sched.n_steps, sched.dt
+    rows, B, n, m = n_steps + 1, len(stacks), first.plant.n, first.plant.nu
+    # Every run's x and u_cmd, one row per sample (each row written at once); each run's
+    # trace gets its own contiguous copy at the end.
+    xs = np.zeros((rows, B, n))
+    us = np.zeros((rows, B, m))
+    said = _Messages(messages, B)
+    traces = []
+    for b, stack in enumerate(stacks):
+        trace = {"t": np.arange(rows) * dt, "x": xs[:, b], "u_cmd": us[:, b]}
+        if stack.belief is not None and stack.design_bounds is not None:
+            warn_if_outside_guarantee(stack.belief)
+        x0 = stack.x0.view()
+        x0.flags.writeable = False
+        stack.plant.reset(stack.x0)
+        stack.controller.reset(x0, trace)
+        said.claim(b)
+        said.said[b] = 0  # the single loop looks at messages from its first step on
+        traces.append(trace)
+    controllers = _kind(first.controller).make([s.controller for s in stacks], rows)
+    plants = [s.plant for s in stacks]
+    physics = _CartPhysics(plants) if _physics(first.plant) is not None else _PlantPhysics(plants)
+    status, samples = ["ok"] * B, [rows] * B
+    active = list(range(B))
+    gone: list[int] = []
+
+    def check(b: int, i: int, d: mujoco.MjData) -> None:
+        if said.claim(b):
+            reason = bad_state(d, said.own[b])
+            if reason is not None:
+                status[b] = diverged(i, dt, reason)
+                samples[b] = i + 1  # the state after this step is MuJoCo's reset: drop it
+                gone.append(b)
+
+    start = time.perf_counter()
+    for i in range(rows):
+        physics.read(xs[i])  # (B, n), C-contiguous: every run's state of sample i
+        X = xs[i].view()
+        X.flags.writeable = False  # as the single loop's view of its trace row
+        U = controllers.step(i, X, active)
+        us[i] = U
+        if i == n_steps:
+            break
+        physics.step(i, U, active, check, said)
         if gone:
             active = [b for b in active if b not in gone]
+            gone.clear()
     wall = (time.perf_counter() - start) / B
     results = []
     for b, stack in enumerate(stacks):
-        batch.finish(b, samples[b])
-        stack.plant._step_index = samples[b] - 1
+        controllers.finish(b, samples[b])
+        physics.finish(b, samples[b] - (status[b] == "ok"))  # a diverged run's last step too
         trace = traces[b]
         trace["x"] = np.ascontiguousarray(xs[:, b])
-        trace["u_cmd"] = np.ascontiguousarray(us[:, b, None])
+        trace["u_cmd"] = np.ascontiguousarray(us[:, b])
         end = Ending(status[b], samples[b], wall, said.own[b])
         results.append(finished(stack, trace, end))
     return results
 
 
-__all__ = ["batchable", "simulate_batch"]
+__all__ = ["KINDS", "ControllerBatch", "batchable", "simulate_batch"]

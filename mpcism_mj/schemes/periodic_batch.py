@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from mpcism_mj.control.base import check_command
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.schemes.periodic import HierarchicalController
 
@@ -49,6 +50,11 @@ def batchable(controller: object) -> bool:
 def group_key(controller: HierarchicalController) -> tuple:
     """What runs of one batch share besides their schedule: the ISM variant and state size."""
     return (controller.ism.variant, controller.ism._rows.shape[1])
+
+
+def make(controllers: list[HierarchicalController], rows: int) -> PeriodicISMBatch:
+    """The ``running.batch.ControllerBatch`` of B ``batchable`` controllers, already reset."""
+    return PeriodicISMBatch(controllers, rows)
 
 
 class PeriodicISMBatch:
@@ -76,6 +82,22 @@ class PeriodicISMBatch:
         self.u_mpc = np.zeros(len(isms))
         self.rec_u = np.zeros((rows, len(isms)))  # one row per sample, written at once
         self.rec_s = np.zeros((rows, len(isms)))
+        self.mpc_every = controllers[0].schedule.mpc_every
+        self._name = type(controllers[0]).__name__
+        self._U = np.zeros((len(isms), 1))  # the commands of the MPC instants
+
+    def step(self, i: int, X: np.ndarray, active: list[int]) -> np.ndarray:
+        """The ``ControllerBatch`` step: each active run's own ``step`` at an MPC instant
+        (``instant``), else the ISM of all runs at once (``between``); the commands (B, 1)."""
+        if i % self.mpc_every:
+            return self.between(i, X)[:, None]
+        U = self._U
+        for b in active:
+            u = self.instant(b, i, X[b])
+            if i == 0:
+                check_command(u, 1, f"{self._name}.step(i, x)")
+            U[b, 0] = u[0]
+        return U
 
     def instant(self, b: int, i: int, x: np.ndarray) -> np.ndarray:
         """Run b's own ``step`` at its MPC instant i on x (n,); its command u (1,)."""
