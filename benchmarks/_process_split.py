@@ -9,7 +9,8 @@ one JSON object on stdout:
   the last phase (the parent gets the exit from it);
 * ``import_s``: ``import mpcism_mj.cli`` (everything the CLI imports);
 * ``build_s``: ``config.load`` + ``results.check_target`` + ``build``, and ``limits_s`` the
-  part of it spent entering and leaving ``threadpool_limits`` (build wraps itself in one);
+  part of it spent entering and leaving the one-BLAS-thread limit (``mpcism_mj._threads``;
+  build wraps itself in one);
 * ``loop_s``: ``simulate`` (``loop_wall_s``: the loop's own wall time, ``Result.wall_s``);
 * ``write_s``: ``metrics.compute`` + ``results.write``;
 * ``expm``: per phase, the number of ``scipy.linalg.expm`` calls and their total time
@@ -75,7 +76,7 @@ def main() -> int:
     scipy.linalg.expm = timed_expm
 
     limits_s = [0.0]
-    real_limits = build_mod.threadpool_limits
+    real_limits = build_mod.one_blas_thread
 
     @contextlib.contextmanager
     def timed_limits(*a, **kw):
@@ -90,7 +91,7 @@ def main() -> int:
             ctx.__exit__(None, None, None)
             limits_s[0] += time.perf_counter() - start
 
-    build_mod.threadpool_limits = timed_limits
+    build_mod.one_blas_thread = timed_limits
 
     t0 = time.perf_counter()
     cfg = config_mod.load(args.config, [])

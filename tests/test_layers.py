@@ -19,7 +19,17 @@ PACKAGE = Path(__file__).resolve().parent.parent / "mpcism_mj"
 
 # Bottom to top. A module's layer is that of its first name below ``mpcism_mj``.
 LAYERS = [
-    {"errors", "rates", "registry", "resources", "_mujoco", "_version", "_json"},
+    {
+        "errors",
+        "rates",
+        "registry",
+        "resources",
+        "_mujoco",
+        "_version",
+        "_json",
+        "_memo",
+        "_threads",
+    },
     {"config"},
     {"plant", "nominal"},
     {"control"},

@@ -8,11 +8,13 @@ loads, builds and simulates the run (``mpcism_mj.run``), and returns a row of sc
 metrics' own ``wall_s`` is the loop's only. Any exception inside the run becomes
 ``status = "error: <type>: <first line>"`` with the metrics missing.
 
-Decision: nothing is cached across runs beyond the process itself (its imports). A cart
-build costs about 20 ms (the MPC's terminal polytope LPs and tightening about 15 ms, the
-CasADi solver about 4 ms) against a 10 s run's loop of about 100-200 ms, the tightening
-depends on the disturbance section (often varied), and a Stack runs once: a solver cache
-would save at most 4 ms a run for a reach into the controller's internals.
+Decision: a worker remembers the design within its process (``mpcism_mj._memo``): gamma,
+the tightening and terminal set, the allocation's bounds, the inverse dynamics on the joint
+grid and the MPC's CasADi functions, keyed by the exact content of what the design reads, so
+a run of a design already seen builds in a few milliseconds instead of 20-120 ms (the runs
+of a campaign differ mostly in what the design never reads: seed, x0, the plant's truth).
+Each run gets its own copy and its own solver memory; a run is bit for bit the one built
+without the memo (``tests/test_memo.py``).
 """
 
 from __future__ import annotations

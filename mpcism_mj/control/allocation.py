@@ -58,6 +58,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from mpcism_mj._memo import design_memo
 from mpcism_mj.control.discrete_ism import sliding_projection
 from mpcism_mj.control.guarantees import ResidualProblem, residual_bound
 from mpcism_mj.control.mpc import LinearMPC, MPCDesign, MPCSolution
@@ -148,6 +149,7 @@ def _dot(a: np.ndarray, b: np.ndarray) -> float:
     return float(a[0] * b[0]) if a.size == 1 else float(a @ b)
 
 
+@design_memo
 def residual_design(
     problem: ResidualProblem,
     *,

@@ -33,6 +33,7 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 
 import numpy as np
 
+from mpcism_mj._memo import design_memo
 from mpcism_mj.errors import ControllerError, SolverError, warn
 from mpcism_mj.nominal.linear import zoh
 
@@ -288,26 +289,36 @@ class NominalPropagator:
     """
 
     def __init__(self, A_c: np.ndarray, B_c: np.ndarray, dt: float, max_steps: int) -> None:
-        A_dt, B_dt = zoh(A_c, B_c, dt)
-        n, m = B_c.shape
-        self.m = m
-        self.powers = np.empty((max_steps + 1, n, n))
-        self.powers[0] = np.eye(n)
-        for j in range(1, max_steps + 1):
-            self.powers[j] = A_dt @ self.powers[j - 1]
-        if m == 1:  # one input: the vector recursion, as the single-input code had it
-            self.inputs = np.empty((max_steps + 1, n))
-            self.inputs[0] = 0.0
-            for j in range(1, max_steps + 1):
-                self.inputs[j] = A_dt @ self.inputs[j - 1] + B_dt[:, 0]
-        else:
-            self.inputs = np.empty((max_steps + 1, n, m))
-            self.inputs[0] = 0.0
-            for j in range(1, max_steps + 1):
-                self.inputs[j] = A_dt @ self.inputs[j - 1] + B_dt
+        self.m = B_c.shape[1]
+        self.powers, self.inputs = _propagation(A_c, B_c, dt, max_steps)
 
     def block(self, x_start: np.ndarray, u: np.ndarray, steps: int) -> np.ndarray:
         """States x(0..steps) (steps + 1, n) from x_start (n,) under the held input u (m,)."""
         if self.m == 1:
             return self.powers[: steps + 1] @ x_start + self.inputs[: steps + 1] * u[0]
         return self.powers[: steps + 1] @ x_start + self.inputs[: steps + 1] @ u
+
+
+@design_memo
+def _propagation(
+    A_c: np.ndarray, B_c: np.ndarray, dt: float, max_steps: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """A_dt^j (max_steps + 1, n, n) and sum_{l<j} A_dt^l B_dt ((max_steps + 1, n) for one
+    input, else (max_steps + 1, n, m)) of ``NominalPropagator``."""
+    A_dt, B_dt = zoh(A_c, B_c, dt)
+    n, m = B_c.shape
+    powers = np.empty((max_steps + 1, n, n))
+    powers[0] = np.eye(n)
+    for j in range(1, max_steps + 1):
+        powers[j] = A_dt @ powers[j - 1]
+    if m == 1:  # one input: the vector recursion, as the single-input code had it
+        inputs = np.empty((max_steps + 1, n))
+        inputs[0] = 0.0
+        for j in range(1, max_steps + 1):
+            inputs[j] = A_dt @ inputs[j - 1] + B_dt[:, 0]
+    else:
+        inputs = np.empty((max_steps + 1, n, m))
+        inputs[0] = 0.0
+        for j in range(1, max_steps + 1):
+            inputs[j] = A_dt @ inputs[j - 1] + B_dt
+    return powers, inputs

@@ -50,6 +50,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg
 
+from mpcism_mj._memo import design_memo
 from mpcism_mj.control.discrete_ism import sliding_projection
 from mpcism_mj.control.guarantees import ResidualProblem, open_loop_bound
 
@@ -118,6 +119,7 @@ def _entries(A: np.ndarray, M: np.ndarray, period: float, points: int = 201) -> 
     return np.trapezoid(values, s, axis=0)
 
 
+@design_memo
 def residual_box(
     problem: ResidualProblem,
     *,

@@ -46,6 +46,7 @@ import numpy as np
 import scipy.linalg
 import scipy.optimize
 
+from mpcism_mj._memo import design_memo
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
 
@@ -151,6 +152,7 @@ class ResidualProblem:
     u_bar: np.ndarray
 
 
+@design_memo
 def ism_residual(
     problem: ResidualProblem,
     period: float,

@@ -23,6 +23,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import scipy.linalg
 
+from mpcism_mj._memo import design_memo
 from mpcism_mj.control.guarantees import intersample_margin, robust_admissible_set
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.nominal.linear import zoh
@@ -163,6 +164,7 @@ class MPCProblem:
     gamma_sup: float | np.ndarray | None = None
 
 
+@design_memo
 def design_mpc(problem: MPCProblem) -> MPCDesign:
     """Build the FHOCP data of ``problem`` (``MPCProblem``: the nominal linearisation, the
     weights, the horizon, the boxes, gamma and the terminal set's options; the options are

@@ -23,6 +23,7 @@ import casadi as ca
 import numpy as np
 import scipy.linalg
 
+from mpcism_mj._memo import digest, shared
 from mpcism_mj.control.mpc_design import MPCDesign
 from mpcism_mj.errors import ConfigError, SolverError
 from mpcism_mj.nominal.linear import zoh
@@ -80,20 +81,14 @@ class LinearMPC:
         self.tracking = reference
         n, m, N = d.A_d.shape[0], d.B_d.shape[1], d.horizon
         self.n, self.m = n, m
-        x0, warm = ca.MX.sym("x0", n), ca.MX.sym("warm", N * m)
-        A0, B0 = ca.MX.sym("A0", n, n), ca.MX.sym("B0", n, m)
-        x_ref, u_ref = ca.MX.sym("x_ref", (N + 1) * n), ca.MX.sym("u_ref", N * m)
-        terms = self._terms(A0, B0, x0)
-        if d.terminal == "ellipsoid":
-            if reference:
-                raise ConfigError("mpc.terminal: the ellipsoid (19) is for regulation only")
-            U, excess, objective = self._nlp(terms, x0, A0, B0, warm)
-            outputs = self._outputs(terms, U, excess, objective, x0, x_ref, u_ref)
-        else:
-            outputs = self._qp_outputs(terms, warm, solver, x0, x_ref, u_ref)
-        head = [x0, A0, B0, warm]
-        tail = [x_ref, u_ref] if reference else []
-        self._function = ca.Function("fhocp_step", head + tail, outputs)
+        if d.terminal == "ellipsoid" and reference:
+            raise ConfigError("mpc.terminal: the ellipsoid (19) is for regulation only")
+        # The symbolic build is the same for every run of one design: made once per process
+        # and shared (a CasADi Function is not changed by its calls; each run has its own
+        # buffers and solver memory below), ``mpcism_mj._memo``.
+        self._function, self.fixed_function = shared(
+            type(self).__qualname__, digest(d, solver, reference), lambda: self._symbolic(solver)
+        )
         # Buffers: inputs and outputs are dense, column-major, owned here for the run.
         self._x0, self._warm = np.zeros(n), np.zeros(N * m)
         self._A0, self._B0 = np.zeros(n * n), np.zeros(n * m)
@@ -105,17 +100,10 @@ class LinearMPC:
         tail_args = [self.x_ref, self.u_ref] if reference else []
         args = [self._x0, self._A0, self._B0, self._warm, *tail_args]
         self._buffer, self._evaluate = buffered_function(self._function, args, results)
-        # The periodic MPC's first step is always T: the condensing (Gamma, Phi, the Hessian,
-        # a few hundred kilo-flops for the arm of seven joints) depends on it only, so a
-        # second function takes it as constants, evaluated once by CasADi from the same
-        # expressions (bit for bit what the general function computes per call).
-        self._fixed, self.fixed_function = None, None
-        if d.terminal != "ellipsoid":
-            fixed_terms = self._terms(A0, B0, x0, constant=(d.A_d, d.B_d))
-            outputs = self._qp_outputs(fixed_terms, warm, solver, x0, x_ref, u_ref)
-            function = ca.Function("fhocp_step_T", [x0, warm, *tail], outputs)
-            self._fixed = buffered_function(function, [self._x0, self._warm, *tail_args], results)
-            self.fixed_function = function  # (x0, warm[, x_ref, u_ref]) -> outputs
+        self._fixed = None
+        if self.fixed_function is not None:  # (x0, warm[, x_ref, u_ref]) -> outputs
+            fixed_args = [self._x0, self._warm, *tail_args]
+            self._fixed = buffered_function(self.fixed_function, fixed_args, results)
         self._maps: dict[int, tuple[np.ndarray, np.ndarray]] = {}
         self._period_key = round(d.period * 1e12)
         # The intersample margin asks x_0 itself to lie in X' (recursive after the first
@@ -132,6 +120,31 @@ class LinearMPC:
             if self._fixed is not None:
                 self._fixed[1]()
         self._warm[:] = 0.0
+
+    def _symbolic(self, solver: str) -> tuple[ca.Function, ca.Function | None]:
+        """The FHOCP step ``fhocp_step`` (x0, A0, B0, warm[, x_ref, u_ref]) and, for a QP, the
+        same with the first map fixed at T, ``fhocp_step_T`` (x0, warm[, x_ref, u_ref])."""
+        d, n, m, N = self.design, self.n, self.m, self.design.horizon
+        x0, warm = ca.MX.sym("x0", n), ca.MX.sym("warm", N * m)
+        A0, B0 = ca.MX.sym("A0", n, n), ca.MX.sym("B0", n, m)
+        x_ref, u_ref = ca.MX.sym("x_ref", (N + 1) * n), ca.MX.sym("u_ref", N * m)
+        terms = self._terms(A0, B0, x0)
+        if d.terminal == "ellipsoid":
+            U, excess, objective = self._nlp(terms, x0, A0, B0, warm)
+            outputs = self._outputs(terms, U, excess, objective, x0, x_ref, u_ref)
+        else:
+            outputs = self._qp_outputs(terms, warm, solver, x0, x_ref, u_ref)
+        tail = [x_ref, u_ref] if self.tracking else []
+        function = ca.Function("fhocp_step", [x0, A0, B0, warm, *tail], outputs)
+        if d.terminal == "ellipsoid":
+            return function, None
+        # The periodic MPC's first step is always T: the condensing (Gamma, Phi, the Hessian,
+        # a few hundred kilo-flops for the arm of seven joints) depends on it only, so a
+        # second function takes it as constants, evaluated once by CasADi from the same
+        # expressions (bit for bit what the general function computes per call).
+        fixed_terms = self._terms(A0, B0, x0, constant=(d.A_d, d.B_d))
+        outputs = self._qp_outputs(fixed_terms, warm, solver, x0, x_ref, u_ref)
+        return function, ca.Function("fhocp_step_T", [x0, warm, *tail], outputs)
 
     def _outputs(self, terms: tuple, U, excess, objective, x0, x_ref, u_ref) -> list:
         """[U, excess, x_1..x_N, cost (28)]: the solvers minimise U'(Gamma' Qb Gamma + Rb) U

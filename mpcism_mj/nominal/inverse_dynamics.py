@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 import pinocchio as pin
 
+from mpcism_mj._memo import design_memo
 from mpcism_mj._mujoco import mujoco
 from mpcism_mj.nominal.pinocchio_model import NominalModel
 
@@ -289,6 +290,7 @@ class BoxSamples:
     gamma: np.ndarray
 
 
+@design_memo
 def sample_box(model: mujoco.MjModel, grid: np.ndarray) -> BoxSamples:
     """M(q), g(q), Gamma(q) of ``model`` at every point of ``grid`` ((points,) * nq + (nq,))."""
     terms = RigidBodyTerms(model)

@@ -36,9 +36,9 @@ from collections import defaultdict
 from typing import Protocol
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
 from mpcism_mj._mujoco import mujoco
+from mpcism_mj._threads import one_blas_thread
 from mpcism_mj.control.belief import warn_if_outside_guarantee
 from mpcism_mj.plant.disturbances import CoulombFriction, UnmatchedNoise
 from mpcism_mj.plant.mujoco_plant import Plant
@@ -155,7 +155,7 @@ def _simulate_group(stacks: list[Stack]) -> list[Result]:
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(messages.append)
     try:
-        with threadpool_limits(limits=1, user_api="blas"), np.errstate(all="ignore"):
+        with one_blas_thread(), np.errstate(all="ignore"):
             # errstate: a diverging run's stale state may overflow in the batch's ISM
             # arithmetic; its rows after the divergence are dropped, the others are finite
             return _loop(stacks, messages)

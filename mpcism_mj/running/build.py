@@ -20,8 +20,8 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 
+from mpcism_mj._threads import one_blas_thread
 from mpcism_mj.config import Config
 from mpcism_mj.config.fields import per_channel
 from mpcism_mj.control import inner_loop_design
@@ -176,7 +176,7 @@ def build(
     ``[mpc]``/``[ism]`` sections are then unused); ``extra_disturbances``: a user's
     ``Disturbance`` objects, added to the file's.
     """
-    with threadpool_limits(limits=1, user_api="blas"):
+    with one_blas_thread():
         return _build(config, controller, extra_disturbances)
 
 

@@ -23,10 +23,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from threadpoolctl import threadpool_limits
 from tqdm import tqdm
 
 from mpcism_mj._mujoco import mujoco
+from mpcism_mj._threads import one_blas_thread
 from mpcism_mj.control.base import check_command
 from mpcism_mj.control.belief import warn_if_outside_guarantee
 from mpcism_mj.plant.mujoco_plant import BAD_STATE_WARNINGS
@@ -130,9 +130,7 @@ def simulate(stack: Stack, progress: bool = False) -> Result:
     previous = mujoco.get_mju_user_warning()
     mujoco.set_mju_user_warning(messages.append)
     try:
-        with threadpool_limits(
-            limits=1, user_api="blas"
-        ):  # small matrices: one thread (README, Speed)
+        with one_blas_thread():  # small matrices: one thread (README, Speed)
             return _simulate(stack, progress, messages)
     finally:
         mujoco.set_mju_user_warning(previous)
