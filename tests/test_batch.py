@@ -15,6 +15,7 @@ import pandas as pd
 import pytest
 
 import mpcism_mj
+from mpcism_mj.campaign import batch_size
 from mpcism_mj.campaign.report import is_timing
 from mpcism_mj.campaign.worker import flatten, run_batch, run_one
 from mpcism_mj.cli import main as cli
@@ -245,7 +246,7 @@ def table(folder: Path) -> pd.DataFrame:
 def test_campaign_batch_gives_the_table_of_the_unbatched_campaign_and_resumes(tmp_path, capsys):
     argv = ["campaign", "cart_ism_mpc", "--runs", "40", "--seed", "1", "--quiet",
             "--set", "sim.duration=1.0", "--vary", "sim.x0[0]=uniform(-2.4,-2.0)"]  # fmt: skip
-    assert cli([*argv, "--out", str(tmp_path / "one")]) == 0
+    assert cli([*argv, "--batch", "1", "--out", str(tmp_path / "one")]) == 0
     assert cli([*argv, "--batch", "10", "--out", str(tmp_path / "ten")]) == 0
     pd.testing.assert_frame_equal(table(tmp_path / "one"), table(tmp_path / "ten"))
     for j in (3, 17, 39):  # resume per run: each missing run once, in batches of 10
@@ -271,7 +272,10 @@ def test_a_bad_batch_size_exits_2_with_one_line_and_writes_nothing(tmp_path, cap
             err[0] == f"mpcism-mj: error: --batch must be >= 1 (runs per worker task), got {value}"
         )
     else:
-        assert err[0] == f"mpcism-mj: error: argument --batch: invalid int value: '{value}'"
+        assert err[0] == (
+            f"mpcism-mj: error: argument --batch: invalid value: '{value}' (a whole number "
+            f">= 1, or auto)"
+        )
 
 
 @pytest.mark.slow  # a Dask LocalCluster's start and two campaigns: about 10 s
@@ -279,7 +283,7 @@ def test_a_dask_cluster_runs_the_batches_with_the_same_table(tmp_path):
     distributed = pytest.importorskip("distributed")
     argv = ["campaign", "cart_ism_mpc", "--runs", "8", "--seed", "2", "--quiet",
             "--set", "sim.duration=0.5", "--vary", "sim.x0[0]=uniform(-2.4,-2.0)"]  # fmt: skip
-    assert cli([*argv, "--workers", "2", "--out", str(tmp_path / "local")]) == 0
+    assert cli([*argv, "--workers", "2", "--batch", "1", "--out", str(tmp_path / "local")]) == 0
     with distributed.LocalCluster(
         n_workers=2, threads_per_worker=1, processes=True, dashboard_address=":0"
     ) as cluster:
@@ -325,3 +329,31 @@ def test_the_divergence_check_catches_a_batch_that_keeps_a_diverged_run(monkeypa
                                    "sim.allow_infeasible_x0=true"]]  # fmt: skip
     with pytest.raises(AssertionError):
         assert_same_runs("cart_ism_mpc", runs)
+
+
+# -- --batch auto ---------------------------------------------------------------------------
+
+
+def test_auto_batch_size_takes_four_tasks_a_worker_within_its_bounds():
+    cart = batch_size.trace_bytes(20001, 2, 1)  # a 10 s cart run: 2.7 MB
+    assert batch_size.auto_size(1000, 2, cart, MIN_SIZE) == 98  # 256 MB of traces a task
+    assert batch_size.auto_size(1000, 2, cart // 10, MIN_SIZE) == batch_size.MOST
+    assert batch_size.auto_size(200, 2, cart, MIN_SIZE) == 25  # 8 tasks
+    assert batch_size.auto_size(12, 2, cart, MIN_SIZE) == 1  # 2 a task: slower than alone
+    huge = batch_size.MEMORY // 10  # a run whose trace is a tenth of a task's memory
+    assert batch_size.auto_size(1000, 2, huge, MIN_SIZE) == 10
+    assert batch_size.resolve("auto", 1000, 2, True, cart) == 98
+    assert batch_size.resolve("auto", 1000, 2, False, cart) == 1  # nothing batches: per run
+    assert batch_size.resolve(7, 1000, 2, False, cart) == 7  # a number as given
+
+
+@pytest.mark.slow  # two 24-run campaigns: about 6 s
+def test_the_default_batches_a_batchable_campaign_with_the_rows_of_single_runs(tmp_path):
+    argv = ["campaign", "cart_ism_mpc", "--runs", "24", "--seed", "3", "--quiet",
+            "--workers", "1", "--set", "sim.duration=0.5",
+            "--vary", "sim.x0[0]=uniform(-2.4,-2.0)"]  # fmt: skip
+    assert cli([*argv, "--out", str(tmp_path / "auto")]) == 0  # 24 / 4 tasks: 6 a task
+    assert cli([*argv, "--batch", "1", "--out", str(tmp_path / "one")]) == 0
+    pd.testing.assert_frame_equal(table(tmp_path / "one"), table(tmp_path / "auto"))
+    walls = pd.read_parquet(tmp_path / "auto" / "runs.parquet")["wall_s"]
+    assert walls.nunique() == 4  # the loop's wall time is its batch's, shared: 4 batches

@@ -18,7 +18,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from mpcism_mj.campaign import margin, margin_report
+from mpcism_mj.campaign import batch_size, margin, margin_report
 from mpcism_mj.campaign.execute import run_campaign
 from mpcism_mj.campaign.margin_search import DEFAULT_TOL, ON, Boundary, parse_bracket
 from mpcism_mj.campaign.stop import CampaignFailure, Interrupted, Stopper, signal_name
@@ -107,11 +107,12 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
     p.add_argument("--keep-traces", action="store_true", help="write DIR/traces/<index>.npz")
     p.add_argument(
         "--batch",
-        type=int,
-        default=1,
-        metavar="N",
+        type=batch_size.parse,
+        default=batch_size.AUTO,
+        metavar="N|auto",
         help="runs per worker task, simulated together where the scheme allows it, with the "
-        "same rows (default 1: one run per task; docs/campaigns.md, Batched runs)",
+        "same rows (default auto: up to 100 runs a task when the file's runs batch, else 1; "
+        "docs/campaigns.md, Batched runs)",
     )
     p.add_argument(
         "--search",
@@ -209,7 +210,7 @@ def _margin(args: argparse.Namespace, stopper: Stopper) -> int:
     for name, flag in NOT_WITH_MARGIN.items():
         if getattr(args, name):
             raise ConfigError(f"--margin {args.margin}: {flag} does not apply to a margin search")
-    if args.batch != 1:
+    if args.batch not in (1, batch_size.AUTO):
         raise ConfigError(f"--margin {args.margin}: --batch does not apply to a margin search")
     started = time.perf_counter()
     options = margin.Options(

@@ -25,7 +25,7 @@ from datetime import datetime
 from pathlib import Path
 from typing import Any
 
-from mpcism_mj.campaign import backends, figures, report
+from mpcism_mj.campaign import backends, batch_size, figures, report
 from mpcism_mj.campaign.plan import PlannedRun, Spec, reproduce_command
 from mpcism_mj.campaign.preflight import Prepared, prepare
 from mpcism_mj.campaign.search import search
@@ -288,7 +288,9 @@ def _run(ctx: Context) -> int:
             keep_traces=p.args.keep_traces,
             stopper=ctx.stopper,
             on_row=counted,
-            batch=p.args.batch,
+            batch=batch_size.resolve(
+                p.args.batch, len(runs), ctx.backend.slots, p.batchable, p.trace_bytes
+            ),
         )
 
     search_log = None

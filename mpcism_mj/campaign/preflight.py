@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from mpcism_mj.campaign import backends, resume
+from mpcism_mj.campaign import backends, batch_size, resume
 from mpcism_mj.campaign.arguments import toml_value
 from mpcism_mj.campaign.plan import (
     Base,
@@ -48,7 +48,10 @@ class Prepared:
     campaign folder (absolute); ``done``: the indices finished on disk (``--resume``);
     ``notes``: the builds' design warnings, once each; ``tradeoff``: the ``--tradeoff``
     metrics; ``rerun``: which run files on disk are broken and run again (``--resume``);
-    ``input_units``: the inputs' units, for the summary's units.
+    ``input_units``: the inputs' units, for the summary's units; ``batchable``: whether
+    the batched loop takes every run built here (``running.batch.batchable``) and
+    ``trace_bytes`` an upper estimate of one run's trace (``batch_size.trace_bytes``), for
+    ``--batch auto``.
     """
 
     args: argparse.Namespace
@@ -63,6 +66,8 @@ class Prepared:
     tradeoff: tuple[str, str] | None = None
     rerun: str | None = None
     input_units: tuple[str, ...] = ()
+    batchable: bool = False
+    trace_bytes: int = 0
 
     @property
     def name(self) -> str:
@@ -78,6 +83,17 @@ class Prepared:
     def resume_command(self) -> str:
         """The command that continues this campaign in its folder."""
         return f"{self.command} --out {shlex.quote(str(self.out))} --resume"
+
+
+@dataclass(frozen=True)
+class Built:
+    """What the builds of ``_check_builds`` tell: the state's and the inputs' units, whether
+    the batched loop takes every built run, one run's trace bytes (an upper estimate)."""
+
+    units: list[str]
+    inputs: list[str]
+    batchable: bool
+    trace_bytes: int
 
 
 def _need(*modules: str) -> None:
@@ -106,7 +122,7 @@ def prepare(args: argparse.Namespace) -> Prepared:
         raise ConfigError("--resume needs --out DIR (the campaign folder to continue)")
     if args.workers is not None and args.workers < 1:
         raise ConfigError(f"--workers must be >= 1, got {args.workers}")
-    if args.batch < 1:
+    if args.batch != batch_size.AUTO and args.batch < 1:
         raise ConfigError(f"--batch must be >= 1 (runs per worker task), got {args.batch}")
     if args.scheduler is not None:
         backends.check_address(args.scheduler)
@@ -120,11 +136,11 @@ def prepare(args: argparse.Namespace) -> Prepared:
         warnings.simplefilter("always")
         if objective is None:
             plan: list[PlannedRun] | None = make_plan(spec, base)
-            plan, units, inputs = _check_builds(spec, base, plan, range(0, spec.total, spec.runs))
+            plan, built = _check_builds(spec, base, plan, range(0, spec.total, spec.runs))
             probe = plan[0]
         else:
             plan = None
-            probes, units, inputs = _check_builds(spec, base, _probes(spec, base), None)
+            probes, built = _check_builds(spec, base, _probes(spec, base), None)
             probe = probes[0]
         if objective is not None or tradeoff is not None:
             _check_metrics(objective, args.tradeoff, tradeoff, spec, base, probe)
@@ -139,13 +155,15 @@ def prepare(args: argparse.Namespace) -> Prepared:
         objective=objective,
         base=base,
         plan=plan,
-        units=units,
-        input_units=tuple(inputs),
+        units=built.units,
+        input_units=tuple(built.inputs),
         out=out,
         done=done,
         notes=tuple(dict.fromkeys(str(w.message) for w in design_warnings)),  # once each
         tradeoff=tradeoff,
         rerun=rerun,
+        batchable=built.batchable,
+        trace_bytes=built.trace_bytes,
     )
 
 
@@ -169,12 +187,13 @@ def _default_folder(name: str) -> Path:
 
 def _check_builds(
     spec: Spec, base: Base, runs: list[PlannedRun], first_of: range | None
-) -> tuple[list[PlannedRun], list[str], list[str]]:
+) -> tuple[list[PlannedRun], Built]:
     """Load every run's configuration (``resolve``: its config hash too), build the runs at
     ``first_of`` (each grid point's first; None: all, the search's probes) and check every
-    run's x0 against its state bounds. Returns the runs with their hashes, the state units
-    and the input units. Configurations are not kept: a plan of 10^5 runs would hold 10^5
-    of them."""
+    run's x0 against its state bounds. Returns the runs with their hashes and what the
+    builds tell (``Built``). Configurations are not kept: a plan of 10^5 runs would hold
+    10^5 of them."""
+    from mpcism_mj.running.batch import batchable
     from mpcism_mj.running.build import build
 
     hashed: list[PlannedRun] = []
@@ -186,6 +205,7 @@ def _check_builds(
     units: list[str] = []
     inputs: list[str] = []
     bounds = {}
+    every_batchable, per_run = True, 0
     for j in first_of if first_of is not None else range(len(runs)):
         _, cfg = resolve(base, hashed[j])
         try:
@@ -194,6 +214,9 @@ def _check_builds(
             raise ConfigError(f"{run_label(runs[j])}: {exc}") from None
         units = list(stack.info.state_units)
         inputs = list(stack.info.input_units)
+        every_batchable &= batchable(stack)
+        rows = stack.schedule.n_steps + 1
+        per_run = max(per_run, batch_size.trace_bytes(rows, stack.plant.n, stack.plant.nu))
         bounds[(cfg.plant, cfg.constraints)] = (stack.x_bounds, stack.info)
     for run, (where, x0_list, allow) in zip(hashed, x0s, strict=True):
         known = bounds.get(where)
@@ -212,7 +235,7 @@ def _check_builds(
                 f"bounds [{x_bounds[j, 0]:g}, {x_bounds[j, 1]:g}] of {info.state_names[j]}; "
                 f"narrow the range or --set sim.allow_infeasible_x0=true"
             )
-    return hashed, units, inputs
+    return hashed, Built(units, inputs, every_batchable, per_run)
 
 
 def _probes(spec: Spec, base: Base) -> list[PlannedRun]:

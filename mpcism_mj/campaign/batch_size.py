@@ -1,0 +1,65 @@
+"""How many runs a worker task takes (``campaign --batch N|auto``, docs/campaigns.md).
+
+``--batch auto`` (the default): the runs of a campaign whose first build the batched loop
+accepts (``running.batch.batchable``) go to the workers ``auto_size`` at a time, else one
+per task (today's path: nothing to gain, and the finest progress and stop). ``auto_size``:
+four tasks per worker (the last ones balance the load; a stop signal waits for at most a
+task), at most ``MOST`` runs (batches of 1000 are slower than of 100: the runs' models,
+datas and controllers leave the caches) and at most ``MEMORY`` bytes of traces held at once
+per task; below ``running.batch.MIN_SIZE`` a batch would be slower than single runs, so 1.
+
+Measured in ``benchmarks/bench_campaign.py`` (cost model): per run-step the batched cart is
+about 2x a bare ``mj_step`` at 100 runs, against 3.6x for single runs.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+
+AUTO = "auto"
+MOST = 100  # runs per task
+MEMORY = 256 * 2**20  # bytes of traces a task may hold [B]
+TASKS_PER_WORKER = 4
+
+
+def trace_bytes(rows: int, n: int, m: int) -> int:
+    """An upper estimate of one run's trace [B]: rows samples of t, the state's fields (x,
+    x_nom, x_ref, x_meas: 4 n) and the inputs' and the controller's (u_cmd, u, w_m, u_mpc,
+    u_ism, sigma and a few more: 8 m), in float64."""
+    return rows * (1 + 4 * n + 8 * m) * 8
+
+
+def auto_size(runs: int, workers: int, per_run_bytes: int, min_size: int) -> int:
+    """Runs per task for ``runs`` runs on ``workers`` workers (see the module's docstring)."""
+    share = math.ceil(runs / max(TASKS_PER_WORKER * workers, 1))
+    size = min(share, MOST, max(MEMORY // max(per_run_bytes, 1), 1))
+    return size if size >= min_size else 1
+
+
+def resolve(batch: int | str, runs: int, workers: int, batchable: bool, per_run_bytes: int) -> int:
+    """``--batch`` as a number of runs per task: N as given, ``auto`` by ``auto_size`` for
+    a batchable campaign and 1 for any other."""
+    if batch != AUTO:
+        return int(batch)
+    if not batchable:
+        return 1
+    from mpcism_mj.running.batch import MIN_SIZE
+
+    return auto_size(runs, workers, per_run_bytes, MIN_SIZE)
+
+
+def parse(text: str) -> int | str:
+    """``--batch``'s value as argparse's ``type``: ``auto`` or a whole number (checked to be
+    >= 1 with the other arguments, ``preflight``); else argparse's one-line error."""
+    if text.strip().lower() == AUTO:
+        return AUTO
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(
+            f"invalid value: '{text}' (a whole number >= 1, or auto)"
+        ) from None
+
+
+__all__ = ["AUTO", "MEMORY", "MOST", "auto_size", "parse", "resolve", "trace_bytes"]
