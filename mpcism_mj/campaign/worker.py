@@ -175,16 +175,19 @@ def run_batch(
         built = [s for s in stacks if s is not None]
         start = time.perf_counter()
         try:
-            results = iter(batch.simulate_batch(built))
+            results = batch.simulate_batch(built)
         except Exception:  # one run's failure must not decide the others': the single path
             return single()
         share = (time.perf_counter() - start) / max(len(built), 1)
+        del built
+        results.reverse()  # popped in order: each trace let go once its metrics are made
         for j, (row, stack) in enumerate(zip(rows, stacks, strict=True)):
             if stack is None:
                 row["run_wall_s"] = own_s[j]
                 continue
             start = time.perf_counter()
-            result = next(results)
+            result = results.pop()
+            stacks[j] = None  # the stack's controller holds the trace too
             try:
                 row.update(flatten(metrics_mod.compute(stack, result)))
                 if keep_trace:
