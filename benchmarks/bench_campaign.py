@@ -1,29 +1,40 @@
 """Campaign throughput: 200 cart rollouts of 10 s on 1 and 2 local workers, batched
 (``--batch``) on 2 workers and on a 2-worker Dask cluster on loopback, and each run's overhead
-outside its simulation loop; then the batched loop's cost model (issue 19): the per run-step
-cost of the single loop (``simulate``) and of the batched loop (``simulate_batch``) against a
-bare ``mj_step`` of the cart, for batches of 1, 10, 100 (and 1000 with ``--sizes``) runs.
+outside its simulation loop; then the speed targets of issue 19: whole campaigns of
+``cart_ism_mpc`` (1000 runs), ``cart_multirate``, ``cart_event_triggered`` and
+``arm_tracking`` on 2 workers, batched (the default ``--batch auto``) and one run per task
+(``--batch 1``), against the same number of bare ``mj_step`` calls of each file's plant spread
+over the 2 workers, and whether the two tables are identical; then the batched loop's cost
+model: the per run-step cost of the single loop (``simulate``) and of the batched loop
+(``simulate_batch``) against a bare ``mj_step``, for the cart and the arm, for batches of 1,
+10, 100 (and 1000 with ``--sizes``) runs.
 
-All three campaigns run the same plan (``cart_ism_mpc``, seed 0, x0 varied), one after the
-other in this run; the Dask scheduler and its worker are started here on 127.0.0.1 and
-stopped at the end. Per-run overhead: ``run_wall_s`` (the worker's whole run: build,
-simulate, metrics) against ``wall_s`` (the simulation loop alone), from the table.
+All campaigns of a section run the same plan (seed 0, x0 varied), one after the other in this
+run; the Dask scheduler and its worker are started here on 127.0.0.1 and stopped at the end.
+Per-run overhead: ``run_wall_s`` (the worker's whole run: build, simulate, metrics) against
+``wall_s`` (the simulation loop alone), from the table.
 
     python benchmarks/bench_campaign.py [--runs 200] [--batch 100] [--sizes 1,10,100]
-        [--duration 2.0] [--no-campaigns]
+        [--duration 2.0] [--targets-runs 1000] [--others-runs 200]
+        [--no-campaigns] [--no-targets] [--no-cost-model]
 
 Targets (README, Speed): 1 -> 2 local workers >= 1.7x; Dask on loopback <= 1.2x the local pool's
-time; per-run overhead outside the loop below the loop's own time.
+time; per-run overhead outside the loop below the loop's own time. Issue 19: the 1000-run
+``cart_ism_mpc`` campaign <= 2x its bare steps on the same workers, ``cart_multirate`` and
+``cart_event_triggered`` <= 3x, ``arm_tracking`` <= 3x its bare arm steps; tables identical.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import io
 import socket
 import subprocess
 import sys
 import tempfile
 import time
+import warnings
 from pathlib import Path
 
 import pandas as pd
@@ -31,7 +42,7 @@ import pandas as pd
 import mpcism_mj
 from mpcism_mj._mujoco import mujoco
 from mpcism_mj.cli import main as cli
-from mpcism_mj.running.batch import simulate_batch
+from mpcism_mj.running.batch import batchable, simulate_batch
 
 
 def _free_port() -> int:
@@ -44,55 +55,132 @@ def campaign(out: Path, runs: int, backend: list[str]) -> float:
     argv = ["campaign", "cart_ism_mpc", "--runs", str(runs), "--seed", "0", "--quiet",
             "--vary", "sim.x0[0]=uniform(-2.4,-2.0)", "--out", str(out), *backend]  # fmt: skip
     start = time.perf_counter()
-    assert cli(argv) == 0, argv
+    with contextlib.redirect_stdout(io.StringIO()):  # its summary lines
+        assert cli(argv) == 0, argv
     return time.perf_counter() - start
 
 
-def _stacks(runs: int, duration: float) -> list:
-    """``runs`` cart stacks (``cart_ism_mpc``), seeds 0.. and x0[0] spread over [-2.4, -2.0]."""
-    return [
-        mpcism_mj.build(
-            mpcism_mj.load_config(
-                "cart_ism_mpc",
-                [f"sim.seed={j}", f"sim.duration={duration}",
-                 f"sim.x0=[{-2.4 + 0.4 * j / max(runs - 1, 1)!r},1.7]"],
-            )
+#: each file's x0 spread (a campaign's --vary and the cost model's starts): (index, lo, hi)
+SPREAD = {
+    "cart_ism_mpc": (0, -2.4, -2.0),
+    "cart_multirate": (0, -2.4, -2.0),
+    "cart_event_triggered": (0, -2.4, -2.0),
+    "arm_tracking": (0, -0.2, 0.2),
+}
+
+
+def _stacks(runs: int, duration: float, name: str = "cart_ism_mpc") -> list:
+    """``runs`` stacks of ``name``, seeds 0.. and x0[index] spread over the file's range."""
+    index, lo, hi = SPREAD[name]
+    stacks = []
+    for j in range(runs):
+        cfg = mpcism_mj.load_config(name, [f"sim.seed={j}", f"sim.duration={duration}"])
+        x0 = list(cfg.sim.x0) if cfg.sim.x0 else [0.0] * 2
+        x0[index] = lo + (hi - lo) * j / max(runs - 1, 1)
+        cfg = mpcism_mj.load_config(
+            name, [f"sim.seed={j}", f"sim.duration={duration}", f"sim.x0={x0!r}"]
         )
-        for j in range(runs)
-    ]  # fmt: skip
+        stacks.append(mpcism_mj.build(cfg))
+    return stacks
 
 
-def _bare_step_s(steps: int = 200_000) -> float:
-    """One bare ``mj_step`` of the cart's model [s]: a tight loop over one MjData."""
-    model = _stacks(1, 0.1)[0].plant.model
-    data = mujoco.MjData(model)
-    data.qpos[0] = -2.2
-    start = time.perf_counter()
-    for _ in range(steps):
-        mujoco.mj_step(model, data)
-    return (time.perf_counter() - start) / steps
+def _bare_step_s(name: str = "cart_ism_mpc", steps: int = 200_000) -> float:
+    """One bare ``mj_step`` of ``name``'s plant model [s] (its payload, friction, damping):
+    a tight loop over one MjData from the file's x0, zero command, reset every 1000 steps."""
+    stack = _stacks(1, 0.1, name)[0]
+    model, data = stack.plant.model, mujoco.MjData(stack.plant.model)
+    nq = model.nq
+    total = 0.0
+    for _ in range(steps // 1000):
+        mujoco.mj_resetData(model, data)
+        data.qpos[:] = stack.x0[:nq]
+        data.qvel[:] = stack.x0[nq:]
+        start = time.perf_counter()
+        for _ in range(1000):
+            mujoco.mj_step(model, data)
+        total += time.perf_counter() - start
+    return total / (steps // 1000 * 1000)
 
 
-def cost_model(sizes: list[int], duration: float) -> None:
+def cost_model(sizes: list[int], duration: float, name: str = "cart_ism_mpc") -> None:
     """Per run-step cost of the single and the batched loop against a bare mj_step."""
-    bare = _bare_step_s()
-    steps = round(duration / 0.0005)
-    print(f"cost model: cart_ism_mpc, {duration:g} s runs ({steps} steps), loop only (no build)")
-    print(f"  bare mj_step {bare * 1e6:.2f} us")
-    for size in sizes:
-        alone = _stacks(size, duration)
-        start = time.perf_counter()
-        for stack in alone:
-            mpcism_mj.simulate(stack)
-        single = (time.perf_counter() - start) / (size * steps)
-        together = _stacks(size, duration)
-        start = time.perf_counter()
-        simulate_batch(together)
-        batched = (time.perf_counter() - start) / (size * steps)
-        print(
-            f"  batch of {size:5d}: single {single * 1e6:5.2f} us = {single / bare:4.2f}x, "
-            f"batched {batched * 1e6:5.2f} us = {batched / bare:4.2f}x bare mj_step per run-step"
-        )
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the paper cart's deficit note, the MPC fallbacks
+        bare = _bare_step_s(name)
+        probe = _stacks(1, duration, name)[0]
+        steps = probe.schedule.n_steps
+        print(f"cost model: {name}, {duration:g} s runs ({steps} steps), loop only (no build)")
+        print(f"  bare mj_step {bare * 1e6:.2f} us")
+        for size in sizes:
+            alone = _stacks(size, duration, name)
+            start = time.perf_counter()
+            for stack in alone:
+                mpcism_mj.simulate(stack)
+            single = (time.perf_counter() - start) / (size * steps)
+            del alone
+            together = _stacks(size, duration, name)
+            batched_here = all(batchable(s) for s in together)
+            start = time.perf_counter()
+            simulate_batch(together)
+            batched = (time.perf_counter() - start) / (size * steps)
+            del together
+            note = "" if batched_here else " (not batched: each run alone)"
+            print(
+                f"  batch of {size:5d}: single {single * 1e6:5.2f} us = {single / bare:4.2f}x, "
+                f"batched {batched * 1e6:5.2f} us = {batched / bare:4.2f}x bare mj_step per "
+                f"run-step{note}"
+            )
+
+
+#: issue 19's campaign targets: file -> (ratio to its bare steps on the workers <=)
+TARGETS = {
+    "cart_ism_mpc": 2.0,
+    "cart_multirate": 3.0,
+    "cart_event_triggered": 3.0,
+    "arm_tracking": 3.0,
+}
+
+
+def targets(runs_first: int, runs_others: int, workers: int = 2) -> None:
+    """Each file's campaign batched (default) and one run per task, against its bare steps
+    spread over ``workers``; whether the tables are identical."""
+    print(f"campaigns against their bare mj_step calls on {workers} workers (issue 19)")
+    with tempfile.TemporaryDirectory() as tmp:
+        root = Path(tmp)
+        for name, target in TARGETS.items():
+            runs = runs_first if name == "cart_ism_mpc" else runs_others
+            index, lo, hi = SPREAD[name]
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")
+                probe = _stacks(1, 0.1, name)[0]
+                cfg = mpcism_mj.load_config(name, [])
+                steps = round(cfg.sim.duration / probe.schedule.dt)
+            bare = _bare_step_s(name)
+            physics = runs * steps * bare / workers
+            vary = f"sim.x0[{index}]=uniform({lo},{hi})"
+            walls = {}
+            for label, batch in (("batched", "auto"), ("one per task", "1")):
+                argv = ["campaign", name, "--runs", str(runs), "--seed", "0", "--quiet",
+                        "--vary", vary, "--workers", str(workers), "--batch", batch,
+                        "--out", str(root / f"{name}-{batch}")]  # fmt: skip
+                start = time.perf_counter()
+                with contextlib.redirect_stdout(io.StringIO()):  # its summary lines
+                    assert cli(argv) == 0, argv
+                walls[label] = time.perf_counter() - start
+            frames = [pd.read_parquet(root / f"{name}-{b}" / "runs.parquet") for b in ("auto", "1")]
+            same = _fixed(frames[0]).equals(_fixed(frames[1]))
+            ratio = walls["batched"] / physics
+            print(
+                f"  {name:21s} {runs:5d} runs of {cfg.sim.duration:g} s: batched "
+                f"{walls['batched']:6.1f} s = {ratio:4.2f}x the bare steps ({physics:5.1f} s; "
+                f"target <= {target:g}x), one per task {walls['one per task']:6.1f} s = "
+                f"{walls['one per task'] / physics:4.2f}x; tables identical: {same}"
+            )
+
+
+def _fixed(f: pd.DataFrame) -> pd.DataFrame:
+    timing = ("wall_s", "rtf", "run_wall_s")
+    return f.drop(columns=[c for c in f if c in timing or c.startswith("mpc_solve_us")])
 
 
 def main() -> int:
@@ -101,19 +189,28 @@ def main() -> int:
     parser.add_argument("--batch", type=int, default=100, help="--batch of the batched campaign")
     parser.add_argument("--sizes", default="1,10,100", help="batch sizes of the cost model")
     parser.add_argument("--duration", type=float, default=2.0, help="cost model runs [s]")
-    parser.add_argument("--no-campaigns", action="store_true", help="the cost model only")
+    parser.add_argument("--targets-runs", type=int, default=1000, help="cart_ism_mpc's runs")
+    parser.add_argument("--others-runs", type=int, default=200, help="the other files' runs")
+    parser.add_argument("--no-campaigns", action="store_true", help="skip the 200-run section")
+    parser.add_argument("--no-targets", action="store_true", help="skip issue 19's campaigns")
+    parser.add_argument("--no-cost-model", action="store_true", help="skip the cost model")
     args = parser.parse_args()
     if not args.no_campaigns:
         campaigns(args.runs, args.batch)
-    cost_model([int(v) for v in args.sizes.split(",")], args.duration)
+    if not args.no_targets:
+        targets(args.targets_runs, args.others_runs)
+    if not args.no_cost_model:
+        sizes = [int(v) for v in args.sizes.split(",")]
+        for name in ("cart_ism_mpc", "arm_tracking"):
+            cost_model(sizes, args.duration, name)
     return 0
 
 
 def campaigns(runs: int, batch: int) -> None:
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        one = campaign(root / "one", runs, ["--workers", "1"])
-        two = campaign(root / "two", runs, ["--workers", "2"])
+        one = campaign(root / "one", runs, ["--workers", "1", "--batch", "1"])
+        two = campaign(root / "two", runs, ["--workers", "2", "--batch", "1"])
         batched = campaign(root / "batched", runs, ["--workers", "2", "--batch", str(batch)])
         port = _free_port()
         address = f"tcp://127.0.0.1:{port}"
@@ -129,19 +226,14 @@ def campaigns(runs: int, batch: int) -> None:
         )  # fmt: skip
         try:
             time.sleep(5.0)  # the worker registers with the scheduler
-            dask = campaign(root / "dask", runs, ["--scheduler", address])
+            dask = campaign(root / "dask", runs, ["--scheduler", address, "--batch", "1"])
         finally:
             for proc in (worker, scheduler):
                 proc.terminate()
                 proc.wait(timeout=30)
         names = ("one", "two", "batched", "dask")
         frames = {name: pd.read_parquet(root / name / "runs.parquet") for name in names}
-    timing = ("wall_s", "rtf", "run_wall_s")
-
-    def fixed(f: pd.DataFrame) -> pd.DataFrame:
-        return f.drop(columns=[c for c in f if c in timing or c.startswith("mpc_solve_us")])
-
-    same = all(fixed(frames["two"]).equals(fixed(frames[n])) for n in ("one", "batched", "dask"))
+    same = all(_fixed(frames["two"]).equals(_fixed(frames[n])) for n in ("one", "batched", "dask"))
     table = frames["one"]
     loop, whole = table["wall_s"].median(), table["run_wall_s"].median()
     bare = _bare_step_s()
