@@ -335,14 +335,13 @@ def test_the_divergence_check_catches_a_batch_that_keeps_a_diverged_run(monkeypa
 
 
 def test_auto_batch_size_takes_four_tasks_a_worker_within_its_bounds():
-    cart = batch_size.trace_bytes(20001, 2, 1)  # a 10 s cart run: 2.7 MB
-    assert batch_size.auto_size(1000, 2, cart, MIN_SIZE) == 98  # 256 MB of traces a task
-    assert batch_size.auto_size(1000, 2, cart // 10, MIN_SIZE) == batch_size.MOST
+    cart = batch_size.trace_bytes(20001, 2, 1)  # a 10 s cart run: 4.2 MB
+    assert batch_size.auto_size(1000, 2, cart, MIN_SIZE) == batch_size.MOST == 100
     assert batch_size.auto_size(200, 2, cart, MIN_SIZE) == 25  # 8 tasks
     assert batch_size.auto_size(12, 2, cart, MIN_SIZE) == 1  # 2 a task: slower than alone
     huge = batch_size.MEMORY // 10  # a run whose trace is a tenth of a task's memory
     assert batch_size.auto_size(1000, 2, huge, MIN_SIZE) == 10
-    assert batch_size.resolve("auto", 1000, 2, True, cart) == 98
+    assert batch_size.resolve("auto", 1000, 2, True, cart) == 100
     assert batch_size.resolve("auto", 1000, 2, False, cart) == 1  # nothing batches: per run
     assert batch_size.resolve(7, 1000, 2, False, cart) == 7  # a number as given
 

@@ -5,8 +5,9 @@ accepts (``running.batch.batchable``) go to the workers ``auto_size`` at a time,
 per task (today's path: nothing to gain, and the finest progress and stop). ``auto_size``:
 four tasks per worker (the last ones balance the load; a stop signal waits for at most a
 task), at most ``MOST`` runs (batches of 1000 are slower than of 100: the runs' models,
-datas and controllers leave the caches) and at most ``MEMORY`` bytes of traces held at once
-per task; below ``running.batch.MIN_SIZE`` a batch would be slower than single runs, so 1.
+datas and controllers leave the caches) and at most ``MEMORY`` bytes of runs held at once
+per task (``trace_bytes``); below ``running.batch.MIN_SIZE`` a batch would be slower than
+single runs, so 1.
 
 Measured in ``benchmarks/bench_campaign.py`` (cost model): per run-step the batched cart is
 about 2x a bare ``mj_step`` at 100 runs, against 3.6x for single runs.
@@ -19,15 +20,16 @@ import math
 
 AUTO = "auto"
 MOST = 100  # runs per task
-MEMORY = 256 * 2**20  # bytes of traces a task may hold [B]
+MEMORY = 512 * 2**20  # bytes of runs a task may hold at once [B]
 TASKS_PER_WORKER = 4
 
 
 def trace_bytes(rows: int, n: int, m: int) -> int:
-    """An upper estimate of one run's trace [B]: rows samples of t, the state's fields (x,
-    x_nom, x_ref, x_meas: 4 n) and the inputs' and the controller's (u_cmd, u, w_m, u_mpc,
-    u_ism, sigma and a few more: 8 m), in float64."""
-    return rows * (1 + 4 * n + 8 * m) * 8
+    """An estimate of what one run of ``rows`` samples holds during a batch [B]: its trace
+    and the build's per-sample arrays (the disturbance's noise, the controller's records),
+    (2 + 6 n + 12 m) float64 a sample: 4.2 MB for a 10 s cart run, measured 4.6 MB (peak
+    RSS of 100 runs, docs/campaigns.md, Batched runs)."""
+    return rows * (2 + 6 * n + 12 * m) * 8
 
 
 def auto_size(runs: int, workers: int, per_run_bytes: int, min_size: int) -> int:
