@@ -1,9 +1,9 @@
 """mpcism-mj: a MuJoCo testbed for hierarchical MPC / Integral Sliding Mode control.
 
-The library API (``docs/api.md``): ``run``, ``build``, ``simulate``, ``load_config``; the
-extension points ``Controller``/``SimpleController`` (a user's controller),
-``Disturbance``/``MatchedForce`` (a user's disturbance) and the registries ``SCHEMES``,
-``DISTURBANCES``, ``SCENARIOS``.
+The library API (``docs/api.md``): ``run``, ``build``, ``simulate``, ``simulate_batch``,
+``load_config``, ``load``; the extension points ``Controller``/``SimpleController`` (a
+user's controller), ``Disturbance``/``MatchedForce`` (a user's disturbance) and the
+registries ``SCHEMES``, ``DISTURBANCES``, ``SCENARIOS``.
 
 The names are imported when first used (PEP 562): ``import mpcism_mj.cli`` (the console
 script) then imports no numerical library, so the command line can catch a Ctrl-C while
@@ -18,7 +18,7 @@ from typing import TYPE_CHECKING, Any
 from mpcism_mj._version import __version__ as __version__
 
 if TYPE_CHECKING:
-    from mpcism_mj.api import build, load, load_config, run, simulate
+    from mpcism_mj.api import build, load, load_config, run, simulate, simulate_batch
     from mpcism_mj.config import Config
     from mpcism_mj.control.base import Controller, SimpleController
     from mpcism_mj.errors import ConfigError, ControllerError, DesignWarning, SolverError
@@ -27,7 +27,7 @@ if TYPE_CHECKING:
     from mpcism_mj.running.loop import Result
 
 _MODULES = {  # where each public name lives
-    "mpcism_mj.api": ("build", "load", "load_config", "run", "simulate"),
+    "mpcism_mj.api": ("build", "load", "load_config", "run", "simulate", "simulate_batch"),
     "mpcism_mj.config": ("Config",),
     "mpcism_mj.control.base": ("Controller", "SimpleController"),
     "mpcism_mj.errors": ("ConfigError", "ControllerError", "DesignWarning", "SolverError"),
@@ -76,4 +76,5 @@ __all__ = [
     "load_config",
     "run",
     "simulate",
+    "simulate_batch",
 ]

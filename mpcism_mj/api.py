@@ -6,7 +6,8 @@
 
 ``run`` and ``build`` take a shipped controller name, a path to a TOML file, a dict of
 tables (as the TOML file would hold) or a ``Config``. ``build`` and ``simulate`` are the two
-halves of a run; ``build`` takes a user's ``Controller`` and ``Disturbance`` objects
+halves of a run (``simulate_batch``: many built runs stepped together, each the run
+``simulate`` gives); ``build`` takes a user's ``Controller`` and ``Disturbance`` objects
 (``docs/api.md``, ``examples/``). Bad input is a one-line ``ConfigError`` (a key, a value, a
 file) or ``ControllerError`` (a controller object), never an error from deep inside.
 """
@@ -25,6 +26,7 @@ from mpcism_mj.plant.disturbances import Disturbance
 from mpcism_mj.running import build as build_mod
 from mpcism_mj.running import metrics as metrics_mod
 from mpcism_mj.running import trace_files
+from mpcism_mj.running.batch import simulate_batch
 from mpcism_mj.running.loop import Result, simulate
 from mpcism_mj.running.stack import Stack
 
@@ -110,4 +112,4 @@ def load(run_dir: str | os.PathLike) -> Result:
     return result
 
 
-__all__ = ["build", "load", "load_config", "run", "simulate"]
+__all__ = ["build", "load", "load_config", "run", "simulate", "simulate_batch"]
