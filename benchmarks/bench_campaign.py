@@ -10,7 +10,7 @@ stopped at the end. Per-run overhead: ``run_wall_s`` (the worker's whole run: bu
 simulate, metrics) against ``wall_s`` (the simulation loop alone), from the table.
 
     python benchmarks/bench_campaign.py [--runs 200] [--batch 100] [--sizes 1,10,100]
-        [--duration 2.0] [--no-campaigns]
+        [--duration 2.0] [--no-campaigns] [--config cart_ism_mpc]
 
 Targets (README, Speed): 1 -> 2 local workers >= 1.7x; Dask on loopback <= 1.2x the local pool's
 time; per-run overhead outside the loop below the loop's own time.
@@ -48,12 +48,12 @@ def campaign(out: Path, runs: int, backend: list[str]) -> float:
     return time.perf_counter() - start
 
 
-def _stacks(runs: int, duration: float) -> list:
-    """``runs`` cart stacks (``cart_ism_mpc``), seeds 0.. and x0[0] spread over [-2.4, -2.0]."""
+def _stacks(runs: int, duration: float, name: str = "cart_ism_mpc") -> list:
+    """``runs`` cart stacks of the file ``name``, seeds 0.. and x0[0] spread over [-2.4, -2.0]."""
     return [
         mpcism_mj.build(
             mpcism_mj.load_config(
-                "cart_ism_mpc",
+                name,
                 [f"sim.seed={j}", f"sim.duration={duration}",
                  f"sim.x0=[{-2.4 + 0.4 * j / max(runs - 1, 1)!r},1.7]"],
             )
@@ -73,19 +73,20 @@ def _bare_step_s(steps: int = 200_000) -> float:
     return (time.perf_counter() - start) / steps
 
 
-def cost_model(sizes: list[int], duration: float) -> None:
-    """Per run-step cost of the single and the batched loop against a bare mj_step."""
+def cost_model(sizes: list[int], duration: float, name: str = "cart_ism_mpc") -> None:
+    """Per run-step cost of the single and the batched loop against a bare mj_step, for the
+    cart's controller file ``name``."""
     bare = _bare_step_s()
     steps = round(duration / 0.0005)
-    print(f"cost model: cart_ism_mpc, {duration:g} s runs ({steps} steps), loop only (no build)")
+    print(f"cost model: {name}, {duration:g} s runs ({steps} steps), loop only (no build)")
     print(f"  bare mj_step {bare * 1e6:.2f} us")
     for size in sizes:
-        alone = _stacks(size, duration)
+        alone = _stacks(size, duration, name)
         start = time.perf_counter()
         for stack in alone:
             mpcism_mj.simulate(stack)
         single = (time.perf_counter() - start) / (size * steps)
-        together = _stacks(size, duration)
+        together = _stacks(size, duration, name)
         start = time.perf_counter()
         simulate_batch(together)
         batched = (time.perf_counter() - start) / (size * steps)
@@ -102,10 +103,11 @@ def main() -> int:
     parser.add_argument("--sizes", default="1,10,100", help="batch sizes of the cost model")
     parser.add_argument("--duration", type=float, default=2.0, help="cost model runs [s]")
     parser.add_argument("--no-campaigns", action="store_true", help="the cost model only")
+    parser.add_argument("--config", default="cart_ism_mpc", help="the cost model's cart file")
     args = parser.parse_args()
     if not args.no_campaigns:
         campaigns(args.runs, args.batch)
-    cost_model([int(v) for v in args.sizes.split(",")], args.duration)
+    cost_model([int(v) for v in args.sizes.split(",")], args.duration, args.config)
     return 0
 
 

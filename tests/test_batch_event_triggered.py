@@ -162,9 +162,9 @@ def test_batch_sensor_and_input_law_is_the_scalar_one_on_random_states(variant):
         u_drive, u_mpc = rng.uniform(-3, 3, 3), rng.uniform(-2, 2, 3)
         flying = rng.random(3) < 0.5
         phi = rng.normal(size=3) * scale[:, 0]
-        batch.conf1, batch.conf2 = conf[:, 0].copy(), conf[:, 1].copy()
-        batch.cand1, batch.cand2 = cand[:, 0].copy(), cand[:, 1].copy()
+        batch.conf, batch.cand = conf.T.copy(), cand.T.copy()
         batch.u_drive, batch.in_flight = u_drive.copy(), flying.copy()
+        batch.n_flying = int(flying.sum())
         batch.u_mpc, batch.phi = u_mpc.copy(), phi.copy()
         due, _ = batch.check(i, X)
         u = batch.inputs(i, X)
@@ -175,16 +175,16 @@ def test_batch_sensor_and_input_law_is_the_scalar_one_on_random_states(variant):
             s.u, s.pending = float(u_drive[b]), (0 if flying[b] else -1)
             s.last_sent, s.suppressed = 0, 0
             c.ism._s_phi = float(phi[b])
-            sent = s.check(i, X[b])
-            assert sent == bool(due is not None and due[b] and not flying[b])
-            assert s.suppressed == int(bool(due is not None and due[b] and flying[b]))
+            sent, due_b = s.check(i, X[b]), due is not None and b in due
+            assert sent == (due_b and not flying[b])
+            assert s.suppressed == int(due_b and flying[b])
             checked = (k.checked_1[i], k.checked_2[i])  # x when sent (``transmit``'s part)
-            assert checked == tuple(X[b] if sent else batch.rec_checked[i, b])
+            assert checked == tuple(X[b] if sent else batch.rec_checked[i, :, b])
             assert s.error_sq[i] == batch.rec_err[i, b]
             assert s.threshold_sq[i] == batch.rec_thr[i, b]
             if not sent:
-                assert (k.candidate_1, k.candidate_2) == (batch.cand1[b], batch.cand2[b])
-            assert (k.confirmed_1, k.confirmed_2) == (batch.conf1[b], batch.conf2[b])
+                assert (k.candidate_1, k.candidate_2) == tuple(batch.cand[:, b])
+            assert (k.confirmed_1, k.confirmed_2) == tuple(batch.conf[:, b])
             if i % every == 0:
                 c.ism.realign(X[b])
             command = c.inputs.step(i, X[b], float(u_mpc[b]), s)

@@ -95,7 +95,7 @@ class EventTriggeredBatch:
     together; each run's transmissions and events through its own objects.
 
     ``controllers``: B controllers already ``reset``; ``rows``: physics samples of the run
-    (n_steps + 1). Per run (B,): the copies ``conf1/2`` and ``cand1/2``, ``in_flight``
+    (n_steps + 1). Per run: the copies ``conf`` and ``cand`` (2, B), ``in_flight``
     (a state sent and not yet answered), ``u_drive`` (the input driving the copies), ``u_mpc``
     (what the actuator applies), ``next_event`` (the run's ``_next_event``), the ISM's
     ``phi``, ``u_ism``, ``sigma``. Per sample (rows, B): the records ``finish`` hands to
@@ -108,15 +108,15 @@ class EventTriggeredBatch:
         first = controllers[0]
         self.sensors = [c.sensor for c in controllers]
         self.kernels = [s.kernel for s in self.sensors]
-        coefficients = np.array([k.coefficients for k in self.kernels])  # (B, 6)
-        self.a11, self.a12, self.a21, self.a22, self.b1, self.b2 = (
-            np.ascontiguousarray(coefficients[:, j]) for j in range(6)
-        )
-        self.conf1 = np.array([k.confirmed_1 for k in self.kernels])
-        self.conf2 = np.array([k.confirmed_2 for k in self.kernels])
-        self.cand1 = np.array([k.candidate_1 for k in self.kernels])
-        self.cand2 = np.array([k.candidate_2 for k in self.kernels])
+        # (a11, a12, a21, a22, b1, b2) per run as three (2, B) columns: a copy's two
+        # components a_j1 x1 + a_j2 x2 + b_j u in one expression, each element the kernel's
+        k = np.array([kern.coefficients for kern in self.kernels]).T  # (6, B)
+        self._a1, self._a2, self._b = k[[0, 2]].copy(), k[[1, 3]].copy(), k[[4, 5]].copy()
+        self.conf = np.array([[kern.confirmed_1, kern.confirmed_2] for kern in self.kernels]).T
+        self.cand = np.array([[kern.candidate_1, kern.candidate_2] for kern in self.kernels]).T
+        self.conf, self.cand = self.conf.copy(), self.cand.copy()  # (2, B), C-contiguous
         self.in_flight = np.array([s.pending >= 0 for s in self.sensors])
+        self.n_flying = int(self.in_flight.sum())
         self.u_drive = np.array([float(s.u) for s in self.sensors])
         self.eps1_sq = np.array([s.eps1_sq for s in self.sensors])
         self.eps2_sq = np.array([s.eps2_sq for s in self.sensors])
@@ -131,6 +131,9 @@ class EventTriggeredBatch:
         inputs = [c.inputs for c in controllers]
         self.lo = np.array([p.lo for p in inputs])
         self.hi = np.array([p.hi for p in inputs])
+        # lo < 0 < hi: min(max(u, lo), hi) is the clip's ``hi if u > hi else (lo if u < lo
+        # else u)`` to the bit (NaN through; a signed zero meets no bound); else np.where
+        self._clip_fast = bool(np.all(self.lo < 0.0) and np.all(self.hi > 0.0))
         self.drive_total = inputs[0].drive_total
         self.ism_every = first.schedule.ism_every
         self.mpc_every = first.schedule.mpc_every
@@ -152,7 +155,7 @@ class EventTriggeredBatch:
             self.rec_u_ism = np.zeros((rows, B))
             self.rec_sigma = np.zeros((rows, B))
         self.rec_u_mpc = np.zeros((rows, B))  # one row per sample, written at once
-        self.rec_checked = np.zeros((rows, B, 2))
+        self.rec_checked = np.zeros((rows, 2, B))  # the copy checked, per component
         self.rec_err = np.zeros((rows, B))
         self.rec_thr = np.zeros((rows, B))
         self._live = np.ones(B, dtype=bool)
@@ -171,7 +174,7 @@ class EventTriggeredBatch:
             self.soonest = int(self.next_event.min())
         due, refresh = self.check(i, X)
         if due is not None:
-            for b in np.flatnonzero(due).tolist():
+            for b in due:
                 self.transmit(i, b, X[b], refresh is not None and bool(refresh[b]))
         if i >= self.soonest:
             for b in np.flatnonzero(self.next_event <= i).tolist():
@@ -183,37 +186,30 @@ class EventTriggeredBatch:
                 check_command(U[b], 1, self._name)
         return U
 
-    def check(self, i: int, X: np.ndarray) -> tuple[np.ndarray | None, np.ndarray | None]:
+    def check(self, i: int, X: np.ndarray) -> tuple[list[int] | None, np.ndarray | None]:
         """``SmartSensor.check``'s copies and test (29) for every run at step i, recorded:
-        (the live runs due to transmit or None, those of them due to a refresh or None)."""
-        x1, x2 = X[:, 0], X[:, 1]
-        flying = self.in_flight
+        (the live runs due to transmit or None, the (B,) mask of those due to a refresh or
+        None)."""
+        XT = X.T  # (2, B)
         if i:
-            u, a11, a12, a21, a22, b1, b2 = (
-                self.u_drive, self.a11, self.a12, self.a21, self.a22, self.b1, self.b2
-            )  # fmt: skip
-            p1, p2 = self.conf1, self.conf2
-            self.conf1 = h1 = a11 * p1 + a12 * p2 + b1 * u
-            self.conf2 = h2 = a21 * p1 + a22 * p2 + b2 * u
-            if flying.any():
-                p1, p2 = self.cand1, self.cand2
-                c1 = a11 * p1 + a12 * p2 + b1 * u
-                c2 = a21 * p1 + a22 * p2 + b2 * u
-                self.cand1 = np.where(flying, c1, p1)
-                self.cand2 = np.where(flying, c2, p2)
-                h1 = np.where(flying, c1, h1)
-                h2 = np.where(flying, c2, h2)
+            u, a1, a2, bu = self.u_drive, self._a1, self._a2, self._b
+            p = self.conf
+            self.conf = h = a1 * p[0] + a2 * p[1] + bu * u
+            if self.n_flying:
+                flying = self.in_flight
+                p = self.cand
+                c = a1 * p[0] + a2 * p[1] + bu * u
+                self.cand = np.where(flying, c, p)
+                h = np.where(flying, c, h)
         else:
-            h1 = np.where(flying, self.cand1, self.conf1)
-            h2 = np.where(flying, self.cand2, self.conf2)
-        checked = self.rec_checked[i]
-        checked[:, 0] = h1
-        checked[:, 1] = h2
-        e1, e2 = h1 - x1, h2 - x2
-        err = e1 * e1 + e2 * e2
-        x_sq = x1 * x1 + x2 * x2
-        thr = self.eps1_sq * x_sq
-        thr = np.where(thr < self.eps2_sq, self.eps2_sq, thr)
+            h = np.where(self.in_flight, self.cand, self.conf)
+        self.rec_checked[i] = h
+        e = h - XT
+        e *= e
+        err = e[0] + e[1]
+        xx = XT * XT
+        thr = self.eps1_sq * (xx[0] + xx[1])
+        np.maximum(thr, self.eps2_sq, out=thr)  # thr < eps2^2: eps2^2 (NaN kept, as there)
         self.rec_err[i] = err
         self.rec_thr[i] = thr
         due = None
@@ -223,7 +219,11 @@ class EventTriggeredBatch:
         elif i == 0:
             due = self._live
         elif i % self.check_every == 0:
-            due = (err > thr) & self._live
+            hits = np.flatnonzero(err > thr)
+            if hits.size:
+                due = np.zeros_like(self._live)
+                due[hits] = True
+                due &= self._live
         refresh = None
         if self.refreshing:
             refresh = (self.refresh_every > 0) & (i - self.last_sent >= self.refresh_every)
@@ -233,9 +233,10 @@ class EventTriggeredBatch:
                 due = due | refresh
             else:
                 due = refresh
-        if due is not None and not due.any():
-            due = None
-        return due, refresh
+        if due is None:
+            return None, None
+        runs = np.flatnonzero(due).tolist()
+        return (runs or None), refresh
 
     def transmit(self, i: int, b: int, x: np.ndarray, refresh: bool) -> None:
         """Run b is due to transmit x (2,) at step i: the rest of ``SmartSensor.check`` (a
@@ -244,14 +245,15 @@ class EventTriggeredBatch:
         if self.in_flight[b]:
             sensor.suppressed += 1
             return
-        self.cand1[b], self.cand2[b] = x.tolist()  # the kernel's start_candidate
-        self.rec_checked[i, b] = x
+        self.cand[:, b] = x  # the kernel's start_candidate
+        self.rec_checked[i, :, b] = x
         sensor.pending = sensor.last_sent = i
         self.last_sent[b] = i
         sensor.deadline = i + sensor.round_trip
         if refresh:
             sensor.refreshes += 1
         self.in_flight[b] = True
+        self.n_flying += 1
         ctrl = self.controllers[b]
         ctrl._update_flags[i] = 1
         ctrl.n_up += 1
@@ -261,15 +263,21 @@ class EventTriggeredBatch:
         self.next_event[b] = i
         self.soonest = i
 
+    def _to_kernel(self, b: int) -> None:
+        kernel = self.kernels[b]
+        kernel.confirmed_1, kernel.confirmed_2 = self.conf[:, b].tolist()
+        kernel.candidate_1, kernel.candidate_2 = self.cand[:, b].tolist()
+
     def events(self, i: int, b: int) -> None:
         """Run b's own ``_events(i)`` on its copies (written into its kernel and read back)."""
         ctrl, kernel = self.controllers[b], self.kernels[b]
-        kernel.confirmed_1, kernel.confirmed_2 = float(self.conf1[b]), float(self.conf2[b])
-        kernel.candidate_1, kernel.candidate_2 = float(self.cand1[b]), float(self.cand2[b])
+        self._to_kernel(b)
         ctrl._events(i)
-        self.conf1[b], self.conf2[b] = kernel.confirmed_1, kernel.confirmed_2
-        self.cand1[b], self.cand2[b] = kernel.candidate_1, kernel.candidate_2
-        self.in_flight[b] = ctrl.sensor.pending >= 0
+        self.conf[0, b], self.conf[1, b] = kernel.confirmed_1, kernel.confirmed_2
+        self.cand[0, b], self.cand[1, b] = kernel.candidate_1, kernel.candidate_2
+        flying = ctrl.sensor.pending >= 0
+        self.n_flying += int(flying) - int(self.in_flight[b])
+        self.in_flight[b] = flying
         self.u_mpc[b] = ctrl._u_mpc_now
         self.next_event[b] = ctrl._next_event
 
@@ -290,7 +298,10 @@ class EventTriggeredBatch:
             u = u_mpc + 0.0  # the single path's u_mpc + u_ism, u_ism = 0.0
         if self.drive_total:
             hi, lo = self.hi, self.lo
-            self.u_drive = np.where(u > hi, hi, np.where(u < lo, lo, u))
+            if self._clip_fast:
+                self.u_drive = np.minimum(np.maximum(u, lo), hi)
+            else:
+                self.u_drive = np.where(u > hi, hi, np.where(u < lo, lo, u))
         else:
             self.u_drive = u_mpc.copy()
         return u
@@ -322,10 +333,9 @@ class EventTriggeredBatch:
         and sensor), its copies, ISM and input written back."""
         ctrl = self.controllers[b]
         sensor, kernel, inputs = ctrl.sensor, self.kernels[b], ctrl.inputs
-        kernel.confirmed_1, kernel.confirmed_2 = float(self.conf1[b]), float(self.conf2[b])
-        kernel.candidate_1, kernel.candidate_2 = float(self.cand1[b]), float(self.cand2[b])
-        kernel.checked_1 = self.rec_checked[:samples, b, 0]
-        kernel.checked_2 = self.rec_checked[:samples, b, 1]
+        self._to_kernel(b)
+        kernel.checked_1 = self.rec_checked[:samples, 0, b]
+        kernel.checked_2 = self.rec_checked[:samples, 1, b]
         sensor.error_sq = self.rec_err[:samples, b]
         sensor.threshold_sq = self.rec_thr[:samples, b]
         sensor.u = float(self.u_drive[b])
