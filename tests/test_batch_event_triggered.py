@@ -38,6 +38,7 @@ VARIANTS = [
     ["ism.variant='filtered'", "ism.realign=false"],
     ["disturbance.kind='friction'", "disturbance.frictionloss=0.3"],
     ["mpc.terminal='none'"],  # the sensor's refreshes before the plan runs out
+    ["ism.enabled=false", "mpc.design='nominal'"],  # u = u_MPC alone
 ]
 #: more of them, in CI (-m slow)
 MORE_VARIANTS = [
@@ -197,3 +198,18 @@ def test_batch_sensor_and_input_law_is_the_scalar_one_on_random_states(variant):
             other = (a11 * p1 + (a12 * p2 + b1 * w), a21 * p1 + (a22 * p2 + b2 * w))
             order_differs |= other != (k.confirmed_1, k.confirmed_2)
     assert order_differs
+
+
+# -- mutations (python -m pytest -m mutation): the equality checks notice a broken batch ----
+
+
+@pytest.mark.mutation
+def test_the_equality_check_catches_a_batch_ism_without_the_gemv(monkeypatch):
+    from tests.test_batch import _EinsumNumPy
+
+    monkeypatch.setattr(event_triggered_batch, "np", _EinsumNumPy())
+    runs = [
+        [f"sim.seed={j}", "sim.duration=0.4", "ism.G=[1.3,0.7]", x0] for j, x0 in enumerate(CART_X0)
+    ]
+    with pytest.raises(AssertionError):
+        assert_same_runs(NAME, runs)
