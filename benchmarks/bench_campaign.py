@@ -16,7 +16,8 @@ Per-run overhead: ``run_wall_s`` (the worker's whole run: build, simulate, metri
 
     python benchmarks/bench_campaign.py [--runs 200] [--batch 100] [--sizes 1,10,100]
         [--duration 2.0] [--targets-runs 1000] [--others-runs 200]
-        [--no-campaigns] [--no-targets] [--no-cost-model]
+        [--cost-configs cart_ism_mpc,arm_tracking] [--no-campaigns] [--no-targets]
+        [--no-cost-model]
 
 Targets (README, Speed): 1 -> 2 local workers >= 1.7x; Dask on loopback <= 1.2x the local pool's
 time; per-run overhead outside the loop below the loop's own time. Issue 19: the 1000-run
@@ -194,6 +195,9 @@ def main() -> int:
     parser.add_argument("--no-campaigns", action="store_true", help="skip the 200-run section")
     parser.add_argument("--no-targets", action="store_true", help="skip issue 19's campaigns")
     parser.add_argument("--no-cost-model", action="store_true", help="skip the cost model")
+    parser.add_argument(
+        "--cost-configs", default="cart_ism_mpc,arm_tracking", help="the cost model's files"
+    )
     args = parser.parse_args()
     if not args.no_campaigns:
         campaigns(args.runs, args.batch)
@@ -201,7 +205,7 @@ def main() -> int:
         targets(args.targets_runs, args.others_runs)
     if not args.no_cost_model:
         sizes = [int(v) for v in args.sizes.split(",")]
-        for name in ("cart_ism_mpc", "arm_tracking"):
+        for name in args.cost_configs.split(","):
             cost_model(sizes, args.duration, name)
     return 0
 
