@@ -12,7 +12,7 @@ One batch's loop, per physics sample i (the single loop's order, run by run):
 * every run's state x (B, n) is in one array, recorded into each run's trace row i;
 * the controllers of all runs step at once (a ``ControllerBatch`` of one of ``KINDS``): each
   run's own solve at its own MPC instants, the fast laws between them as NumPy expressions
-  over the batch (``schemes/periodic_batch.py``);
+  over the batch (``schemes/periodic_batch.py``, ``schemes/multirate_batch.py``);
 * every run's MuJoCo step in a Python loop over its own ``MjData`` (one ``MjModel`` per
   run: a run may change its model): the cart's fast path with the disturbance's arithmetic
   of ``Plant.step`` inlined (``_CartPhysics``), or each run's own ``Plant.step`` for any
@@ -44,7 +44,7 @@ from mpcism_mj.plant.disturbances import CoulombFriction, UnmatchedNoise
 from mpcism_mj.plant.mujoco_plant import Plant
 from mpcism_mj.running.loop import Ending, Result, bad_state, diverged, finished, simulate
 from mpcism_mj.running.stack import Stack
-from mpcism_mj.schemes import periodic_batch
+from mpcism_mj.schemes import multirate_batch, periodic_batch
 
 #: the smallest batch worth its loop: measured on the cart (benchmarks/bench_campaign.py,
 #: 1 s runs), per run-step 3.7-4.2x a bare mj_step alone against 5.9x batched for 2 runs,
@@ -93,7 +93,7 @@ class ControllerBatch(Protocol):
 #: ``group_key(controller) -> tuple`` (what runs of one batch share besides the schedule)
 #: and ``make(controllers, rows) -> ControllerBatch``; the first that accepts a controller
 #: batches it
-KINDS: tuple = (periodic_batch,)
+KINDS: tuple = (periodic_batch, multirate_batch)
 
 
 def _kind(controller: object):
@@ -103,7 +103,8 @@ def _kind(controller: object):
 def batchable(stack: Stack) -> bool:
     """Whether the batched loop runs this stack (else ``simulate_batch`` runs it alone): a
     controller one of ``KINDS`` batches (the periodic scheme with the continuous ISM on one
-    input, ``periodic_batch``), and no sensing or actuation stage. Any plant: a one-joint,
+    input, ``periodic_batch``; the multirate scheme on one input, with its discrete ISM or
+    without ISM, ``multirate_batch``), and no sensing or actuation stage. Any plant: a one-joint,
     one-input plant with a disturbance of the kinds ``paper``, ``constant``, ``friction``
     or ``none`` through the cart's fast path (``_physics``), any other through its own
     ``Plant.step``."""
