@@ -28,6 +28,8 @@ from mpcism_mj.schemes.periodic_batch import PeriodicISMBatch
 SHIPPED = sorted(p.stem for p in (Path(__file__).parent.parent / "controllers").glob("*.toml"))
 FAST = {"cart_ism_mpc", "cart_tube_mpc"}  # the others build in 0.1-0.9 s each: CI (-m slow)
 CART_X0 = ["sim.x0=[-2.2,1.7]", "sim.x0=[-2.0,1.5]", "sim.x0=[-1.9,1.6]"]
+#: the shipped files whose runs the batched loop runs (the others: the fallback, guarded)
+BATCHED = {"cart_ism_mpc", "cart_multirate", "cart_multirate_friction"}
 
 
 def stacks(name: str, runs: list[list[str]], **kw) -> list:
@@ -73,7 +75,7 @@ def test_every_shipped_file_runs_the_same_batched_as_alone(name):
     if name == "cart_ism_mpc":
         runs = [[*ov, x0] for ov, x0 in zip(runs, CART_X0, strict=True)]
     supported = assert_same_runs(name, runs)
-    assert all(supported) == (name == "cart_ism_mpc")  # the others: the fallback, guarded
+    assert all(supported) == (name in BATCHED)  # the others: the fallback, guarded
 
 
 @pytest.mark.parametrize(
@@ -180,6 +182,7 @@ def test_the_predicate_says_which_stacks_the_batch_runs():
         return stacks(name, [["sim.duration=0.1", *overrides]], **kw)[0]
 
     assert batchable(one("cart_ism_mpc"))
+    assert batchable(one("cart_multirate"))  # schemes/multirate_batch.py (test_batch_multirate)
     for kind in ("constant", "friction", "none"):  # the cart's fast path
         assert batchable(one("cart_ism_mpc", [f"disturbance.kind='{kind}'"]))
         assert batch_mod._physics(one("cart_ism_mpc", [f"disturbance.kind='{kind}'"]).plant)
@@ -193,7 +196,7 @@ def test_the_predicate_says_which_stacks_the_batch_runs():
         one("cart_ism_mpc", ["actuation.lag=0.002"]),
         one("cart_ism_mpc", controller=Hold(1)),
         one("cart_tube_mpc"),
-        one("cart_multirate"),
+        one("two_carts_multirate"),  # two inputs
         one("cart_event_triggered"),
         one("two_carts_ism_mpc"),
     ]
