@@ -2,7 +2,8 @@
 (``--batch``) on 2 workers and on a 2-worker Dask cluster on loopback, and each run's overhead
 outside its simulation loop; then the batched loop's cost model (issue 19): the per run-step
 cost of the single loop (``simulate``) and of the batched loop (``simulate_batch``) against a
-bare ``mj_step`` of the cart, for batches of 1, 10, 100 (and 1000 with ``--sizes``) runs.
+bare ``mj_step`` of the cart, for batches of 1, 10, 100 (and 1000 with ``--sizes``) runs
+(of ``cart_ism_mpc``, or of another cart file with ``--config``, e.g. ``cart_multirate``).
 
 All three campaigns run the same plan (``cart_ism_mpc``, seed 0, x0 varied), one after the
 other in this run; the Dask scheduler and its worker are started here on 127.0.0.1 and
@@ -10,7 +11,7 @@ stopped at the end. Per-run overhead: ``run_wall_s`` (the worker's whole run: bu
 simulate, metrics) against ``wall_s`` (the simulation loop alone), from the table.
 
     python benchmarks/bench_campaign.py [--runs 200] [--batch 100] [--sizes 1,10,100]
-        [--duration 2.0] [--no-campaigns]
+        [--duration 2.0] [--config cart_ism_mpc] [--no-campaigns]
 
 Targets (README, Speed): 1 -> 2 local workers >= 1.7x; Dask on loopback <= 1.2x the local pool's
 time; per-run overhead outside the loop below the loop's own time.
@@ -48,12 +49,13 @@ def campaign(out: Path, runs: int, backend: list[str]) -> float:
     return time.perf_counter() - start
 
 
-def _stacks(runs: int, duration: float) -> list:
-    """``runs`` cart stacks (``cart_ism_mpc``), seeds 0.. and x0[0] spread over [-2.4, -2.0]."""
+def _stacks(runs: int, duration: float, name: str = "cart_ism_mpc") -> list:
+    """``runs`` cart stacks (of the file ``name``), seeds 0.. and x0[0] spread over
+    [-2.4, -2.0]."""
     return [
         mpcism_mj.build(
             mpcism_mj.load_config(
-                "cart_ism_mpc",
+                name,
                 [f"sim.seed={j}", f"sim.duration={duration}",
                  f"sim.x0=[{-2.4 + 0.4 * j / max(runs - 1, 1)!r},1.7]"],
             )
@@ -62,9 +64,9 @@ def _stacks(runs: int, duration: float) -> list:
     ]  # fmt: skip
 
 
-def _bare_step_s(steps: int = 200_000) -> float:
+def _bare_step_s(steps: int = 200_000, name: str = "cart_ism_mpc") -> float:
     """One bare ``mj_step`` of the cart's model [s]: a tight loop over one MjData."""
-    model = _stacks(1, 0.1)[0].plant.model
+    model = _stacks(1, 0.1, name)[0].plant.model
     data = mujoco.MjData(model)
     data.qpos[0] = -2.2
     start = time.perf_counter()
@@ -73,19 +75,19 @@ def _bare_step_s(steps: int = 200_000) -> float:
     return (time.perf_counter() - start) / steps
 
 
-def cost_model(sizes: list[int], duration: float) -> None:
+def cost_model(sizes: list[int], duration: float, name: str = "cart_ism_mpc") -> None:
     """Per run-step cost of the single and the batched loop against a bare mj_step."""
-    bare = _bare_step_s()
+    bare = _bare_step_s(name=name)
     steps = round(duration / 0.0005)
-    print(f"cost model: cart_ism_mpc, {duration:g} s runs ({steps} steps), loop only (no build)")
+    print(f"cost model: {name}, {duration:g} s runs ({steps} steps), loop only (no build)")
     print(f"  bare mj_step {bare * 1e6:.2f} us")
     for size in sizes:
-        alone = _stacks(size, duration)
+        alone = _stacks(size, duration, name)
         start = time.perf_counter()
         for stack in alone:
             mpcism_mj.simulate(stack)
         single = (time.perf_counter() - start) / (size * steps)
-        together = _stacks(size, duration)
+        together = _stacks(size, duration, name)
         start = time.perf_counter()
         simulate_batch(together)
         batched = (time.perf_counter() - start) / (size * steps)
@@ -101,11 +103,12 @@ def main() -> int:
     parser.add_argument("--batch", type=int, default=100, help="--batch of the batched campaign")
     parser.add_argument("--sizes", default="1,10,100", help="batch sizes of the cost model")
     parser.add_argument("--duration", type=float, default=2.0, help="cost model runs [s]")
+    parser.add_argument("--config", default="cart_ism_mpc", help="the cost model's cart file")
     parser.add_argument("--no-campaigns", action="store_true", help="the cost model only")
     args = parser.parse_args()
     if not args.no_campaigns:
         campaigns(args.runs, args.batch)
-    cost_model([int(v) for v in args.sizes.split(",")], args.duration)
+    cost_model([int(v) for v in args.sizes.split(",")], args.duration, args.config)
     return 0
 
 
