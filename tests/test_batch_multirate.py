@@ -56,7 +56,8 @@ SLOW_VARIANTS = [
     ["allocation.rule='threshold'"],
     ["allocation.table=[]"],
     ["mpc.tightening='box'"],
-    ["sim.duration=0.37"],  # the last ISM period cut short
+    ["sim.duration=0.3705"],  # 741 steps: the last sample inside an ISM period
+    ["sim.duration=0.2"],  # 400 steps: the last sample an MPC instant
 ]
 
 
@@ -65,7 +66,7 @@ SLOW_VARIANTS = [
 )
 def test_cart_multirate_variants_run_the_same_batched(overrides):
     runs = [
-        [f"sim.seed={j}", "sim.duration=0.3", x0, *overrides] for j, x0 in enumerate(CART_X0[:2])
+        [f"sim.seed={j}", "sim.duration=0.25", x0, *overrides] for j, x0 in enumerate(CART_X0[:2])
     ]
     assert all(assert_same_runs("cart_multirate", runs))
 

@@ -27,6 +27,14 @@ elementwise and in its order ((x - h_prev) - B_d u_prev, (h_x - h_hat) + d_hat),
 clips as ``np.where`` of the scalar comparisons (``max(lo, total)`` is ``total`` if
 ``total > lo`` else ``lo``), math.sqrt as np.sqrt (both IEEE's correctly rounded root).
 
+Refused (run alone by ``simulate_batch``): more than one input (the matrix law of
+``DiscreteISM.update``, whose ``np.clip`` and matrix products are another path), a nominal
+map other than ``LinearNominalMap`` (its h_d is the user's code), a subclass or a wrapper
+(the arm's ``InverseDynamicsLoop``): the batch would not know their arithmetic.
+
+After the run, each run's ``DiscreteISM`` holds the state of its last MPC instant (nothing
+reads it after the run: the monitor, the trace and the counters are complete).
+
 This module knows the private state of ``multirate.MultirateController`` and
 ``discrete_ism.DiscreteISM``; ``batchable`` says for which controllers that knowledge holds.
 """
