@@ -30,7 +30,7 @@ SHIPPED = sorted(p.stem for p in (Path(__file__).parent.parent / "controllers").
 FAST = {"cart_ism_mpc", "cart_tube_mpc"}  # the others build in 0.1-0.9 s each: CI (-m slow)
 CART_X0 = ["sim.x0=[-2.2,1.7]", "sim.x0=[-2.0,1.5]", "sim.x0=[-1.9,1.6]"]
 #: the shipped files the batched loop runs (the others through the fallback, guarded)
-BATCHED = {"cart_ism_mpc", "cart_event_triggered"}
+BATCHED = {"cart_ism_mpc", "cart_multirate", "cart_multirate_friction", "cart_event_triggered"}
 
 
 def stacks(name: str, runs: list[list[str]], **kw) -> list:
@@ -184,6 +184,7 @@ def test_the_predicate_says_which_stacks_the_batch_runs():
 
     assert batchable(one("cart_ism_mpc"))
     assert batchable(one("cart_event_triggered"))  # tests/test_batch_event_triggered.py
+    assert batchable(one("cart_multirate"))  # schemes/multirate_batch.py (test_batch_multirate)
     for kind in ("constant", "friction", "none"):  # the cart's fast path
         assert batchable(one("cart_ism_mpc", [f"disturbance.kind='{kind}'"]))
         assert batch_mod._physics(one("cart_ism_mpc", [f"disturbance.kind='{kind}'"]).plant)
@@ -197,7 +198,7 @@ def test_the_predicate_says_which_stacks_the_batch_runs():
         one("cart_ism_mpc", ["actuation.lag=0.002"]),
         one("cart_ism_mpc", controller=Hold(1)),
         one("cart_tube_mpc"),
-        one("cart_multirate"),
+        one("two_carts_multirate"),  # two inputs
         one("two_carts_event_triggered"),
         one("two_carts_ism_mpc"),
     ]
