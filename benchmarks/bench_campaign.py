@@ -1,6 +1,7 @@
 """Campaign throughput: 200 cart rollouts of 10 s on 1 and 2 local workers, batched
 (``--batch``) on 2 workers and on a 2-worker Dask cluster on loopback, and each run's overhead
-outside its simulation loop; then the speed targets of issue 19: whole campaigns of
+outside its simulation loop; the build of a design already seen, with and without the
+design's memo; then the speed targets of issue 19: whole campaigns of
 ``cart_ism_mpc`` (1000 runs), ``cart_multirate``, ``cart_event_triggered`` and
 ``arm_tracking`` on 2 workers, batched (the default ``--batch auto``) and one run per task
 (``--batch 1``), against the same number of bare ``mj_step`` calls of each file's plant spread
@@ -16,8 +17,8 @@ Per-run overhead: ``run_wall_s`` (the worker's whole run: build, simulate, metri
 
     python benchmarks/bench_campaign.py [--runs 200] [--batch 100] [--sizes 1,10,100]
         [--duration 2.0] [--targets-runs 1000] [--others-runs 200]
-        [--cost-configs cart_ism_mpc,arm_tracking] [--no-campaigns] [--no-targets]
-        [--no-cost-model]
+        [--cost-configs cart_ism_mpc,arm_tracking] [--no-campaigns] [--no-builds]
+        [--no-targets] [--no-cost-model]
 
 Targets (README, Speed): 1 -> 2 local workers >= 1.7x; Dask on loopback <= 1.2x the local pool's
 time; per-run overhead outside the loop below the loop's own time. Issue 19: the 1000-run
@@ -30,7 +31,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import io
+import os
 import socket
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -179,6 +182,28 @@ def targets(runs_first: int, runs_others: int, workers: int = 2) -> None:
             )
 
 
+def builds(repeats: int = 8) -> None:
+    """The median build of a design already seen in the process, with the design's memo
+    (``mpcism_mj._memo``) and without it (``MPCISM_MJ_NO_MEMO=1``), interleaved."""
+    print(f"build of a seen design (median of {repeats} seeds, one process)")
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        for name in TARGETS:
+            times: dict[str, list[float]] = {"memo": [], "no memo": []}
+            mpcism_mj.build(mpcism_mj.load_config(name, []))  # the first build: imports, memo
+            for j in range(repeats):
+                for label in times:
+                    if label == "no memo":
+                        os.environ["MPCISM_MJ_NO_MEMO"] = "1"
+                    cfg = mpcism_mj.load_config(name, [f"sim.seed={j}"])
+                    start = time.perf_counter()
+                    mpcism_mj.build(cfg)
+                    times[label].append(time.perf_counter() - start)
+                    os.environ.pop("MPCISM_MJ_NO_MEMO", None)
+            memo, none = (statistics.median(times[k]) * 1e3 for k in ("memo", "no memo"))
+            print(f"  {name:21s} without the memo {none:6.1f} ms, with it {memo:6.1f} ms")
+
+
 def _fixed(f: pd.DataFrame) -> pd.DataFrame:
     timing = ("wall_s", "rtf", "run_wall_s")
     return f.drop(columns=[c for c in f if c in timing or c.startswith("mpc_solve_us")])
@@ -195,12 +220,15 @@ def main() -> int:
     parser.add_argument("--no-campaigns", action="store_true", help="skip the 200-run section")
     parser.add_argument("--no-targets", action="store_true", help="skip issue 19's campaigns")
     parser.add_argument("--no-cost-model", action="store_true", help="skip the cost model")
+    parser.add_argument("--no-builds", action="store_true", help="skip the builds' section")
     parser.add_argument(
         "--cost-configs", default="cart_ism_mpc,arm_tracking", help="the cost model's files"
     )
     args = parser.parse_args()
     if not args.no_campaigns:
         campaigns(args.runs, args.batch)
+    if not args.no_builds:
+        builds()
     if not args.no_targets:
         targets(args.targets_runs, args.others_runs)
     if not args.no_cost_model:

@@ -350,8 +350,10 @@ def test_a_thousand_in_assumption_runs_violate_nothing(tmp_path, name):
     argv = [name, "--runs", "1000", "--seed", "0",
             "--vary", "sim.x0[0]=uniform(-2.4,-2.0)", "--vary", "sim.x0[1]=uniform(1.5,1.9)",
             "--vary", "disturbance.matched_amplitude=uniform(0,1)",
-            "--fail-on-violation", "--out", str(tmp_path / "k")]  # fmt: skip
+            "--fail-on-violation", "--workers", "2", "--out", str(tmp_path / "k")]  # fmt: skip
     assert run_campaign(argv) == 0
     frame = pd.read_parquet(tmp_path / "k" / "runs.parquet")
     assert len(frame) == 1000 and (frame["status"] == "ok").all()
     assert (frame["max_state_violation"] == 0).all() and (frame["max_input_violation"] == 0).all()
+    # batched (--batch auto): 100 runs a task on 2 workers, a batch's loop time shared by its runs
+    assert frame["wall_s"].nunique() == 10
