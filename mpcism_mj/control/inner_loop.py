@@ -113,12 +113,16 @@ class InverseDynamicsLoop(Controller):
                 tr["v" + key[1:]] = tr[key].copy()
         if "u_mpc" in tr:
             tr["u_mpc"][:samples] = law.commands(x, tr["v_mpc"][:samples])
+        M = None
         for key in ("u_ism", "u_ism_bound", "u_tube"):
             if key in tr:
-                values = tr["v" + key[1:]]
-                for i in range(samples):
-                    M = law.mass_matrix(x[i, : self.nq])
-                    tr[key][i] = (np.abs(M) if key == "u_ism_bound" else M) @ values[i]
+                if M is None:  # M_hat of every row, once
+                    M = law.mass_matrices(x[:, : self.nq])
+                values = tr["v" + key[1:]][:samples, :, None]
+                # np.matmul over the stacked rows: one gemv per row, as M @ values[i] is
+                tr[key][:samples] = np.matmul(np.abs(M) if key == "u_ism_bound" else M, values)[
+                    :, :, 0
+                ]
 
     def counters(self) -> dict[str, Any]:
         return {

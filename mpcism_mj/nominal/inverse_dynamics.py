@@ -118,13 +118,32 @@ class InverseDynamics:
         M = np.where(upper, M, 0.0) + np.where(strict, M, 0.0).T
         return M[self.dofs] / self.gains[:, None]
 
+    def mass_matrices(self, q: np.ndarray) -> np.ndarray:
+        """``mass_matrix`` of every row of q (rows, nq): (rows, nu, nv) (a new array). One
+        ``crba`` per row; the symmetrisation and the motor units as ``mass_matrix`` does them,
+        elementwise over the rows (the same operations, so the same bits)."""
+        M = np.empty((len(q), self.nv, self.nv))
+        model, data, crba = self._model, self._data, pin.crba
+        for i in range(len(q)):
+            M[i] = crba(model, data, q[i])
+        upper, strict = self._triangles
+        M = np.where(upper, M, 0.0) + np.swapaxes(np.where(strict, M, 0.0), 1, 2)
+        return M[:, self.dofs] / self.gains[:, None]
+
     def commands(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
-        """Like ``command`` for a whole trace: x (rows, n), v (rows, nv) -> (rows, nu)."""
+        """Like ``command`` for a whole trace: x (rows, n), v (rows, nv) -> (rows, nu). One
+        ``rnea`` per row; ``torque``'s passive terms and the motor units elementwise over the
+        rows (``torque``'s operations row by row, so the same bits)."""
         nq = self.nq
-        out = np.empty((len(x), self.dofs.size))
+        tau = np.empty((len(x), self.nv))
+        model, data, rnea = self._model, self._data, pin.rnea
         for i in range(len(x)):
-            out[i] = self.torque(x[i, :nq], x[i, nq:], v[i])[self.dofs] / self.gains
-        return out
+            tau[i] = rnea(model, data, x[i, :nq], x[i, nq:], v[i])
+        if self._has_damping:
+            tau += self._damping * x[:, nq:]
+        if self._has_spring:
+            tau += self._stiffness * (x[:, :nq] - self._springref)
+        return tau[:, self.dofs] / self.gains
 
     def command(self, x: np.ndarray, v: np.ndarray) -> np.ndarray:
         """The motor commands (nu,) that realise qddot = v on the nominal model at x (n,)."""

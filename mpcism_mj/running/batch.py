@@ -44,7 +44,7 @@ from mpcism_mj.plant.disturbances import CoulombFriction, UnmatchedNoise
 from mpcism_mj.plant.mujoco_plant import Plant
 from mpcism_mj.running.loop import Ending, Result, bad_state, diverged, finished, simulate
 from mpcism_mj.running.stack import Stack
-from mpcism_mj.schemes import periodic_batch
+from mpcism_mj.schemes import arm_batch, periodic_batch
 
 #: the smallest batch worth its loop: measured on the cart (benchmarks/bench_campaign.py,
 #: 1 s runs), per run-step 3.7-4.2x a bare mj_step alone against 5.9x batched for 2 runs,
@@ -93,7 +93,7 @@ class ControllerBatch(Protocol):
 #: ``group_key(controller) -> tuple`` (what runs of one batch share besides the schedule)
 #: and ``make(controllers, rows) -> ControllerBatch``; the first that accepts a controller
 #: batches it
-KINDS: tuple = (periodic_batch,)
+KINDS: tuple = (periodic_batch, arm_batch)
 
 
 def _kind(controller: object):
@@ -117,7 +117,7 @@ def batchable(stack: Stack) -> bool:
 
 def _key(stack: Stack) -> tuple:
     s, kind = stack.schedule, _kind(stack.controller)
-    fast = _physics(stack.plant) is not None
+    fast = (_physics(stack.plant) is not None, _arm_physics(stack.plant))
     return (s.dt, s.n_steps, s.ism_every, s.mpc_every, kind.__name__, fast, stack.plant.n,
             stack.plant.nu, *kind.group_key(stack.controller))  # fmt: skip
 
@@ -249,6 +249,58 @@ class _CartPhysics:
         self.plants[b]._step_index = steps  # the physics steps run b took, as Plant.step counts
 
 
+def _arm_physics(plant: Plant) -> bool:
+    """Whether ``Plant.step`` of this plant is its manipulator's fused path (Coulomb friction
+    on more than one joint, then the unmatched noise on every position), which ``_ArmPhysics``
+    inlines."""
+    return plant._fused is None and plant._fused_arm is not None
+
+
+class _ArmPhysics:
+    """The physics of B manipulators (``_arm_physics``): each run's MuJoCo step in a Python
+    loop over its own ``MjData`` with ``Plant.step``'s fused arm arithmetic inlined (the
+    friction record row, then the unmatched increments added entry by entry, or as one array
+    sum beyond three joints), and ``Plant.read``'s two slice copies into a (B, n) row."""
+
+    def __init__(self, plants: list[Plant]) -> None:
+        self.steps = []
+        for p in plants:
+            record, rows = p._fused_arm  # type: ignore[misc]
+            d = p.data
+            self.steps.append(
+                (p.model, d, p._ctrl, p._qpos, p._qfrc_constraint, record, rows, p._noise_steps)
+            )
+        self.states = [(p._qpos, p._qvel) for p in plants]
+        self.nq = plants[0].nq
+        self.plants = plants
+
+    def read(self, X: np.ndarray) -> None:
+        nq = self.nq
+        for row, (qpos, qvel) in zip(X, self.states, strict=True):
+            row[:nq] = qpos
+            row[nq:] = qvel
+
+    def step(self, i: int, U: np.ndarray, active: list[int], check, said: _Messages) -> None:
+        """Step every active run with its command U[b]; ``check(b, i, data)`` after a step
+        that made MuJoCo say something (or the first)."""
+        messages, first, steps, step = said.all, i == 0, self.steps, mujoco.mj_step
+        for b in active:
+            model, d, ctrl, qpos, qfrc_c, record, rows, noise_steps = steps[b]
+            ctrl[:] = U[b]
+            step(model, d)
+            record[i] = qfrc_c
+            if noise_steps is not None:  # many joints: one array sum, the same sums
+                np.add(qpos, noise_steps[i], out=qpos)
+            else:
+                for j, increment in enumerate(rows[i]):
+                    qpos[j] += increment
+            if len(messages) > said.seen or first:
+                check(b, i, d)
+
+    def finish(self, b: int, steps: int) -> None:
+        self.plants[b]._step_index = steps  # the physics steps run b took, as Plant.step counts
+
+
 class _PlantPhysics:
     """The physics of B plants of any kind: each run's own ``Plant.step`` and its
     ``Plant.recorder`` into a (B, n) row, as the single loop does."""
@@ -293,7 +345,12 @@ def _loop(stacks: list[Stack], messages: list[str]) -> list[Result]:
         traces.append(trace)
     controllers = _kind(first.controller).make([s.controller for s in stacks], rows)
     plants = [s.plant for s in stacks]
-    physics = _CartPhysics(plants) if _physics(first.plant) is not None else _PlantPhysics(plants)
+    if _physics(first.plant) is not None:
+        physics = _CartPhysics(plants)
+    elif _arm_physics(first.plant):
+        physics = _ArmPhysics(plants)
+    else:
+        physics = _PlantPhysics(plants)
     status, samples = ["ok"] * B, [rows] * B
     active = list(range(B))
     gone: list[int] = []
