@@ -27,6 +27,8 @@ from mpcism_mj.schemes.periodic_batch import PeriodicISMBatch
 
 SHIPPED = sorted(p.stem for p in (Path(__file__).parent.parent / "controllers").glob("*.toml"))
 FAST = {"cart_ism_mpc", "cart_tube_mpc"}  # the others build in 0.1-0.9 s each: CI (-m slow)
+#: the shipped files whose runs the batched loop takes (the others run alone)
+BATCHED = {"cart_ism_mpc", "arm_tracking", "arm_3link_tracking", "panda_tracking", "arm_sinusoid"}
 CART_X0 = ["sim.x0=[-2.2,1.7]", "sim.x0=[-2.0,1.5]", "sim.x0=[-1.9,1.6]"]
 
 
@@ -58,7 +60,7 @@ def assert_same_runs(name: str, runs: list[list[str]], **kw) -> list:
             assert a.trace[key].dtype == b.trace[key].dtype, key
             np.testing.assert_array_equal(a.trace[key], b.trace[key], err_msg=key, strict=True)
         assert (a.status, a.samples, a.sim_s) == (b.status, b.samples, b.sim_s)
-        assert a.counters == b.counters and a.warnings == b.warnings
+        assert repr(a.counters) == repr(b.counters) and a.warnings == b.warnings  # NaN == NaN
         assert a.signals == b.signals and len(a.solve_us) == len(b.solve_us)
         ma, mb = quiet(metrics_mod.compute, sa, a), quiet(metrics_mod.compute, sb, b)
         assert json.dumps(timeless(ma)) == json.dumps(timeless(mb))  # NaN == NaN here
@@ -73,7 +75,7 @@ def test_every_shipped_file_runs_the_same_batched_as_alone(name):
     if name == "cart_ism_mpc":
         runs = [[*ov, x0] for ov, x0 in zip(runs, CART_X0, strict=True)]
     supported = assert_same_runs(name, runs)
-    assert all(supported) == (name == "cart_ism_mpc")  # the others: the fallback, guarded
+    assert all(supported) == (name in BATCHED)  # the others: the fallback, guarded
 
 
 @pytest.mark.parametrize(
