@@ -2,7 +2,8 @@
 (``--batch``) on 2 workers and on a 2-worker Dask cluster on loopback, and each run's overhead
 outside its simulation loop; then the batched loop's cost model (issue 19): the per run-step
 cost of the single loop (``simulate``) and of the batched loop (``simulate_batch``) against a
-bare ``mj_step`` of the cart, for batches of 1, 10, 100 (and 1000 with ``--sizes``) runs.
+bare ``mj_step`` of the cart (or of another file's plant, ``--config``), for batches of 1, 10,
+100 (and 1000 with ``--sizes``) runs.
 
 All three campaigns run the same plan (``cart_ism_mpc``, seed 0, x0 varied), one after the
 other in this run; the Dask scheduler and its worker are started here on 127.0.0.1 and
@@ -10,7 +11,7 @@ stopped at the end. Per-run overhead: ``run_wall_s`` (the worker's whole run: bu
 simulate, metrics) against ``wall_s`` (the simulation loop alone), from the table.
 
     python benchmarks/bench_campaign.py [--runs 200] [--batch 100] [--sizes 1,10,100]
-        [--duration 2.0] [--no-campaigns]
+        [--duration 2.0] [--no-campaigns] [--config cart_ism_mpc]
 
 Targets (README, Speed): 1 -> 2 local workers >= 1.7x; Dask on loopback <= 1.2x the local pool's
 time; per-run overhead outside the loop below the loop's own time.
@@ -48,50 +49,53 @@ def campaign(out: Path, runs: int, backend: list[str]) -> float:
     return time.perf_counter() - start
 
 
-def _stacks(runs: int, duration: float) -> list:
-    """``runs`` cart stacks (``cart_ism_mpc``), seeds 0.. and x0[0] spread over [-2.4, -2.0]."""
-    return [
-        mpcism_mj.build(
-            mpcism_mj.load_config(
-                "cart_ism_mpc",
-                [f"sim.seed={j}", f"sim.duration={duration}",
-                 f"sim.x0=[{-2.4 + 0.4 * j / max(runs - 1, 1)!r},1.7]"],
-            )
-        )
-        for j in range(runs)
-    ]  # fmt: skip
+def _stacks(runs: int, duration: float, name: str = "cart_ism_mpc") -> list:
+    """``runs`` stacks of the controller file ``name``, seeds 0..; the cart's x0[0] spread over
+    [-2.4, -2.0] (another file: its own x0)."""
+
+    def overrides(j: int) -> list[str]:
+        ov = [f"sim.seed={j}", f"sim.duration={duration}"]
+        if name == "cart_ism_mpc":
+            ov.append(f"sim.x0=[{-2.4 + 0.4 * j / max(runs - 1, 1)!r},1.7]")
+        return ov
+
+    return [mpcism_mj.build(mpcism_mj.load_config(name, overrides(j))) for j in range(runs)]
 
 
-def _bare_step_s(steps: int = 200_000) -> float:
-    """One bare ``mj_step`` of the cart's model [s]: a tight loop over one MjData."""
-    model = _stacks(1, 0.1)[0].plant.model
+def _bare_step_s(steps: int = 200_000, name: str = "cart_ism_mpc") -> float:
+    """One bare ``mj_step`` of the file's plant model [s] (its payload and friction included):
+    a tight loop over one MjData from the file's x0."""
+    stack = _stacks(1, 0.1, name)[0]
+    model = stack.plant.model
     data = mujoco.MjData(model)
-    data.qpos[0] = -2.2
+    data.qpos[:] = stack.x0[: model.nq]
     start = time.perf_counter()
     for _ in range(steps):
         mujoco.mj_step(model, data)
     return (time.perf_counter() - start) / steps
 
 
-def cost_model(sizes: list[int], duration: float) -> None:
-    """Per run-step cost of the single and the batched loop against a bare mj_step."""
-    bare = _bare_step_s()
-    steps = round(duration / 0.0005)
-    print(f"cost model: cart_ism_mpc, {duration:g} s runs ({steps} steps), loop only (no build)")
+def cost_model(sizes: list[int], duration: float, name: str = "cart_ism_mpc") -> None:
+    """Per run-step cost of the single and the batched loop against a bare mj_step of the
+    file's plant: the whole ``simulate`` / ``simulate_batch`` (the loop, each run's
+    ``finish`` and metrics-free result), and in parentheses the loop alone (``wall_s``)."""
+    bare = _bare_step_s(name=name)
+    steps = _stacks(1, duration, name)[0].schedule.n_steps
+    print(f"cost model: {name}, {duration:g} s runs ({steps} steps), loop only (no build)")
     print(f"  bare mj_step {bare * 1e6:.2f} us")
     for size in sizes:
-        alone = _stacks(size, duration)
+        alone = _stacks(size, duration, name)
         start = time.perf_counter()
-        for stack in alone:
-            mpcism_mj.simulate(stack)
+        loop = sum(mpcism_mj.simulate(stack).wall_s for stack in alone) / (size * steps)
         single = (time.perf_counter() - start) / (size * steps)
-        together = _stacks(size, duration)
+        together = _stacks(size, duration, name)
         start = time.perf_counter()
-        simulate_batch(together)
+        loop_b = sum(r.wall_s for r in simulate_batch(together)) / (size * steps)
         batched = (time.perf_counter() - start) / (size * steps)
         print(
             f"  batch of {size:5d}: single {single * 1e6:5.2f} us = {single / bare:4.2f}x, "
-            f"batched {batched * 1e6:5.2f} us = {batched / bare:4.2f}x bare mj_step per run-step"
+            f"batched {batched * 1e6:5.2f} us = {batched / bare:4.2f}x bare mj_step per run-step "
+            f"(loop alone {loop / bare:4.2f}x, {loop_b / bare:4.2f}x)"
         )
 
 
@@ -102,10 +106,11 @@ def main() -> int:
     parser.add_argument("--sizes", default="1,10,100", help="batch sizes of the cost model")
     parser.add_argument("--duration", type=float, default=2.0, help="cost model runs [s]")
     parser.add_argument("--no-campaigns", action="store_true", help="the cost model only")
+    parser.add_argument("--config", default="cart_ism_mpc", help="the cost model's controller file")
     args = parser.parse_args()
     if not args.no_campaigns:
         campaigns(args.runs, args.batch)
-    cost_model([int(v) for v in args.sizes.split(",")], args.duration)
+    cost_model([int(v) for v in args.sizes.split(",")], args.duration, args.config)
     return 0
 
 

@@ -258,42 +258,44 @@ def _arm_physics(plant: Plant) -> bool:
 
 class _ArmPhysics:
     """The physics of B manipulators (``_arm_physics``): each run's MuJoCo step in a Python
-    loop over its own ``MjData`` with ``Plant.step``'s fused arm arithmetic inlined (the
-    friction record row, then the unmatched increments added entry by entry, or as one array
-    sum beyond three joints), and ``Plant.read``'s two slice copies into a (B, n) row."""
+    loop over its own ``MjData`` with ``Plant.step``'s fused arm arithmetic inlined: the
+    command copied in, the friction record row copied out, then the unmatched increments
+    added entry by entry (up to three joints: through memoryviews, in Python floats, the same
+    IEEE additions as ``qpos[j] += step``) or as one array sum (more joints, as ``Plant.step``
+    does); the states after the step kept as rows of Python floats for ``read``."""
 
     def __init__(self, plants: list[Plant]) -> None:
         self.steps = []
         for p in plants:
             record, rows = p._fused_arm  # type: ignore[misc]
             d = p.data
-            self.steps.append(
-                (p.model, d, p._ctrl, p._qpos, p._qfrc_constraint, record, rows, p._noise_steps)
-            )
-        self.states = [(p._qpos, p._qvel) for p in plants]
-        self.nq = plants[0].nq
+            views = [memoryview(a) for a in (d.ctrl, d.qpos, d.qvel, d.qfrc_constraint, record)]
+            self.steps.append((p.model, d, *views, rows, p._noise_steps, d.qpos))
+        self.states = [p._qpos.tolist() + p._qvel.tolist() for p in plants]
+        self.joints = range(plants[0].nv)
         self.plants = plants
 
     def read(self, X: np.ndarray) -> None:
-        nq = self.nq
-        for row, (qpos, qvel) in zip(X, self.states, strict=True):
-            row[:nq] = qpos
-            row[nq:] = qvel
+        X[:] = self.states
 
     def step(self, i: int, U: np.ndarray, active: list[int], check, said: _Messages) -> None:
         """Step every active run with its command U[b]; ``check(b, i, data)`` after a step
         that made MuJoCo say something (or the first)."""
         messages, first, steps, step = said.all, i == 0, self.steps, mujoco.mj_step
+        commands, states, joints = U.tolist(), self.states, self.joints
         for b in active:
-            model, d, ctrl, qpos, qfrc_c, record, rows, noise_steps = steps[b]
-            ctrl[:] = U[b]
+            model, d, ctrl, qpos, qvel, qfrc_c, record, rows, noise_steps, q = steps[b]
+            for j, u in enumerate(commands[b]):
+                ctrl[j] = u
             step(model, d)
-            record[i] = qfrc_c
+            for j in joints:
+                record[i, j] = qfrc_c[j]
             if noise_steps is not None:  # many joints: one array sum, the same sums
-                np.add(qpos, noise_steps[i], out=qpos)
+                np.add(q, noise_steps[i], out=q)
             else:
                 for j, increment in enumerate(rows[i]):
-                    qpos[j] += increment
+                    qpos[j] = qpos[j] + increment
+            states[b] = qpos.tolist() + qvel.tolist()
             if len(messages) > said.seen or first:
                 check(b, i, d)
 

@@ -105,7 +105,8 @@ class ArmISMBatch:
         self._phi_input = np.ascontiguousarray(channels[:, :, 2])
         self._alpha = np.array([[ism.alpha] for ism in isms])  # (B, 1)
         self._damping = np.array([[d for _, d, _ in c.law._float_terms] for c in controllers])
-        self._pin = [(c.law._model, c.law._data) for c in controllers]
+        self._models = [c.law._model for c in controllers]
+        self._datas = [c.law._data for c in controllers]
         self.phi = np.array([ism._d_phi for ism in isms], dtype=float).reshape(B, m)
         self.u_ism = np.array([ism._d_u for ism in isms], dtype=float).reshape(B, m)
         self.sigma = np.array([c._si for c in inners], dtype=float).reshape(B, m)
@@ -171,12 +172,16 @@ class ArmISMBatch:
         self.rec_u[i] = self.u_ism
         self.rec_s[i] = self.sigma
         self.rec_v[i] = v
-        nq, tau, rnea = self.nq, self._tau, pin.rnea
-        for b in active:  # each run's own Pinocchio call, as InverseDynamics.command makes it
-            model, data = self._pin[b]
-            xb = x[b]
-            tau[b] = rnea(model, data, xb[:nq], xb[nq:], v[b])
-        return self._damping * x[:, nq:] + tau
+        nq, rnea = self.nq, pin.rnea
+        q, qd = x[:, :nq], x[:, nq:]
+        # each run's own Pinocchio call on its row, as InverseDynamics.command makes it
+        if len(active) == len(v):
+            tau = np.array(list(map(rnea, self._models, self._datas, q, qd, v)))
+        else:
+            tau = self._tau
+            for b in active:
+                tau[b] = rnea(self._models[b], self._datas[b], q[b], qd[b], v[b])
+        return self._damping * qd + tau
 
     def finish(self, b: int, samples: int) -> None:
         """Run b's ``finish``, its ISM and v records from the batch's (its own per-step lists
