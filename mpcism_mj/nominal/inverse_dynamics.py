@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import itertools
 from dataclasses import dataclass, field
+from itertools import repeat
 
 import numpy as np
 import pinocchio as pin
@@ -123,9 +124,8 @@ class InverseDynamics:
         ``crba`` per row; the symmetrisation and the motor units as ``mass_matrix`` does them,
         elementwise over the rows (the same operations, so the same bits)."""
         M = np.empty((len(q), self.nv, self.nv))
-        model, data, crba = self._model, self._data, pin.crba
-        for i in range(len(q)):
-            M[i] = crba(model, data, q[i])
+        if len(q):  # crba returns a new array per call
+            M[:] = list(map(pin.crba, repeat(self._model), repeat(self._data), q))
         upper, strict = self._triangles
         M = np.where(upper, M, 0.0) + np.swapaxes(np.where(strict, M, 0.0), 1, 2)
         return M[:, self.dofs] / self.gains[:, None]
@@ -136,9 +136,9 @@ class InverseDynamics:
         rows (``torque``'s operations row by row, so the same bits)."""
         nq = self.nq
         tau = np.empty((len(x), self.nv))
-        model, data, rnea = self._model, self._data, pin.rnea
-        for i in range(len(x)):
-            tau[i] = rnea(model, data, x[i, :nq], x[i, nq:], v[i])
+        if len(x):  # rnea returns a new array per call
+            model, data = repeat(self._model), repeat(self._data)
+            tau[:] = list(map(pin.rnea, model, data, x[:, :nq], x[:, nq:], v))
         if self._has_damping:
             tau += self._damping * x[:, nq:]
         if self._has_spring:

@@ -273,6 +273,7 @@ class _ArmPhysics:
             self.steps.append((p.model, d, *views, rows, p._noise_steps, d.qpos))
         self.states = [p._qpos.tolist() + p._qvel.tolist() for p in plants]
         self.joints = range(plants[0].nv)
+        self.two = plants[0].nq == plants[0].nv == 2
         self.plants = plants
 
     def read(self, X: np.ndarray) -> None:
@@ -283,6 +284,22 @@ class _ArmPhysics:
         that made MuJoCo say something (or the first)."""
         messages, first, steps, step = said.all, i == 0, self.steps, mujoco.mj_step
         commands, states, joints = U.tolist(), self.states, self.joints
+        if self.two:  # the planar arm: the same operations as below, unrolled
+            for b in active:
+                model, d, ctrl, qpos, qvel, qfrc_c, record, rows, _, _ = steps[b]
+                ctrl[0], ctrl[1] = commands[b]
+                step(model, d)
+                record[i, 0] = qfrc_c[0]
+                record[i, 1] = qfrc_c[1]
+                w0, w1 = rows[i]
+                q0 = qpos[0] + w0
+                q1 = qpos[1] + w1
+                qpos[0] = q0
+                qpos[1] = q1
+                states[b] = [q0, q1, qvel[0], qvel[1]]
+                if len(messages) > said.seen or first:
+                    check(b, i, d)
+            return
         for b in active:
             model, d, ctrl, qpos, qvel, qfrc_c, record, rows, noise_steps, q = steps[b]
             for j, u in enumerate(commands[b]):
