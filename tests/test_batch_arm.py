@@ -205,3 +205,18 @@ def test_rnea_is_called_per_run_with_the_rows_of_the_batch(monkeypatch):
     monkeypatch.setattr(arm_batch.pin, "rnea", counting)
     batch.between(1, np.zeros((2, 4)), [1])
     assert calls == [id(built[1].controller.law._data)]
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        ["disturbance.kind='none'"],
+        ["disturbance.kind='constant'", "disturbance.matched_amplitude=[1.0,0.5]"],
+        ["disturbance.kind='aligned'"],
+    ],
+)
+def test_arm_disturbances_off_the_fused_path_run_the_same_through_plant_step(overrides):
+    runs = [[SHORT, f"sim.seed={j}", *overrides] for j in (1, 2)]
+    assert not batch_mod._arm_physics(stacks("arm_tracking", runs[:1])[0].plant)
+    assert all(assert_same_runs("arm_tracking", runs))

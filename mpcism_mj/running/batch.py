@@ -12,11 +12,13 @@ One batch's loop, per physics sample i (the single loop's order, run by run):
 * every run's state x (B, n) is in one array, recorded into each run's trace row i;
 * the controllers of all runs step at once (a ``ControllerBatch`` of one of ``KINDS``): each
   run's own solve at its own MPC instants, the fast laws between them as NumPy expressions
-  over the batch (``schemes/periodic_batch.py``);
+  over the batch (``schemes/periodic_batch.py``; the manipulator's inverse-dynamics loop,
+  ``schemes/arm_batch.py``);
 * every run's MuJoCo step in a Python loop over its own ``MjData`` (one ``MjModel`` per
   run: a run may change its model): the cart's fast path with the disturbance's arithmetic
-  of ``Plant.step`` inlined (``_CartPhysics``), or each run's own ``Plant.step`` for any
-  other plant (``_PlantPhysics``).
+  of ``Plant.step`` inlined (``_CartPhysics``), the manipulator's with its friction record
+  and unmatched increments inlined (``_ArmPhysics``), or each run's own ``Plant.step`` for
+  any other plant (``_PlantPhysics``).
 
 A run whose step raises one of MuJoCo's bad-state warnings leaves the batch at that step with
 the single path's status (``loop.diverged``); the others go on unaffected (their data are
@@ -103,10 +105,11 @@ def _kind(controller: object):
 def batchable(stack: Stack) -> bool:
     """Whether the batched loop runs this stack (else ``simulate_batch`` runs it alone): a
     controller one of ``KINDS`` batches (the periodic scheme with the continuous ISM on one
-    input, ``periodic_batch``), and no sensing or actuation stage. Any plant: a one-joint,
-    one-input plant with a disturbance of the kinds ``paper``, ``constant``, ``friction``
-    or ``none`` through the cart's fast path (``_physics``), any other through its own
-    ``Plant.step``."""
+    input, ``periodic_batch``; the inverse-dynamics loop around it with decoupled channels,
+    ``arm_batch``), and no sensing or actuation stage. Any plant: a one-joint, one-input
+    plant with a disturbance of the kinds ``paper``, ``constant``, ``friction`` or ``none``
+    through the cart's fast path (``_physics``), a manipulator with the ``friction`` kind
+    through its own (``_arm_physics``), any other through its own ``Plant.step``."""
     return (
         not stack.ran
         and stack.sensing is None
