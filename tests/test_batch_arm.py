@@ -220,3 +220,41 @@ def test_arm_disturbances_off_the_fused_path_run_the_same_through_plant_step(ove
     runs = [[SHORT, f"sim.seed={j}", *overrides] for j in (1, 2)]
     assert not batch_mod._arm_physics(stacks("arm_tracking", runs[:1])[0].plant)
     assert all(assert_same_runs("arm_tracking", runs))
+
+
+# -- mutations (python -m pytest -m mutation): the equality checks notice a broken batch ----
+
+
+class _ElementwiseNumPy:
+    """NumPy with ``matmul`` as elementwise products summed (no gemv; at n = 4 ``einsum``
+    happens to sum as the gemv does, so the cart's mutation would not tell)."""
+
+    def __getattr__(self, name):
+        return getattr(np, name)
+
+    @staticmethod
+    def matmul(a, b):
+        return (a * np.swapaxes(b, -1, -2)).sum(axis=-1)[..., None]
+
+
+@pytest.mark.mutation
+def test_the_equality_check_catches_an_arm_batch_without_the_gemv(monkeypatch):
+    monkeypatch.setattr(arm_batch, "np", _ElementwiseNumPy())
+    with pytest.raises(AssertionError):
+        test_batch_step_is_the_scalar_law_and_the_inverse_dynamics_on_random_states()
+    with pytest.raises(AssertionError):
+        assert_same_runs("arm_tracking", [[SHORT, G_SUMS, f"sim.seed={j}"] for j in (1, 2)])
+
+
+@pytest.mark.mutation
+def test_the_equality_check_catches_an_arm_physics_that_drops_the_unmatched_noise(monkeypatch):
+    original = batch_mod._ArmPhysics
+
+    def no_noise(plants):
+        physics = original(plants)
+        physics.steps = [(*e[:7], [[0.0, 0.0]] * len(e[7]), *e[8:]) for e in physics.steps]
+        return physics
+
+    monkeypatch.setattr(batch_mod, "_ArmPhysics", no_noise)
+    with pytest.raises(AssertionError):
+        assert_same_runs("arm_tracking", [[SHORT, f"sim.seed={j}"] for j in (1, 2)])
