@@ -30,7 +30,16 @@ SHIPPED = sorted(p.stem for p in (Path(__file__).parent.parent / "controllers").
 FAST = {"cart_ism_mpc", "cart_tube_mpc"}  # the others build in 0.1-0.9 s each: CI (-m slow)
 CART_X0 = ["sim.x0=[-2.2,1.7]", "sim.x0=[-2.0,1.5]", "sim.x0=[-1.9,1.6]"]
 #: the shipped files the batched loop runs (the others through the fallback, guarded)
-BATCHED = {"cart_ism_mpc", "cart_multirate", "cart_multirate_friction", "cart_event_triggered"}
+BATCHED = {
+    "cart_ism_mpc",
+    "cart_multirate",
+    "cart_multirate_friction",
+    "cart_event_triggered",
+    "arm_tracking",
+    "arm_3link_tracking",
+    "panda_tracking",
+    "arm_sinusoid",
+}
 
 
 def stacks(name: str, runs: list[list[str]], **kw) -> list:
@@ -61,7 +70,7 @@ def assert_same_runs(name: str, runs: list[list[str]], **kw) -> list:
             assert a.trace[key].dtype == b.trace[key].dtype, key
             np.testing.assert_array_equal(a.trace[key], b.trace[key], err_msg=key, strict=True)
         assert (a.status, a.samples, a.sim_s) == (b.status, b.samples, b.sim_s)
-        assert a.counters == b.counters and a.warnings == b.warnings
+        assert repr(a.counters) == repr(b.counters) and a.warnings == b.warnings  # NaN == NaN
         assert a.signals == b.signals and len(a.solve_us) == len(b.solve_us)
         ma, mb = quiet(metrics_mod.compute, sa, a), quiet(metrics_mod.compute, sb, b)
         assert json.dumps(timeless(ma)) == json.dumps(timeless(mb))  # NaN == NaN here

@@ -14,11 +14,13 @@ One batch's loop, per physics sample i (the single loop's order, run by run):
   run's own solve at its own MPC instants, the fast laws between them as NumPy expressions
   over the batch (``schemes/periodic_batch.py``, ``schemes/multirate_batch.py``;
   ``schemes/event_triggered_batch.py``: the smart sensor's copies and trigger test too,
-  each run's events and solves at its own transmissions);
+  each run's events and solves at its own transmissions; the manipulator's
+  inverse-dynamics loop, ``schemes/arm_batch.py``);
 * every run's MuJoCo step in a Python loop over its own ``MjData`` (one ``MjModel`` per
   run: a run may change its model): the cart's fast path with the disturbance's arithmetic
-  of ``Plant.step`` inlined (``_CartPhysics``), or each run's own ``Plant.step`` for any
-  other plant (``_PlantPhysics``).
+  of ``Plant.step`` inlined (``_CartPhysics``), the manipulator's with its friction record
+  and unmatched increments inlined (``_ArmPhysics``), or each run's own ``Plant.step`` for
+  any other plant (``_PlantPhysics``).
 
 A run whose step raises one of MuJoCo's bad-state warnings leaves the batch at that step with
 the single path's status (``loop.diverged``); the others go on unaffected (their data are
@@ -46,7 +48,7 @@ from mpcism_mj.plant.disturbances import CoulombFriction, UnmatchedNoise
 from mpcism_mj.plant.mujoco_plant import Plant
 from mpcism_mj.running.loop import Ending, Result, bad_state, diverged, finished, simulate
 from mpcism_mj.running.stack import Stack
-from mpcism_mj.schemes import event_triggered_batch, multirate_batch, periodic_batch
+from mpcism_mj.schemes import arm_batch, event_triggered_batch, multirate_batch, periodic_batch
 
 #: the smallest batch worth its loop: measured on the cart (benchmarks/bench_campaign.py,
 #: 1 s runs), per run-step 3.7-4.2x a bare mj_step alone against 5.9x batched for 2 runs,
@@ -95,7 +97,7 @@ class ControllerBatch(Protocol):
 #: ``group_key(controller) -> tuple`` (what runs of one batch share besides the schedule)
 #: and ``make(controllers, rows) -> ControllerBatch``; the first that accepts a controller
 #: batches it
-KINDS: tuple = (periodic_batch, multirate_batch, event_triggered_batch)
+KINDS: tuple = (periodic_batch, multirate_batch, event_triggered_batch, arm_batch)
 
 
 def _kind(controller: object):
@@ -107,10 +109,12 @@ def batchable(stack: Stack) -> bool:
     controller one of ``KINDS`` batches (the periodic scheme with the continuous ISM on one
     input, ``periodic_batch``; the multirate scheme on one input, with its discrete ISM or
     without ISM, ``multirate_batch``; the event-triggered scheme on two states and one
-    input, any network, ``event_triggered_batch``), and no sensing or actuation stage. Any
-    plant: a one-joint, one-input plant with a disturbance of the kinds ``paper``,
-    ``constant``, ``friction`` or ``none`` through the cart's fast path (``_physics``), any
-    other through its own ``Plant.step``."""
+    input, any network, ``event_triggered_batch``; the inverse-dynamics loop around the
+    periodic scheme with decoupled channels, ``arm_batch``), and no sensing or actuation
+    stage. Any plant: a one-joint, one-input plant with a disturbance of the kinds
+    ``paper``, ``constant``, ``friction`` or ``none`` through the cart's fast path
+    (``_physics``), a manipulator with the ``friction`` kind through its own
+    (``_arm_physics``), any other through its own ``Plant.step``."""
     return (
         not stack.ran
         and stack.sensing is None
@@ -121,7 +125,7 @@ def batchable(stack: Stack) -> bool:
 
 def _key(stack: Stack) -> tuple:
     s, kind = stack.schedule, _kind(stack.controller)
-    fast = _physics(stack.plant) is not None
+    fast = (_physics(stack.plant) is not None, _arm_physics(stack.plant))
     return (s.dt, s.n_steps, s.ism_every, s.mpc_every, kind.__name__, fast, stack.plant.n,
             stack.plant.nu, *kind.group_key(stack.controller))  # fmt: skip
 
@@ -253,6 +257,77 @@ class _CartPhysics:
         self.plants[b]._step_index = steps  # the physics steps run b took, as Plant.step counts
 
 
+def _arm_physics(plant: Plant) -> bool:
+    """Whether ``Plant.step`` of this plant is its manipulator's fused path (Coulomb friction
+    on more than one joint, then the unmatched noise on every position), which ``_ArmPhysics``
+    inlines."""
+    return plant._fused is None and plant._fused_arm is not None
+
+
+class _ArmPhysics:
+    """The physics of B manipulators (``_arm_physics``): each run's MuJoCo step in a Python
+    loop over its own ``MjData`` with ``Plant.step``'s fused arm arithmetic inlined: the
+    command copied in, the friction record row copied out, then the unmatched increments
+    added entry by entry (up to three joints: through memoryviews, in Python floats, the same
+    IEEE additions as ``qpos[j] += step``) or as one array sum (more joints, as ``Plant.step``
+    does); the states after the step kept as rows of Python floats for ``read``."""
+
+    def __init__(self, plants: list[Plant]) -> None:
+        self.steps = []
+        for p in plants:
+            record, rows = p._fused_arm  # type: ignore[misc]
+            d = p.data
+            views = [memoryview(a) for a in (d.ctrl, d.qpos, d.qvel, d.qfrc_constraint, record)]
+            self.steps.append((p.model, d, *views, rows, p._noise_steps, d.qpos))
+        self.states = [p._qpos.tolist() + p._qvel.tolist() for p in plants]
+        self.joints = range(plants[0].nv)
+        self.two = plants[0].nq == plants[0].nv == 2
+        self.plants = plants
+
+    def read(self, X: np.ndarray) -> None:
+        X[:] = self.states
+
+    def step(self, i: int, U: np.ndarray, active: list[int], check, said: _Messages) -> None:
+        """Step every active run with its command U[b]; ``check(b, i, data)`` after a step
+        that made MuJoCo say something (or the first)."""
+        messages, first, steps, step = said.all, i == 0, self.steps, mujoco.mj_step
+        commands, states, joints = U.tolist(), self.states, self.joints
+        if self.two:  # the planar arm: the same operations as below, unrolled
+            for b in active:
+                model, d, ctrl, qpos, qvel, qfrc_c, record, rows, _, _ = steps[b]
+                ctrl[0], ctrl[1] = commands[b]
+                step(model, d)
+                record[i, 0] = qfrc_c[0]
+                record[i, 1] = qfrc_c[1]
+                w0, w1 = rows[i]
+                q0 = qpos[0] + w0
+                q1 = qpos[1] + w1
+                qpos[0] = q0
+                qpos[1] = q1
+                states[b] = [q0, q1, qvel[0], qvel[1]]
+                if len(messages) > said.seen or first:
+                    check(b, i, d)
+            return
+        for b in active:
+            model, d, ctrl, qpos, qvel, qfrc_c, record, rows, noise_steps, q = steps[b]
+            for j, u in enumerate(commands[b]):
+                ctrl[j] = u
+            step(model, d)
+            for j in joints:
+                record[i, j] = qfrc_c[j]
+            if noise_steps is not None:  # many joints: one array sum, the same sums
+                np.add(q, noise_steps[i], out=q)
+            else:
+                for j, increment in enumerate(rows[i]):
+                    qpos[j] = qpos[j] + increment
+            states[b] = qpos.tolist() + qvel.tolist()
+            if len(messages) > said.seen or first:
+                check(b, i, d)
+
+    def finish(self, b: int, steps: int) -> None:
+        self.plants[b]._step_index = steps  # the physics steps run b took, as Plant.step counts
+
+
 class _PlantPhysics:
     """The physics of B plants of any kind: each run's own ``Plant.step`` and its
     ``Plant.recorder`` into a (B, n) row, as the single loop does."""
@@ -297,7 +372,12 @@ def _loop(stacks: list[Stack], messages: list[str]) -> list[Result]:
         traces.append(trace)
     controllers = _kind(first.controller).make([s.controller for s in stacks], rows)
     plants = [s.plant for s in stacks]
-    physics = _CartPhysics(plants) if _physics(first.plant) is not None else _PlantPhysics(plants)
+    if _physics(first.plant) is not None:
+        physics = _CartPhysics(plants)
+    elif _arm_physics(first.plant):
+        physics = _ArmPhysics(plants)
+    else:
+        physics = _PlantPhysics(plants)
     status, samples = ["ok"] * B, [rows] * B
     active = list(range(B))
     gone: list[int] = []
