@@ -12,7 +12,9 @@ The key is a BLAKE2 digest of every argument: arrays by dtype, shape and bytes, 
 its saved bytes. An argument of any other type makes the call uncached (computed as if
 there were no memo). A call that raises is not remembered. At most ``SIZE`` results per
 function, the least recently used dropped first; ``clear()`` forgets them all, and
-``MPCISM_MJ_NO_MEMO=1`` in the environment switches the memo off (every call computed).
+``MPCISM_MJ_NO_MEMO=1`` in the environment switches the memo off (every call computed). A
+design function patched at run time (a test's monkeypatch) is not seen by the results
+remembered before it: ``clear()`` first.
 
 Decision: remembered per process, not on disk: a worker's first run pays for the design
 (tens of milliseconds), every other run of the same design about 1 ms of hashing and copying

@@ -4,6 +4,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from mpcism_mj import _memo
 from mpcism_mj.control.mpc import MPCDesign, MPCProblem, design_mpc
 from mpcism_mj.nominal import NominalModel
 from mpcism_mj.resources import model_path
@@ -14,6 +15,13 @@ X0 = np.array([-2.2, 1.7])
 # |u_MPC| <= 1 (u_bar - U_max), |x_i| <= 3: the paper's boxes as (rows, [lo, hi]).
 U_BOX = np.array([[-1.0, 1.0]])
 X_BOX = np.array([[-3.0, 3.0], [-3.0, 3.0]])
+
+
+@pytest.fixture(autouse=True)
+def _fresh_design_memo():
+    """Each test starts with the design's memo empty (``mpcism_mj._memo``): a test that
+    patches a design function (the mutation tests) sees its patch at its first build."""
+    _memo.clear()
 
 
 @pytest.fixture(scope="session")

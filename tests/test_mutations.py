@@ -25,7 +25,7 @@ import pytest
 
 import mpcism_mj.control.mpc_design as mpc_design
 import mpcism_mj.schemes.common as common
-from mpcism_mj import build, load_config, run
+from mpcism_mj import _memo, build, load_config, run
 from mpcism_mj.control.ism import ContinuousISM
 from tests.test_guarantees import BREAKS, broken
 
@@ -128,6 +128,7 @@ def test_a_zero_intersample_margin_is_caught_on_the_two_cart_plant(monkeypatch):
     monkeypatch.setattr(
         mpc_design, "intersample_margin", lambda A, B, period, x_max, u_bar: np.zeros(A.shape[0])
     )
+    _memo.clear()  # the honest design above is remembered (mpcism_mj._memo): design again
     design = build(load_config("two_carts_ism_mpc", ["sim.duration=0.2"]))
     design = design.controller.supervisor.mpc.design
     np.testing.assert_array_equal(design.x_margin, np.full(4, design.gamma))  # gamma_sup only
