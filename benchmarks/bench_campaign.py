@@ -16,7 +16,7 @@ Per-run overhead: ``run_wall_s`` (the worker's whole run: build, simulate, metri
 ``wall_s`` (the simulation loop alone), from the table.
 
     python benchmarks/bench_campaign.py [--runs 200] [--batch 100] [--sizes 1,10,100]
-        [--duration 2.0] [--targets-runs 1000] [--others-runs 200]
+        [--duration 2.0] [--targets-runs 1000] [--others-runs 1000]
         [--cost-configs cart_ism_mpc,arm_tracking] [--no-campaigns] [--no-builds]
         [--no-targets] [--no-cost-model]
 
@@ -216,7 +216,7 @@ def main() -> int:
     parser.add_argument("--sizes", default="1,10,100", help="batch sizes of the cost model")
     parser.add_argument("--duration", type=float, default=2.0, help="cost model runs [s]")
     parser.add_argument("--targets-runs", type=int, default=1000, help="cart_ism_mpc's runs")
-    parser.add_argument("--others-runs", type=int, default=200, help="the other files' runs")
+    parser.add_argument("--others-runs", type=int, default=1000, help="the other files' runs")
     parser.add_argument("--no-campaigns", action="store_true", help="skip the 200-run section")
     parser.add_argument("--no-targets", action="store_true", help="skip issue 19's campaigns")
     parser.add_argument("--no-cost-model", action="store_true", help="skip the cost model")
