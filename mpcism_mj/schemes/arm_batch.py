@@ -38,6 +38,7 @@ from mpcism_mj.control.base import check_command
 from mpcism_mj.control.inner_loop import InverseDynamicsLoop
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.schemes.periodic import HierarchicalController
+from mpcism_mj.schemes.periodic_batch import ism_law
 
 VARIANTS = ("sign", "boundary", "filtered")
 
@@ -158,13 +159,7 @@ class ArmISMBatch:
             rows = np.matmul(self._rows, x[:, :, None])[:, :, 0]  # (B, 2m): one gemv per run
             sigma = rows[:, :m] - self.phi
             z = sigma * self._scale
-            if self.variant == "sign":
-                u = np.where(z > 0.0, self._neg_umax, np.where(z < 0.0, self._umax, 0.0))
-            elif self.variant == "boundary":
-                u = self._neg_umax * np.clip(z, -1.0, 1.0)
-            else:
-                switching = np.where(z > 0.0, self._neg_umax, np.where(z < 0.0, self._umax, 0.0))
-                u = self.u_ism + self._alpha * (switching - self.u_ism)
+            u = ism_law(self.variant, z, self.u_ism, self._umax, self._neg_umax, self._alpha)
             self.sigma = sigma
             self.u_ism = u
             self.phi += rows[:, m:] + self._phi_input * self.u_mpc

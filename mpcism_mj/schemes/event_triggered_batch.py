@@ -45,6 +45,7 @@ from mpcism_mj.control.base import check_command
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.schemes.event_triggered import EventTriggeredController, _FloatInputs
 from mpcism_mj.schemes.network import NEVER
+from mpcism_mj.schemes.periodic_batch import ism_law
 from mpcism_mj.schemes.smart_sensor import SmartSensor, _TwoStateKernel
 
 VARIANTS = ("sign", "boundary", "filtered")
@@ -313,13 +314,7 @@ class EventTriggeredBatch:
         gx, phi_rate = rows[:, 0, 0], rows[:, 1, 0]
         sigma = gx - self.phi
         z = sigma * self._scale
-        if self.variant == "sign":
-            u = np.where(z > 0.0, self._neg_umax, np.where(z < 0.0, self._umax, 0.0))
-        elif self.variant == "boundary":
-            u = self._neg_umax * np.clip(z, -1.0, 1.0)
-        else:
-            switching = np.where(z > 0.0, self._neg_umax, np.where(z < 0.0, self._umax, 0.0))
-            u = self.u_ism + self._alpha * (switching - self.u_ism)
+        u = ism_law(self.variant, z, self.u_ism, self._umax, self._neg_umax, self._alpha)
         self.sigma = sigma
         self.u_ism = u
         if self._realign_next:

@@ -52,6 +52,26 @@ def group_key(controller: HierarchicalController) -> tuple:
     return (controller.ism.variant, controller.ism._rows.shape[1])
 
 
+def ism_law(
+    variant: str,
+    z: np.ndarray,
+    u_prev: np.ndarray,
+    umax: np.ndarray,
+    neg_umax: np.ndarray,
+    alpha: np.ndarray,
+) -> np.ndarray:
+    """u_ISM of the continuous ISM's ``variant`` (13) over a batch, from z = (G B)^-1 Sigma:
+    ``sign`` -U_max sign(z) (0 for z = 0 or NaN, as the float law), ``boundary``
+    -U_max clip(z, -1, 1), ``filtered`` u_prev + alpha (-U_max sign(z) - u_prev); ``umax``,
+    ``neg_umax`` = -umax and ``alpha`` per run (and channel), the float law's operations."""
+    if variant == "sign":
+        return np.where(z > 0.0, neg_umax, np.where(z < 0.0, umax, 0.0))
+    if variant == "boundary":
+        return neg_umax * np.clip(z, -1.0, 1.0)
+    switching = np.where(z > 0.0, neg_umax, np.where(z < 0.0, umax, 0.0))
+    return u_prev + alpha * (switching - u_prev)
+
+
 def make(controllers: list[HierarchicalController], rows: int) -> PeriodicISMBatch:
     """The ``running.batch.ControllerBatch`` of B ``batchable`` controllers, already reset."""
     return PeriodicISMBatch(controllers, rows)
@@ -124,13 +144,7 @@ class PeriodicISMBatch:
             gx, phi_rate = rows[:, 0, 0], rows[:, 1, 0]
             sigma = gx - self.phi
             z = sigma * self._scale
-            if self.variant == "sign":
-                u = np.where(z > 0.0, self._neg_umax, np.where(z < 0.0, self._umax, 0.0))
-            elif self.variant == "boundary":
-                u = self._neg_umax * np.clip(z, -1.0, 1.0)
-            else:
-                switching = np.where(z > 0.0, self._neg_umax, np.where(z < 0.0, self._umax, 0.0))
-                u = self.u_ism + self._alpha * (switching - self.u_ism)
+            u = ism_law(self.variant, z, self.u_ism, self._umax, self._neg_umax, self._alpha)
             self.sigma = sigma
             self.u_ism = u
             self.phi += phi_rate + self._phi_input * self.u_mpc
@@ -149,4 +163,4 @@ class PeriodicISMBatch:
         ctrl.trace["sigma"][:samples, 0] = self.rec_s[:samples, b]
 
 
-__all__ = ["PeriodicISMBatch", "batchable", "group_key"]
+__all__ = ["PeriodicISMBatch", "batchable", "group_key", "ism_law", "make"]
