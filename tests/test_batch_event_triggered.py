@@ -12,7 +12,7 @@ import pytest
 
 import mpcism_mj
 from mpcism_mj.running.batch import batchable, simulate_batch
-from mpcism_mj.schemes import event_triggered_batch
+from mpcism_mj.schemes import event_triggered_batch, periodic_batch
 from mpcism_mj.schemes.event_triggered_batch import EventTriggeredBatch
 from tests.test_batch import CART_X0, assert_same_runs, quiet, stacks
 
@@ -207,7 +207,8 @@ def test_batch_sensor_and_input_law_is_the_scalar_one_on_random_states(variant):
 def test_the_equality_check_catches_a_batch_ism_without_the_gemv(monkeypatch):
     from tests.test_batch import _EinsumNumPy
 
-    monkeypatch.setattr(event_triggered_batch, "np", _EinsumNumPy())
+    # the ISM's gemv is periodic_batch.ScalarISMs.update's, which this batch calls
+    monkeypatch.setattr(periodic_batch, "np", _EinsumNumPy())
     runs = [
         [f"sim.seed={j}", "sim.duration=0.4", "ism.G=[1.3,0.7]", x0] for j, x0 in enumerate(CART_X0)
     ]

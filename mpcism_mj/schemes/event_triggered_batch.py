@@ -45,7 +45,7 @@ from mpcism_mj.control.base import check_command
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.schemes.event_triggered import EventTriggeredController, _FloatInputs
 from mpcism_mj.schemes.network import NEVER
-from mpcism_mj.schemes.periodic_batch import ism_law
+from mpcism_mj.schemes.periodic_batch import ScalarISMs
 from mpcism_mj.schemes.smart_sensor import SmartSensor, _TwoStateKernel
 
 VARIANTS = ("sign", "boundary", "filtered")
@@ -143,13 +143,7 @@ class EventTriggeredBatch:
         self._realign_next = False
         if self.has_ism:
             isms = [c.ism for c in controllers]
-            self.variant = isms[0].variant
-            self._rows = np.stack([ism._rows for ism in isms])  # (B, 2, 2)
-            self._scale = np.array([ism._s_scale for ism in isms])
-            self._umax = np.array([ism._s_umax for ism in isms])
-            self._neg_umax = -self._umax
-            self._phi_input = np.array([ism._s_phi_input for ism in isms])
-            self._alpha = np.array([ism.alpha for ism in isms])
+            self.isms = ScalarISMs.of(isms)
             self.phi = np.array([ism._s_phi for ism in isms])
             self.u_ism = np.array([p.u_ism for p in inputs])
             self.sigma = np.array([p.sigma for p in inputs])
@@ -310,18 +304,12 @@ class EventTriggeredBatch:
     def ism_update(self, X: np.ndarray, u_mpc: np.ndarray) -> None:
         """``ContinuousISM.update_float`` for every run at the states X (B, 2), the held
         u_MPC (B,): sets ``u_ism``, ``sigma`` and ``phi``."""
-        rows = np.matmul(self._rows, X[:, :, None])  # (B, 2, 1): one gemv per run
-        gx, phi_rate = rows[:, 0, 0], rows[:, 1, 0]
-        sigma = gx - self.phi
-        z = sigma * self._scale
-        u = ism_law(self.variant, z, self.u_ism, self._umax, self._neg_umax, self._alpha)
-        self.sigma = sigma
-        self.u_ism = u
+        gx, phi_rate, self.sigma, self.u_ism = self.isms.update(X, self.phi, self.u_ism)
         if self._realign_next:
             self._realign_next = False
-            self.phi = gx + phi_rate + self._phi_input * u_mpc
+            self.phi = gx + phi_rate + self.isms.phi_input * u_mpc
         else:
-            self.phi = self.phi + (phi_rate + self._phi_input * u_mpc)
+            self.phi = self.phi + (phi_rate + self.isms.phi_input * u_mpc)
 
     def finish(self, b: int, samples: int) -> None:
         """Run b's own ``finish(samples)`` on the batch's records of it (handed to its inputs

@@ -23,6 +23,8 @@ controllers that knowledge holds.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import numpy as np
 
 from mpcism_mj.control.base import check_command
@@ -72,6 +74,45 @@ def ism_law(
     return u_prev + alpha * (switching - u_prev)
 
 
+@dataclass(frozen=True)
+class ScalarISMs:
+    """The one-input continuous ISMs of a batch (B runs), stacked from their scalar fast
+    path (``ContinuousISM.update_float``): ``rows`` (B, 2, n) [G; period G A], ``scale``
+    (G B)^-1, ``umax``, ``neg_umax`` = -umax, ``phi_input`` period G B and ``alpha`` (B,)."""
+
+    variant: str
+    rows: np.ndarray
+    scale: np.ndarray
+    umax: np.ndarray
+    neg_umax: np.ndarray
+    phi_input: np.ndarray
+    alpha: np.ndarray
+
+    @classmethod
+    def of(cls, isms: list[ContinuousISM]) -> ScalarISMs:
+        umax = np.array([ism._s_umax for ism in isms])
+        return cls(
+            variant=isms[0].variant,
+            rows=np.stack([ism._rows for ism in isms]),
+            scale=np.array([ism._s_scale for ism in isms]),
+            umax=umax,
+            neg_umax=-umax,
+            phi_input=np.array([ism._s_phi_input for ism in isms]),
+            alpha=np.array([ism.alpha for ism in isms]),
+        )
+
+    def update(
+        self, x: np.ndarray, phi: np.ndarray, u_prev: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(G x, period G A x, Sigma = G x - phi, u_ISM) (B,) each at the states x (B, n),
+        from phi and the last u_ISM (B,); the caller moves phi on (plain or realigned)."""
+        rows = np.matmul(self.rows, x[:, :, None])  # (B, 2, 1): one gemv per run
+        gx, phi_rate = rows[:, 0, 0], rows[:, 1, 0]
+        sigma = gx - phi
+        u = ism_law(self.variant, sigma * self.scale, u_prev, self.umax, self.neg_umax, self.alpha)
+        return gx, phi_rate, sigma, u
+
+
 def make(controllers: list[HierarchicalController], rows: int) -> PeriodicISMBatch:
     """The ``running.batch.ControllerBatch`` of B ``batchable`` controllers, already reset."""
     return PeriodicISMBatch(controllers, rows)
@@ -88,14 +129,8 @@ class PeriodicISMBatch:
     def __init__(self, controllers: list[HierarchicalController], rows: int) -> None:
         self.controllers = controllers
         isms = [c.ism for c in controllers]
-        self.variant = isms[0].variant
+        self.isms = ScalarISMs.of(isms)
         self.ism_every = controllers[0].schedule.ism_every
-        self._rows = np.stack([ism._rows for ism in isms])  # (B, 2, n)
-        self._scale = np.array([ism._s_scale for ism in isms])
-        self._umax = np.array([ism._s_umax for ism in isms])
-        self._neg_umax = -self._umax
-        self._phi_input = np.array([ism._s_phi_input for ism in isms])
-        self._alpha = np.array([ism.alpha for ism in isms])
         self.phi = np.array([ism._s_phi for ism in isms])
         self.u_ism = np.array([ism._s_u for ism in isms])
         self.sigma = np.zeros(len(isms))
@@ -140,14 +175,8 @@ class PeriodicISMBatch:
         """Physics step i, not an MPC instant, at the states x (B, n) (C-contiguous): the
         commands u (B,) of every run."""
         if i % self.ism_every == 0:
-            rows = np.matmul(self._rows, x[:, :, None])  # (B, 2, 1): one gemv per run
-            gx, phi_rate = rows[:, 0, 0], rows[:, 1, 0]
-            sigma = gx - self.phi
-            z = sigma * self._scale
-            u = ism_law(self.variant, z, self.u_ism, self._umax, self._neg_umax, self._alpha)
-            self.sigma = sigma
-            self.u_ism = u
-            self.phi += phi_rate + self._phi_input * self.u_mpc
+            _, phi_rate, self.sigma, self.u_ism = self.isms.update(x, self.phi, self.u_ism)
+            self.phi += phi_rate + self.isms.phi_input * self.u_mpc
         self.rec_u[i] = self.u_ism
         self.rec_s[i] = self.sigma
         return self.u_mpc + self.u_ism
@@ -163,4 +192,4 @@ class PeriodicISMBatch:
         ctrl.trace["sigma"][:samples, 0] = self.rec_s[:samples, b]
 
 
-__all__ = ["PeriodicISMBatch", "batchable", "group_key", "ism_law", "make"]
+__all__ = ["PeriodicISMBatch", "ScalarISMs", "batchable", "group_key", "ism_law", "make"]
