@@ -72,6 +72,10 @@ def assert_same_runs(name: str, runs: list[list[str]], **kw) -> list:
         assert (a.status, a.samples, a.sim_s) == (b.status, b.samples, b.sim_s)
         assert repr(a.counters) == repr(b.counters) and a.warnings == b.warnings  # NaN == NaN
         assert a.signals == b.signals and len(a.solve_us) == len(b.solve_us)
+        for field in ("time", "qpos", "qvel"):  # the plant's own MjData after the run too
+            np.testing.assert_array_equal(
+                getattr(sa.plant.data, field), getattr(sb.plant.data, field), err_msg=field
+            )
         ma, mb = quiet(metrics_mod.compute, sa, a), quiet(metrics_mod.compute, sb, b)
         assert json.dumps(timeless(ma)) == json.dumps(timeless(mb))  # NaN == NaN here
     return supported
@@ -131,6 +135,21 @@ def test_a_diverging_run_leaves_the_batch_and_the_others_finish_identically():
     assert [r.samples for r in single] == [1001, 286, 1, 1001]
     assert single[1].status.startswith("diverged before t = 0.1430 s: MuJoCo: Nan, Inf or huge")
     assert all(assert_same_runs("cart_ism_mpc", runs))
+
+
+def test_the_paper_cart_steps_through_one_rollout_a_physics_step_and_friction_does_not():
+    cart = stacks("cart_ism_mpc", [["sim.duration=0.1"]] * 2)
+    assert batch_mod._CartRollout.usable([s.plant for s in cart])
+    dry = stacks("cart_ism_mpc", [["sim.duration=0.1", "disturbance.kind='friction'"]])
+    assert not batch_mod.never_constrained(dry[0].plant.model)  # a constraint row: warm start
+    assert not batch_mod._CartRollout.usable([dry[0].plant])
+    model = cart[0].plant.model
+    model.geom_contype[:] = model.geom_conaffinity[:] = 1  # the rail and the cart may touch
+    assert not batch_mod.never_constrained(model)
+    model.geom_contype[:] = 0
+    assert batch_mod.never_constrained(model)
+    model.jnt_limited[0] = True  # a joint limit: a constraint row when reached
+    assert not batch_mod.never_constrained(model)
 
 
 def test_batch_ism_step_is_the_scalar_law_on_random_states():

@@ -16,20 +16,29 @@ One batch's loop, per physics sample i (the single loop's order, run by run):
   ``schemes/event_triggered_batch.py``: the smart sensor's copies and trigger test too,
   each run's events and solves at its own transmissions; the manipulator's
   inverse-dynamics loop, ``schemes/arm_batch.py``);
-* every run's MuJoCo step in a Python loop over its own ``MjData`` (one ``MjModel`` per
-  run: a run may change its model): the cart's fast path with the disturbance's arithmetic
-  of ``Plant.step`` inlined (``_CartPhysics``), the manipulator's with its friction record
-  and unmatched increments inlined (``_ArmPhysics``), or each run's own ``Plant.step`` for
-  any other plant (``_PlantPhysics``).
+* the physics: for the paper's cart (its W sin(v) and unmatched noise, a model with no
+  constraint row ever), one single-threaded ``mujoco.rollout`` call per physics step over all
+  active runs (``_CartRollout``); else each run's MuJoCo step in a Python loop over its own
+  ``MjData`` (one ``MjModel`` per run: a run may change its model): the cart's fast path with
+  the disturbance's arithmetic of ``Plant.step`` inlined (``_CartPhysics``), the
+  manipulator's with its friction record and unmatched increments inlined
+  (``_ArmPhysics``), or each run's own ``Plant.step`` for any other plant
+  (``_PlantPhysics``).
 
 A run whose step raises one of MuJoCo's bad-state warnings leaves the batch at that step with
 the single path's status (``loop.diverged``); the others go on unaffected (their data are
 their own). Exactness: bit for bit, the reason in each kind's module (tested for every
 shipped controller file in ``tests/test_batch.py``).
 
-Decision: the per-data loop, not ``mujoco.rollout``. The command of step i depends on the
-state after step i - 1, so a rollout would be one call per physics step and run, setting and
-reading the whole state each time; and a campaign's workers already use the cores.
+Decision: ``mujoco.rollout`` where it is exact and the per-data loop elsewhere. The command of
+step i depends on the state after step i - 1, so a rollout is one call per physics step
+(nstep = 1), setting and reading each run's state; for the cart that still costs less than
+the Python loop over the datas (per run-step 1.45x a bare ``mj_step`` against 1.87x for the
+whole batched loop of ``cart_ism_mpc``, 100 runs: ``benchmarks/bench_campaign.py``, cost
+model). It is not used where the rollout would differ or cannot say enough: a constraint
+(friction, a limit: the rollout does not carry the solver's warm start from call to call, and
+the friction record needs ``qfrc_constraint``), the manipulator, a disturbance hook. Threads:
+none; a campaign's workers already use the cores.
 """
 
 from __future__ import annotations
@@ -257,6 +266,150 @@ class _CartPhysics:
         self.plants[b]._step_index = steps  # the physics steps run b took, as Plant.step counts
 
 
+def never_constrained(model: mujoco.MjModel) -> bool:
+    """Whether no step of ``model`` can have a constraint row: no joint or tendon limit, no
+    dry friction, no equality, no flex, and no geom pair that may collide (contype against
+    conaffinity, explicit pairs). Then MuJoCo's constraint solver never runs, and its warm
+    start (which ``mujoco.rollout`` does not carry from call to call) changes nothing."""
+    contype, conaffinity = model.geom_contype, model.geom_conaffinity
+    return not (
+        model.jnt_limited.any()
+        or model.ntendon
+        or model.dof_frictionloss.any()
+        or model.neq
+        or model.nflex
+        or model.npair
+        or (contype[:, None] & conaffinity[None, :]).any()
+    )
+
+
+class _CartRollout:
+    """The cart's fast path (``_CartPhysics``) with the physics of all active runs in one
+    ``mujoco.rollout`` call per physics step, single-threaded (the campaign's workers use
+    the cores): the states (time, qpos, qvel) of the batch in one (B, 3) array, the
+    command and the W sin(v) force as the rollout's controls (``ctrl``, ``qfrc_applied``),
+    the unmatched increment added to the returned qpos as one array sum (the same IEEE
+    additions as ``qpos[0] += noise[i]``).
+
+    The same arithmetic as the per-data loop: ``mj_setState`` of the full physics state,
+    the controls, one ``mj_step``, the state read back; for models that ``never_constrained``
+    accepts (no warm start to carry), with nothing else in the state. Step 0, and any step in
+    which MuJoCo said something (a bad state: the rollout's scratch data cannot name the run),
+    is (re)done by the per-data loop from the states before it, each run's own ``MjData`` set
+    to its state first: the messages, the bad-state check and the status are the loop's.
+    Each run's ``MjData`` gets its final state in ``finish``."""
+
+    STATE = mujoco.mjtState.mjSTATE_FULLPHYSICS.value
+    CONTROLS = mujoco.mjtState.mjSTATE_CTRL.value | mujoco.mjtState.mjSTATE_QFRC_APPLIED.value
+
+    def __init__(self, plants: list[Plant]) -> None:
+        from mujoco import rollout  # here: after mpcism_mj._mujoco's import of MuJoCo
+
+        self.loop = _CartPhysics(plants)
+        self.models = [p.model for p in plants]
+        B = len(plants)
+        self.w0 = [e[7] for e in self.loop.steps]
+        self.noise = np.stack([e[9] for e in self.loop.steps], axis=1)  # (n_steps, B)
+        self.state = np.zeros((B, 3))
+        for b, p in enumerate(plants):
+            mujoco.mj_getState(p.model, p.data, self.state[b], self.STATE)
+        self._rollout = rollout.Rollout(nthread=0)
+        self._scratch = [mujoco.MjData(plants[0].model)]
+        self._members: list[int] | None = None  # the active runs the arrays below are for
+        self.in_loop = True  # the loop's lists and datas hold the latest state
+
+    @staticmethod
+    def usable(plants: list[Plant]) -> bool:
+        """Whether every plant is the cart's fused path on a model of state (time, qpos,
+        qvel) that ``never_constrained`` accepts."""
+        for p in plants:
+            w0, record, noise = _physics(p)  # type: ignore[misc]
+            m = p.model
+            if w0 is None or record is not None or noise is None:
+                return False
+            if mujoco.mj_stateSize(m, _CartRollout.STATE) != 3 or not never_constrained(m):
+                return False
+        return True
+
+    def read(self, X: np.ndarray) -> None:
+        if self.in_loop:
+            self.loop.read(X)
+        else:
+            X[:] = self.state[:, 1:]
+
+    def _arrays(self, active: list[int]) -> None:
+        """The rollout's arrays for the active runs (made again when a run has left)."""
+        self._members = list(active)
+        A = len(active)
+        self._models = [self.models[b] for b in active]
+        self._w0 = [self.w0[b] for b in active]
+        self._controls = np.zeros((A, 1, 2))
+        self._initial = np.zeros((A, 3))
+        self._out = np.zeros((A, 1, 3))
+        self._sensors = np.zeros((A, 1, 0))
+        self._all = len(self.models) == A
+
+    def step(self, i: int, U: np.ndarray, active: list[int], check, said: _Messages) -> None:
+        if i == 0:
+            self.loop.step(i, U, active, check, said)
+            self._from_loop(active)
+            return
+        if self._members != active:
+            self._arrays(active)
+        state, controls, initial, out = self.state, self._controls, self._initial, self._out
+        before = len(said.all)
+        if self._all:
+            initial = state  # read by the rollout, not written: its states go to ``out``
+            controls[:, 0, 0] = U[:, 0]
+            noise = self.noise[i]
+        else:
+            initial[:] = state[active]
+            controls[:, 0, 0] = U[active, 0]
+            noise = self.noise[i, active]
+        sin = math.sin
+        controls[:, 0, 1] = [
+            w * sin(v) for w, v in zip(self._w0, initial[:, 2].tolist(), strict=True)
+        ]
+        self._rollout.rollout(
+            self._models, self._scratch, initial, controls, control_spec=self.CONTROLS,
+            skip_checks=True, nstep=1, state=out, sensordata=self._sensors,
+        )  # fmt: skip
+        if len(said.all) > before:  # MuJoCo said something: the loop does this step again
+            del said.all[before:]
+            self._to_loop(active)
+            self.loop.step(i, U, active, check, said)
+            self._from_loop(active)
+            return
+        new = out[:, 0]
+        if self._all:
+            state[:, 0] = new[:, 0]
+            np.add(new[:, 1], noise, out=state[:, 1])
+            state[:, 2] = new[:, 2]
+        else:
+            new[:, 1] += noise
+            state[active] = new
+        self.in_loop = False
+
+    def _to_loop(self, active: list[int]) -> None:
+        """Each active run's MjData and the loop's floats set to the run's state."""
+        loop, state = self.loop, self.state
+        for b in active:
+            d = loop.steps[b][1]
+            mujoco.mj_setState(self.models[b], d, state[b], self.STATE)
+            loop.qs[b], loop.vs[b] = float(state[b, 1]), float(state[b, 2])
+
+    def _from_loop(self, active: list[int]) -> None:
+        loop, state = self.loop, self.state
+        for b in active:
+            state[b] = (loop.steps[b][1].time, loop.qs[b], loop.vs[b])
+        self.in_loop = True
+
+    def finish(self, b: int, steps: int) -> None:
+        if not self.in_loop:
+            mujoco.mj_setState(self.models[b], self.loop.steps[b][1], self.state[b], self.STATE)
+        self.loop.finish(b, steps)
+
+
 def _arm_physics(plant: Plant) -> bool:
     """Whether ``Plant.step`` of this plant is its manipulator's fused path (Coulomb friction
     on more than one joint, then the unmatched noise on every position), which ``_ArmPhysics``
@@ -373,7 +526,7 @@ def _loop(stacks: list[Stack], messages: list[str]) -> list[Result]:
     controllers = _kind(first.controller).make([s.controller for s in stacks], rows)
     plants = [s.plant for s in stacks]
     if _physics(first.plant) is not None:
-        physics = _CartPhysics(plants)
+        physics = _CartRollout(plants) if _CartRollout.usable(plants) else _CartPhysics(plants)
     elif _arm_physics(first.plant):
         physics = _ArmPhysics(plants)
     else:
