@@ -22,6 +22,7 @@ from mpcism_mj.cli import main as cli
 from mpcism_mj.control.base import SimpleController
 from mpcism_mj.plant.disturbances import Bounds, MatchedForce
 from mpcism_mj.running import batch as batch_mod
+from mpcism_mj.running import batch_physics
 from mpcism_mj.running import metrics as metrics_mod
 from mpcism_mj.running.batch import MIN_SIZE, batchable, simulate_batch
 from mpcism_mj.schemes.periodic_batch import PeriodicISMBatch
@@ -139,17 +140,17 @@ def test_a_diverging_run_leaves_the_batch_and_the_others_finish_identically():
 
 def test_the_paper_cart_steps_through_one_rollout_a_physics_step_and_friction_does_not():
     cart = stacks("cart_ism_mpc", [["sim.duration=0.1"]] * 2)
-    assert batch_mod._CartRollout.usable([s.plant for s in cart])
+    assert batch_physics._CartRollout.usable([s.plant for s in cart])
     dry = stacks("cart_ism_mpc", [["sim.duration=0.1", "disturbance.kind='friction'"]])
-    assert not batch_mod.never_constrained(dry[0].plant.model)  # a constraint row: warm start
-    assert not batch_mod._CartRollout.usable([dry[0].plant])
+    assert not batch_physics.never_constrained(dry[0].plant.model)  # a constraint row: warm start
+    assert not batch_physics._CartRollout.usable([dry[0].plant])
     model = cart[0].plant.model
     model.geom_contype[:] = model.geom_conaffinity[:] = 1  # the rail and the cart may touch
-    assert not batch_mod.never_constrained(model)
+    assert not batch_physics.never_constrained(model)
     model.geom_contype[:] = 0
-    assert batch_mod.never_constrained(model)
+    assert batch_physics.never_constrained(model)
     model.jnt_limited[0] = True  # a joint limit: a constraint row when reached
-    assert not batch_mod.never_constrained(model)
+    assert not batch_physics.never_constrained(model)
 
 
 def test_batch_ism_step_is_the_scalar_law_on_random_states():
@@ -215,11 +216,11 @@ def test_the_predicate_says_which_stacks_the_batch_runs():
     assert batchable(one("cart_multirate"))  # schemes/multirate_batch.py (test_batch_multirate)
     for kind in ("constant", "friction", "none"):  # the cart's fast path
         assert batchable(one("cart_ism_mpc", [f"disturbance.kind='{kind}'"]))
-        assert batch_mod._physics(one("cart_ism_mpc", [f"disturbance.kind='{kind}'"]).plant)
+        assert batch_physics.cart_physics(one("cart_ism_mpc", [f"disturbance.kind='{kind}'"]).plant)
     # any other disturbance through each run's own Plant.step
     for other in (one("cart_ism_mpc", ["disturbance.kind='aligned'"]),
                   one("cart_ism_mpc", extra_disturbances=[Push()])):  # fmt: skip
-        assert batchable(other) and batch_mod._physics(other.plant) is None
+        assert batchable(other) and batch_physics.cart_physics(other.plant) is None
     refused = [
         one("cart_ism_mpc", ["ism.enabled=false"]),
         one("cart_ism_mpc", ["sensing.noise=0.001"]),

@@ -1,4 +1,4 @@
-"""The manipulator's runs batched (``schemes/arm_batch.py``, ``running.batch._ArmPhysics``):
+"""The manipulator's runs batched (``schemes/arm_batch.py``, ``batch_physics._ArmPhysics``):
 every batched arm run equals its single run bit for bit (trace, counters, status, signals,
 metrics; timing aside) for arm_tracking over seeds, x0s, payloads, friction and a run's own
 MjModel change, for the other arm files the kind accepts and the ISM variants, with runs
@@ -13,7 +13,7 @@ import pinocchio as pin
 import pytest
 
 import mpcism_mj
-from mpcism_mj.running import batch as batch_mod
+from mpcism_mj.running import batch_physics
 from mpcism_mj.running.batch import batchable
 from mpcism_mj.schemes import arm_batch
 from mpcism_mj.schemes.arm_batch import ArmISMBatch
@@ -161,7 +161,8 @@ def test_the_predicate_says_which_arm_controllers_the_kind_batches():
     for name in ("arm_tracking", "arm_sinusoid"):
         stack = one(name)
         assert arm_batch.batchable(stack.controller) and batchable(stack)
-        assert batch_mod._arm_physics(stack.plant) and batch_mod._physics(stack.plant) is None
+        assert batch_physics.arm_physics(stack.plant)
+        assert batch_physics.cart_physics(stack.plant) is None
     refused = [
         one("arm_multirate"),  # other kinds (their own modules)
         one("arm_event_triggered"),
@@ -218,7 +219,7 @@ def test_rnea_is_called_per_run_with_the_rows_of_the_batch(monkeypatch):
 )
 def test_arm_disturbances_off_the_fused_path_run_the_same_through_plant_step(overrides):
     runs = [[SHORT, f"sim.seed={j}", *overrides] for j in (1, 2)]
-    assert not batch_mod._arm_physics(stacks("arm_tracking", runs[:1])[0].plant)
+    assert not batch_physics.arm_physics(stacks("arm_tracking", runs[:1])[0].plant)
     assert all(assert_same_runs("arm_tracking", runs))
 
 
@@ -248,13 +249,13 @@ def test_the_equality_check_catches_an_arm_batch_without_the_gemv(monkeypatch):
 
 @pytest.mark.mutation
 def test_the_equality_check_catches_an_arm_physics_that_drops_the_unmatched_noise(monkeypatch):
-    original = batch_mod._ArmPhysics
+    original = batch_physics._ArmPhysics
 
     def no_noise(plants):
         physics = original(plants)
         physics.steps = [(*e[:7], [[0.0, 0.0]] * len(e[7]), *e[8:]) for e in physics.steps]
         return physics
 
-    monkeypatch.setattr(batch_mod, "_ArmPhysics", no_noise)
+    monkeypatch.setattr(batch_physics, "_ArmPhysics", no_noise)
     with pytest.raises(AssertionError):
         assert_same_runs("arm_tracking", [[SHORT, f"sim.seed={j}"] for j in (1, 2)])
