@@ -117,6 +117,7 @@ def sliding_margin(
     return Umax - (W + c), c
 
 
+@design_memo
 def residual_bound(A_c: np.ndarray, rate_bound: np.ndarray, period: float) -> float:
     """One-step bound gamma on the nominal-vs-plant gap caused over ``period`` [s].
 

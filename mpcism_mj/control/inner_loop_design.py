@@ -36,7 +36,6 @@ from typing import Any
 import numpy as np
 import scipy.optimize
 
-from mpcism_mj._mujoco import mujoco
 from mpcism_mj.config import Config
 from mpcism_mj.control.belief import Belief
 from mpcism_mj.control.guarantees import residual_bound
@@ -52,24 +51,9 @@ from mpcism_mj.nominal.inverse_dynamics import (
 )
 from mpcism_mj.nominal.pinocchio_model import NominalModel
 from mpcism_mj.plant.disturbances import Bounds
-from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco
-from mpcism_mj.plant.mujoco_plant import add_payload
+from mpcism_mj.plant.mjcf import ModelInfo
+from mpcism_mj.plant.mujoco_plant import PlantModel
 from mpcism_mj.rates import Schedule
-
-
-@dataclass(frozen=True)
-class PlantModel:
-    """The plant's MuJoCo model as the design reads it: the MJCF at ``path`` with
-    ``plant.actuation`` applied, and a payload [kg] at ``plant.payload_site`` when asked."""
-
-    path: Path
-    actuation: str = "as_is"
-    payload_site: str = "tip"
-
-    def load(self, payload: float = 0.0) -> mujoco.MjModel:
-        model = load_mujoco(self.path, self.actuation)
-        add_payload(model, payload, self.path, self.payload_site)
-        return model
 
 
 def _per_joint(key: str, values: tuple[float, ...], nq: int) -> np.ndarray:
@@ -347,7 +331,7 @@ class EtaBound:
         for fraction in fractions if payload > 0 else (0.0,):
             loaded = hat
             if fraction:
-                loaded = sample_box(model.load(fraction * payload), grid)
+                loaded = model.samples(fraction * payload, grid)
             inv = np.linalg.inv(loaded.M)
             abs_inv = np.abs(inv)
             gain = np.abs(np.einsum("...jk,...kl->...jl", inv, loaded.M - hat.M))

@@ -25,14 +25,17 @@ it can be found: a body without ``<inertial>`` that MuJoCo gives a mass, the com
 
 from __future__ import annotations
 
+import hashlib
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import pinocchio as pin
 
+from mpcism_mj._memo import design_memo
 from mpcism_mj._mujoco import mujoco
 from mpcism_mj.errors import ConfigError
+from mpcism_mj.nominal.pinocchio_model import NominalModel
 
 ATOL = 1e-8  # relative to the quantity's scale (>= 1): round-off only on both sides
 SAMPLES = 8
@@ -126,6 +129,24 @@ def check(nominal, model: mujoco.MjModel, path: Path, x_bounds: np.ndarray) -> P
     )
 
 
+def checked_nominal(path: Path, model: mujoco.MjModel, x_bounds: np.ndarray) -> NominalModel:
+    """``NominalModel(path, model)`` once ``check`` has accepted it on the box ``x_bounds``;
+    remembered within the process (``mpcism_mj._memo``: a campaign's runs build the same
+    nominal model) by the file's path and bytes, the compiled model and the box, each
+    caller its own copy. ConfigErrors as ``NominalModel`` and ``check`` raise them."""
+    digest = hashlib.blake2b(Path(path).read_bytes(), digest_size=20).hexdigest()
+    return _checked_nominal(str(path), digest, model, np.asarray(x_bounds, dtype=float))
+
+
+@design_memo
+def _checked_nominal(
+    path: str, file_digest: str, model: mujoco.MjModel, x_bounds: np.ndarray
+) -> NominalModel:
+    nominal = NominalModel(Path(path), model)
+    check(nominal, model, Path(path), x_bounds)  # every plant: the nominal must be the plant's
+    return nominal
+
+
 def _body_name(model: mujoco.MjModel, b: int) -> str:
     return mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_BODY, b) or f"#{b}"
 
@@ -198,4 +219,4 @@ def _passive_cause(nominal, model: mujoco.MjModel) -> str:
     )
 
 
-__all__ = ["ATOL", "SAMPLES", "ParityGaps", "check", "gaps"]
+__all__ = ["ATOL", "SAMPLES", "ParityGaps", "check", "checked_nominal", "gaps"]

@@ -13,14 +13,18 @@ scalar.
 
 from __future__ import annotations
 
+import hashlib
 import math
 from collections.abc import Callable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from mpcism_mj._memo import design_memo
 from mpcism_mj._mujoco import mujoco
 from mpcism_mj.errors import ConfigError
+from mpcism_mj.nominal.inverse_dynamics import sample_box
 from mpcism_mj.plant.disturbances import Disturbance, DisturbanceSet, overridden
 from mpcism_mj.plant.mjcf import actuation_matrix, load_mujoco
 
@@ -252,4 +256,32 @@ BAD_STATE_WARNINGS = tuple(
     )
 )
 
-__all__ = ["BAD_STATE_WARNINGS", "Disturbance", "Plant", "add_payload"]
+
+@dataclass(frozen=True)
+class PlantModel:
+    """The plant's MuJoCo model as the design reads it: the MJCF at ``path`` with
+    ``plant.actuation`` applied, and a payload [kg] at ``plant.payload_site`` when asked."""
+
+    path: Path
+    actuation: str = "as_is"
+    payload_site: str = "tip"
+
+    def load(self, payload: float = 0.0) -> mujoco.MjModel:
+        model = load_mujoco(self.path, self.actuation)
+        add_payload(model, payload, self.path, self.payload_site)
+        return model
+
+    def samples(self, payload: float, grid: np.ndarray):
+        """``sample_box(self.load(payload), grid)``, remembered within the process by the
+        file's path and bytes, the actuation, the payload site, the payload and the grid
+        (``mpcism_mj._memo``: without compiling the model again to key it)."""
+        digest = hashlib.blake2b(Path(self.path).read_bytes(), digest_size=20).hexdigest()
+        return _samples(str(self.path), digest, self.actuation, self.payload_site, payload, grid)
+
+
+@design_memo
+def _samples(path: str, file_digest: str, actuation: str, site: str, payload: float, grid):
+    return sample_box(PlantModel(Path(path), actuation, site).load(payload), grid)
+
+
+__all__ = ["BAD_STATE_WARNINGS", "Disturbance", "Plant", "PlantModel", "add_payload"]

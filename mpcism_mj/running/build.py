@@ -31,7 +31,7 @@ from mpcism_mj.control.inner_loop import ComputedTorquePD, InverseDynamicsLoop
 from mpcism_mj.control.parts import Parts
 from mpcism_mj.control.reference import Reference, check_reference
 from mpcism_mj.errors import ConfigError
-from mpcism_mj.nominal import NominalModel, parity
+from mpcism_mj.nominal import parity
 from mpcism_mj.plant.actuation import actuation_stage, check_lag, lagged_model
 from mpcism_mj.plant.disturbances import Disturbance, WorstMargin, from_section
 from mpcism_mj.plant.mjcf import ModelInfo, load_mujoco, model_info
@@ -213,11 +213,10 @@ def _build(config: Config, controller: Controller | None, extra: list[Disturbanc
     x_bounds = state_bounds(config, info)
     u_bounds = input_bounds(config, info)
     _check_x0(config, x0, x_bounds, info)
-    try:
-        nominal = NominalModel(path, mj)  # before the plant's own changes to the model
+    try:  # before the plant's own changes to the model; every plant: it must be the plant's
+        nominal = parity.checked_nominal(path, mj, x_bounds)
     except ConfigError as exc:  # manipulator (issue 9): Pinocchio's parser errors span lines
         raise ConfigError(inner_loop_design.one_line(str(exc))) from None
-    parity.check(nominal, mj, path, x_bounds)  # every plant: the nominal must be the plant's
     if np.any(nominal.springref != 0):
         raise ConfigError(
             f"plant.model: {path.name} has a joint springref != 0; the MPC and the ISM "
