@@ -18,7 +18,7 @@ Per-run overhead: ``run_wall_s`` (the worker's whole run: build, simulate, metri
     python benchmarks/bench_campaign.py [--runs 200] [--batch 100] [--sizes 1,10,100]
         [--duration 2.0] [--targets-runs 1000] [--others-runs 1000]
         [--cost-configs cart_ism_mpc,arm_tracking] [--no-campaigns] [--no-builds]
-        [--no-targets] [--no-cost-model]
+        [--target-configs cart_ism_mpc,...] [--no-targets] [--no-cost-model]
 
 Targets (README, Speed): 1 -> 2 local workers >= 1.7x; Dask on loopback <= 1.2x the local pool's
 time; per-run overhead outside the loop below the loop's own time. Issue 19: the 1000-run
@@ -145,13 +145,14 @@ TARGETS = {
 }
 
 
-def targets(runs_first: int, runs_others: int, workers: int = 2) -> None:
-    """Each file's campaign batched (default) and one run per task, against its bare steps
-    spread over ``workers``; whether the tables are identical."""
+def targets(runs_first: int, runs_others: int, names: list[str], workers: int = 2) -> None:
+    """Each file's campaign (of ``names``, in ``TARGETS``) batched (default) and one run per
+    task, against its bare steps spread over ``workers``; whether the tables are identical."""
     print(f"campaigns against their bare mj_step calls on {workers} workers (issue 19)")
     with tempfile.TemporaryDirectory() as tmp:
         root = Path(tmp)
-        for name, target in TARGETS.items():
+        for name in names:
+            target = TARGETS[name]
             runs = runs_first if name == "cart_ism_mpc" else runs_others
             index, lo, hi = SPREAD[name]
             with warnings.catch_warnings():
@@ -224,13 +225,20 @@ def main() -> int:
     parser.add_argument(
         "--cost-configs", default="cart_ism_mpc,arm_tracking", help="the cost model's files"
     )
+    parser.add_argument(
+        "--target-configs", default=",".join(TARGETS), help="the targets' files (of the four)"
+    )
     args = parser.parse_args()
     if not args.no_campaigns:
         campaigns(args.runs, args.batch)
     if not args.no_builds:
         builds()
     if not args.no_targets:
-        targets(args.targets_runs, args.others_runs)
+        names = args.target_configs.split(",")
+        unknown = sorted(set(names) - set(TARGETS))
+        if unknown:
+            parser.error(f"--target-configs: no target for {unknown}; one of {list(TARGETS)}")
+        targets(args.targets_runs, args.others_runs, names)
     if not args.no_cost_model:
         sizes = [int(v) for v in args.sizes.split(",")]
         for name in args.cost_configs.split(","):

@@ -150,6 +150,19 @@ def never_constrained(model: mujoco.MjModel) -> bool:
     )
 
 
+def _shared_models(models: list[mujoco.MjModel]) -> list[mujoco.MjModel]:
+    """``models`` with each model replaced by the first one of the same content (its saved
+    bytes): the rollout steps runs of one model through one ``MjModel`` (fewer cache misses
+    than one per run; the same computation, the models being equal)."""
+    first: dict[bytes, mujoco.MjModel] = {}
+    out = []
+    for model in models:
+        buffer = np.empty(mujoco.mj_sizeModel(model), dtype=np.uint8)
+        mujoco.mj_saveModel(model, None, buffer)
+        out.append(first.setdefault(buffer.tobytes(), model))
+    return out
+
+
 class _CartRollout:
     """The cart's fast path (``_CartPhysics``) with the physics of all active runs in one
     ``mujoco.rollout`` call per physics step, single-threaded (the campaign's workers use
@@ -174,6 +187,7 @@ class _CartRollout:
 
         self.loop = _CartPhysics(plants)
         self.models = [p.model for p in plants]
+        self.stepped = _shared_models(self.models)
         B = len(plants)
         self.w0 = [e[7] for e in self.loop.steps]
         self.noise = np.stack([e[9] for e in self.loop.steps], axis=1)  # (n_steps, B)
@@ -208,8 +222,8 @@ class _CartRollout:
         """The rollout's arrays for the active runs (made again when a run has left)."""
         self._members = list(active)
         A = len(active)
-        self._models = [self.models[b] for b in active]
-        self._w0 = [self.w0[b] for b in active]
+        self._models = [self.stepped[b] for b in active]
+        self._w0 = np.array([self.w0[b] for b in active])
         self._controls = np.zeros((A, 1, 2))
         self._initial = np.zeros((A, 3))
         self._out = np.zeros((A, 1, 3))
@@ -234,9 +248,9 @@ class _CartRollout:
             controls[:, 0, 0] = U[active, 0]
             noise = self.noise[i, active]
         sin = math.sin
-        controls[:, 0, 1] = [
-            w * sin(v) for w, v in zip(self._w0, initial[:, 2].tolist(), strict=True)
-        ]
+        # W sin(v): math.sin per run (NumPy's sin may round otherwise), then the products as
+        # one array multiply (the same IEEE products as w0 * math.sin(v))
+        np.multiply(self._w0, list(map(sin, initial[:, 2].tolist())), out=controls[:, 0, 1])
         self._rollout.rollout(
             self._models, self._scratch, initial, controls, control_spec=self.CONTROLS,
             skip_checks=True, nstep=1, state=out, sensordata=self._sensors,
