@@ -130,15 +130,20 @@ class Config:
         return self.section(name)
 
     def to_dict(self) -> dict[str, Any]:
-        """The resolved configuration as plain TOML-able tables (tuples become lists)."""
-        out: dict[str, Any] = {"scheme": self.scheme}
-        for f in dataclasses.fields(self):
-            value = getattr(self, f.name)
-            if dataclasses.is_dataclass(value):
-                out[f.name] = _plain(dataclasses.asdict(value))
-        for section, value in self.extra:
-            out[section] = _plain(dataclasses.asdict(value))
-        return out
+        """The resolved configuration as plain TOML-able tables (tuples become lists): a new
+        dict each call, made from the tables kept at the first (the Config is frozen; a run
+        asks for them three times: its hash, its provenance, its metrics)."""
+        tables = self.__dict__.get("_tables")
+        if tables is None:
+            tables = {"scheme": self.scheme}
+            for f in dataclasses.fields(self):
+                value = getattr(self, f.name)
+                if dataclasses.is_dataclass(value):
+                    tables[f.name] = _plain(dataclasses.asdict(value))
+            for section, value in self.extra:
+                tables[section] = _plain(dataclasses.asdict(value))
+            object.__setattr__(self, "_tables", tables)
+        return _plain(tables)
 
 
 class Declared(NamedTuple):
