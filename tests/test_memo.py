@@ -93,3 +93,21 @@ def test_a_call_that_raises_is_not_remembered():
         with pytest.raises(ValueError):
             design(1.0)
     assert len(calls) == 2 and not design.memo
+
+
+def test_a_controller_file_is_read_again_when_its_bytes_change_and_each_caller_owns_its_copy(
+    tmp_path,
+):
+    """``config.loading.read_toml`` keeps parsed files by path and content: a rewrite of the
+    same size (within the file system's timestamp resolution) is seen; a caller's change to
+    its tables is not seen by the next caller."""
+    from mpcism_mj.config.loading import read_toml
+
+    path = tmp_path / "c.toml"
+    path.write_text("[sim]\nduration = 1.0\n")
+    first = read_toml(path)
+    first["sim"]["duration"] = 99.0  # the caller's own copy
+    assert read_toml(path) == {"sim": {"duration": 1.0}}
+    path.write_text("[sim]\nduration = 2.0\n")  # the same size, at once
+    assert read_toml(path) == {"sim": {"duration": 2.0}}
+    assert mpcism_mj.load_config(str(path), []).sim.duration == 2.0

@@ -8,7 +8,10 @@ fills in the plant's default scenario (``with_scenario``) and validates every se
 
 from __future__ import annotations
 
+import copy
+import hashlib
 import tomllib
+from collections import OrderedDict
 from pathlib import Path
 from typing import Any
 
@@ -151,11 +154,26 @@ def apply_overrides(raw: dict[str, Any], overrides: list[str]) -> dict[str, Any]
     return out
 
 
+_PARSED: OrderedDict[tuple[str, bytes], dict[str, Any]] = OrderedDict()  # read_toml's
+
+
 def read_toml(path: Path) -> dict[str, Any]:
-    """Parse a TOML file; a syntax error becomes a one-line ``ConfigError`` naming the file."""
+    """Parse a TOML file; a syntax error becomes a one-line ``ConfigError`` naming the file.
+
+    The tables of the last 32 files read are kept by path and content (a campaign loads its
+    file once per run): a file read again with the same bytes is not parsed again, and each
+    caller gets its own copy."""
     try:
-        with path.open("rb") as fh:
-            return tomllib.load(fh)
+        data = path.read_bytes()
+        key = (str(path), hashlib.blake2b(data, digest_size=20).digest())
+        if key in _PARSED:
+            _PARSED.move_to_end(key)
+            return copy.deepcopy(_PARSED[key])
+        tables = tomllib.loads(data.decode("utf-8"))
+        _PARSED[key] = copy.deepcopy(tables)
+        if len(_PARSED) > 32:
+            _PARSED.popitem(last=False)
+        return tables
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: malformed TOML: {exc}") from None
     except UnicodeDecodeError as exc:
