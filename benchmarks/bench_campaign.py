@@ -39,6 +39,7 @@ import sys
 import tempfile
 import time
 import warnings
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import pandas as pd
@@ -106,6 +107,40 @@ def _bare_step_s(name: str = "cart_ism_mpc", steps: int = 200_000) -> float:
     return total / (steps // 1000 * 1000)
 
 
+def _bare_loop(path: str, x0: list[float], steps: int) -> float:
+    """A worker's share of the bare steps: ``steps`` mj_step calls of the model saved at
+    ``path`` (MJB) from x0, zero command, reset every 1000 steps; the loop's own time [s]."""
+    model = mujoco.MjModel.from_binary_path(path)
+    data = mujoco.MjData(model)
+    nq = model.nq
+    total = 0.0
+    for _ in range(steps // 1000):
+        mujoco.mj_resetData(model, data)
+        data.qpos[:] = x0[:nq]
+        data.qvel[:] = x0[nq:]
+        start = time.perf_counter()
+        for _ in range(1000):
+            mujoco.mj_step(model, data)
+        total += time.perf_counter() - start
+    return total
+
+
+def _bare_on_workers(name: str, steps: int, workers: int) -> float:
+    """The wall time [s] of ``steps`` bare ``mj_step`` calls of ``name``'s plant model (its
+    payload, friction, damping) spread over ``workers`` processes running at once, as the
+    campaign's workers do: the slowest worker's loop time (the processes are started and
+    warmed up first, outside the timing)."""
+    stack = _stacks(1, 0.1, name)[0]
+    with tempfile.TemporaryDirectory() as tmp:
+        path = str(Path(tmp) / "plant.mjb")
+        mujoco.mj_saveModel(stack.plant.model, path, None)
+        x0 = [float(v) for v in stack.x0]
+        with ProcessPoolExecutor(workers) as pool:
+            list(pool.map(_bare_loop, [path] * workers, [x0] * workers, [1000] * workers))
+            shares = [steps // workers] * workers
+            return max(pool.map(_bare_loop, [path] * workers, [x0] * workers, shares))
+
+
 def cost_model(sizes: list[int], duration: float, name: str = "cart_ism_mpc") -> None:
     """Per run-step cost of the single and the batched loop against a bare mj_step."""
     with warnings.catch_warnings():
@@ -160,8 +195,8 @@ def targets(runs_first: int, runs_others: int, names: list[str], workers: int = 
                 probe = _stacks(1, 0.1, name)[0]
                 cfg = mpcism_mj.load_config(name, [])
                 steps = round(cfg.sim.duration / probe.schedule.dt)
-            bare = _bare_step_s(name)
-            physics = runs * steps * bare / workers
+            physics = _bare_on_workers(name, runs * steps, workers)
+            ideal = runs * steps * _bare_step_s(name) / workers  # one process's rate, halved
             vary = f"sim.x0[{index}]=uniform({lo},{hi})"
             walls = {}
             for label, batch in (("batched", "auto"), ("one per task", "1")):
@@ -177,9 +212,11 @@ def targets(runs_first: int, runs_others: int, names: list[str], workers: int = 
             ratio = walls["batched"] / physics
             print(
                 f"  {name:21s} {runs:5d} runs of {cfg.sim.duration:g} s: batched "
-                f"{walls['batched']:6.1f} s = {ratio:4.2f}x the bare steps ({physics:5.1f} s; "
-                f"target <= {target:g}x), one per task {walls['one per task']:6.1f} s = "
-                f"{walls['one per task'] / physics:4.2f}x; tables identical: {same}"
+                f"{walls['batched']:6.1f} s = {ratio:4.2f}x the bare steps ({physics:5.1f} s "
+                f"on {workers} workers; target <= {target:g}x), one per task "
+                f"{walls['one per task']:6.1f} s = {walls['one per task'] / physics:4.2f}x; "
+                f"tables identical: {same}; against one process's bare rate on {workers} "
+                f"workers ({ideal:5.1f} s): batched {walls['batched'] / ideal:4.2f}x"
             )
 
 

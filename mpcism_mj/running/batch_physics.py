@@ -191,7 +191,10 @@ class _CartRollout:
         B = len(plants)
         self.w0 = [e[7] for e in self.loop.steps]
         self.noise = np.stack([e[9] for e in self.loop.steps], axis=1)  # (n_steps, B)
-        self.state = np.zeros((B, 3))
+        # all runs active: the rollout reads one buffer and writes the other, which becomes
+        # the state once the unmatched increments are added (no copies)
+        self._buffers = [np.zeros((B, 1, 3)), np.zeros((B, 1, 3))]
+        self.state = self._buffers[0][:, 0]  # (B, 3): time, qpos, qvel of every run
         for b, p in enumerate(plants):
             mujoco.mj_getState(p.model, p.data, self.state[b], self.STATE)
         self._rollout = rollout.Rollout(nthread=0)
@@ -241,6 +244,7 @@ class _CartRollout:
         before = len(said.all)
         if self._all:
             initial = state  # read by the rollout, not written: its states go to ``out``
+            out = self._buffers[1] if state.base is self._buffers[0] else self._buffers[0]
             controls[:, 0, 0] = U[:, 0]
             noise = self.noise[i]
         else:
@@ -263,9 +267,8 @@ class _CartRollout:
             return
         new = out[:, 0]
         if self._all:
-            state[:, 0] = new[:, 0]
-            np.add(new[:, 1], noise, out=state[:, 1])
-            state[:, 2] = new[:, 2]
+            np.add(new[:, 1], noise, out=new[:, 1])
+            self.state = new
         else:
             new[:, 1] += noise
             state[active] = new
