@@ -364,6 +364,37 @@ def test_the_divergence_check_catches_a_batch_that_keeps_a_diverged_run(monkeypa
         assert_same_runs("cart_ism_mpc", runs)
 
 
+@pytest.mark.mutation
+@pytest.mark.parametrize("broken", ["keeps the rollout's messages", "redoes from stale datas"])
+def test_the_divergence_check_catches_a_rollout_that_does_not_redo_its_step_cleanly(
+    monkeypatch, broken
+):
+    """A step in which MuJoCo warned is done again by the per-data loop from the states
+    before it: a rollout whose own messages stay (a second copy of the warning) or whose
+    runs' MjData are not set to those states first gives other runs than the single path's."""
+    if broken == "keeps the rollout's messages":
+
+        class Keep(list):
+            def __delitem__(self, index):  # ``del said.all[before:]`` does nothing
+                pass
+
+        original = batch_physics.Messages.__init__
+
+        def init(self, messages, runs):
+            keep = Keep(messages)
+            batch_physics.mujoco.set_mju_user_warning(keep.append)  # restored by the batch
+            original(self, keep, runs)
+
+        monkeypatch.setattr(batch_physics.Messages, "__init__", init)
+    else:
+        monkeypatch.setattr(batch_physics._CartRollout, "_to_loop", lambda self, active: None)
+    runs = [["sim.duration=0.5", "sim.seed=1"],
+            ["sim.duration=0.5", "sim.x0=[9.9e9,1e9]", "sim.allow_infeasible_x0=true"],
+            ["sim.duration=0.5", "sim.seed=2"], ["sim.duration=0.5", "sim.seed=3"]]  # fmt: skip
+    with pytest.raises(AssertionError):
+        assert_same_runs("cart_ism_mpc", runs)
+
+
 # -- --batch auto ---------------------------------------------------------------------------
 
 
