@@ -7,7 +7,8 @@ renders (the video is made in a child process, ``mpcism_mj.running.video``), so 
 import fails with ``MUJOCO_GL`` set and succeeds with the GL layer disabled, MuJoCo is used
 without it, the variable is put back as the user set it, and ``GL_ERROR`` keeps the reason:
 the video says it in one line and is skipped, every other command works. The package's
-modules take ``mujoco`` from here (``from mpcism_mj._mujoco import mujoco``).
+modules take ``mujoco`` (and its ``rollout`` module) from here (``from mpcism_mj._mujoco import
+mujoco``).
 """
 
 from __future__ import annotations
@@ -31,4 +32,6 @@ except Exception as exc:  # whatever MuJoCo's GL layer raises for a backend it c
         os.environ["MUJOCO_GL"] = _value
     GL_ERROR = " ".join(str(exc).split()) or type(exc).__name__
 
-__all__ = ["GL_ERROR", "mujoco"]
+from mujoco import rollout  # noqa: E402 (MuJoCo's batched stepping, after the guarded import)
+
+__all__ = ["GL_ERROR", "mujoco", "rollout"]

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from mpcism_mj._mujoco import mujoco
+from mpcism_mj._mujoco import mujoco, rollout
 from mpcism_mj.plant.disturbances import CoulombFriction, UnmatchedNoise
 from mpcism_mj.plant.mujoco_plant import Plant
 
@@ -183,8 +183,6 @@ class _CartRollout:
     CONTROLS = mujoco.mjtState.mjSTATE_CTRL.value | mujoco.mjtState.mjSTATE_QFRC_APPLIED.value
 
     def __init__(self, plants: list[Plant]) -> None:
-        from mujoco import rollout  # here: after mpcism_mj._mujoco's import of MuJoCo
-
         self.loop = _CartPhysics(plants)
         self.models = [p.model for p in plants]
         self.stepped = _shared_models(self.models)
