@@ -4,8 +4,10 @@ outside its simulation loop; the build of a design already seen, with and withou
 design's memo; then the speed targets of issue 19: whole campaigns of
 ``cart_ism_mpc`` (1000 runs), ``cart_multirate``, ``cart_event_triggered`` and
 ``arm_tracking`` on 2 workers, batched (the default ``--batch auto``) and one run per task
-(``--batch 1``), against the same number of bare ``mj_step`` calls of each file's plant spread
-over the 2 workers, and whether the two tables are identical; then the batched loop's cost
+(``--batch 1``), against the same number of bare ``mj_step`` calls of each file's plant on 2
+worker processes running at once (the slowest one's loop time; beside it, one process's bare
+rate halved, which assumes two processes step as fast as one), and whether the two tables
+are identical; then the batched loop's cost
 model: the per run-step cost of the single loop (``simulate``) and of the batched loop
 (``simulate_batch``) against a bare ``mj_step``, for the cart and the arm, for batches of 1,
 10, 100 (and 1000 with ``--sizes``) runs.
@@ -13,7 +15,8 @@ model: the per run-step cost of the single loop (``simulate``) and of the batche
 All campaigns of a section run the same plan (seed 0, x0 varied), one after the other in this
 run; the Dask scheduler and its worker are started here on 127.0.0.1 and stopped at the end.
 Per-run overhead: ``run_wall_s`` (the worker's whole run: build, simulate, metrics) against
-``wall_s`` (the simulation loop alone), from the table.
+``wall_s`` (the simulation loop alone), from the table. The 200-run section's "bare mj_step
+calls on 2 workers" is one process's bare rate halved.
 
     python benchmarks/bench_campaign.py [--runs 200] [--batch 100] [--sizes 1,10,100]
         [--duration 2.0] [--targets-runs 1000] [--others-runs 1000]

@@ -4,13 +4,14 @@
 accepts (``running.batch.batchable``) go to the workers ``auto_size`` at a time, else one
 per task (today's path: nothing to gain, and the finest progress and stop). ``auto_size``:
 four tasks per worker (the last ones balance the load; a stop signal waits for at most a
-task), at most ``MOST`` runs (batches of 1000 are slower than of 100: the runs' models,
-datas and controllers leave the caches) and at most ``MEMORY`` bytes of runs held at once
-per task (``trace_bytes``); below ``running.batch.MIN_SIZE`` a batch would be slower than
-single runs, so 1.
+task), at most ``MOST`` runs (a batch of 1000 arm runs is slower than one of 100: their
+models, datas and controllers leave the caches; the cart's rollout gains little beyond 100)
+and at most ``MEMORY`` bytes of runs held at once per task (``trace_bytes``); below
+``running.batch.MIN_SIZE`` a batch would be slower than single runs, so 1.
 
-Measured in ``benchmarks/bench_campaign.py`` (cost model): per run-step the batched cart is
-about 2x a bare ``mj_step`` at 100 runs, against 3.6x for single runs.
+Measured in ``benchmarks/bench_campaign.py`` (cost model, docs/campaigns.md): per run-step
+the batched cart is 1.6x a bare ``mj_step`` at 100 runs and 1.4x at 1000, against 3.3x for
+single runs; the batched arm 7.1x at 100 and 9.3x at 1000.
 """
 
 from __future__ import annotations
