@@ -328,10 +328,11 @@ class EtaBound:
         ]
         self.qd_max = qd_max
         self.terms = []  # per payload: (fixed samples, gain samples, |Mp^-1| samples, gravity)
+        base = model.load() if payload > 0 else None  # compiled once for every payload
         for fraction in fractions if payload > 0 else (0.0,):
             loaded = hat
             if fraction:
-                loaded = model.samples(fraction * payload, grid)
+                loaded = model.samples(fraction * payload, grid, base)
             inv = np.linalg.inv(loaded.M)
             abs_inv = np.abs(inv)
             gain = np.abs(np.einsum("...jk,...kl->...jl", inv, loaded.M - hat.M))

@@ -13,7 +13,7 @@ scalar.
 
 from __future__ import annotations
 
-import hashlib
+import copy
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -271,17 +271,20 @@ class PlantModel:
         add_payload(model, payload, self.path, self.payload_site)
         return model
 
-    def samples(self, payload: float, grid: np.ndarray):
-        """``sample_box(self.load(payload), grid)``, remembered within the process by the
-        file's path and bytes, the actuation, the payload site, the payload and the grid
-        (``mpcism_mj._memo``: without compiling the model again to key it)."""
-        digest = hashlib.blake2b(Path(self.path).read_bytes(), digest_size=20).hexdigest()
-        return _samples(str(self.path), digest, self.actuation, self.payload_site, payload, grid)
+    def samples(self, payload: float, grid: np.ndarray, base: mujoco.MjModel):
+        """``sample_box(self.load(payload), grid)`` from ``base = self.load()`` (compiled once
+        by the caller for all its payloads), remembered within the process by the compiled
+        model (its saved bytes: included files too), the payload site, the payload and the
+        grid (``mpcism_mj._memo``): a seen design neither adds the payload nor samples the
+        grid again."""
+        return _samples(base, str(self.path), self.payload_site, payload, grid)
 
 
 @design_memo
-def _samples(path: str, file_digest: str, actuation: str, site: str, payload: float, grid):
-    return sample_box(PlantModel(Path(path), actuation, site).load(payload), grid)
+def _samples(base: mujoco.MjModel, path: str, site: str, payload: float, grid: np.ndarray):
+    model = copy.deepcopy(base)  # what ``load`` compiles, before its payload
+    add_payload(model, payload, Path(path), site)
+    return sample_box(model, grid)
 
 
 __all__ = ["BAD_STATE_WARNINGS", "Disturbance", "Plant", "PlantModel", "add_payload"]
