@@ -4,6 +4,7 @@ finished runs kept, 128 + signal when stopped) and one line on stderr, never a t
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import json
 import math
@@ -136,6 +137,44 @@ def test_a_plan_larger_than_the_memory_available_is_refused(tmp_path, capsys, mo
 
 
 # -- D2: a signal while planning, checking or building stops at once ---------------------------
+
+
+def test_a_stop_signal_whose_exception_python_ignored_still_stops_the_next_run_of_the_plan(
+    tmp_path, capsys, monkeypatch
+):
+    """A handler's ``Interrupted`` raised while Python runs a weakref callback is printed as
+    "Exception ignored" and lost (the flake of the test below, once in a few CI runs: 31 s
+    instead of < 1 s). ``stop.check`` in the per-run loops of planning and checking still
+    stops the campaign: here the raise is swallowed on purpose, as such a callback does."""
+    from mpcism_mj.campaign import stop
+
+    stopper = stop.Stopper()
+    with stopper, pytest.raises(stop.Interrupted), stopper.immediate():
+        # the handler raises; the exception is dropped, as Python does in a weakref callback
+        with contextlib.suppress(stop.Interrupted):
+            signal.raise_signal(signal.SIGTERM)
+        stop.check()  # the next run of the loop
+    stop.check()  # outside the block nothing is raised again
+    swallowed = {"done": False}
+    original = campaign_plan.PlannedRun
+
+    def planned(*args, **kwargs):  # the first run's signal, lost as in a weakref callback
+        if not swallowed["done"]:
+            swallowed["done"] = True
+            with contextlib.suppress(stop.Interrupted):
+                signal.raise_signal(signal.SIGTERM)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(campaign_plan, "PlannedRun", planned)
+    start = time.perf_counter()
+    line = one_line(
+        capsys, ["cart_ism_mpc", "--runs", "20000", *X0, "--out", str(tmp_path / "c")], 143
+    )
+    assert time.perf_counter() - start < 5.0  # not the whole plan and its checks (about 30 s)
+    assert (
+        line == "mpcism-mj: campaign stopped by SIGTERM before its first run; nothing was written"
+    )
+    assert list(tmp_path.iterdir()) == []
 
 
 @pytest.mark.parametrize(

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 
 from mpcism_mj import config as config_mod
-from mpcism_mj.campaign import designs
+from mpcism_mj.campaign import designs, stop
 from mpcism_mj.campaign.arguments import Dist, GridAxis, Key, toml_value
 from mpcism_mj.errors import ConfigError
 from mpcism_mj.resources import controller_path, model_path, shipped_names
@@ -288,6 +288,7 @@ def make_plan(spec: Spec, base: Base) -> list[PlannedRun]:
     plan = []
     for g, point in enumerate(spec.grid_points):
         for i, (seed, drawn) in enumerate(draws):
+            stop.check()  # a stop signal whose exception Python ignored
             pairs = [*zip([a.key for a in spec.axes], point, strict=True)]
             pairs += zip([d.key for d in spec.dists], drawn, strict=True)
             values = {key.text: value for key, value in pairs}

@@ -20,7 +20,7 @@ from typing import Any
 
 import numpy as np
 
-from mpcism_mj.campaign import backends, batch_size, resume
+from mpcism_mj.campaign import backends, batch_size, resume, stop
 from mpcism_mj.campaign.arguments import toml_value
 from mpcism_mj.campaign.plan import (
     Base,
@@ -199,6 +199,7 @@ def _check_builds(
     hashed: list[PlannedRun] = []
     x0s: list[tuple[Any, tuple[float, ...], bool]] = []
     for run in runs:
+        stop.check()  # a stop signal whose exception Python ignored
         run, cfg = resolve(base, run)
         hashed.append(run)
         x0s.append(((cfg.plant, cfg.constraints), cfg.sim.x0, cfg.sim.allow_infeasible_x0))

@@ -46,17 +46,21 @@ class Stopper:
         self.signum: int | None = None
         self.hard = False
         self._immediate = False
+        self._in_block = False  # inside ``immediate()``, whatever ``_immediate`` says now
         self._previous: dict[int, Any] = {}
 
     def __enter__(self) -> Stopper:
         if threading.current_thread() is threading.main_thread():
             for signum in STOP_SIGNALS:
                 self._previous[signum] = signal.signal(signum, self._handle)
+            _ACTIVE.append(self)
         return self
 
     def __exit__(self, *exc: object) -> None:
         for signum, handler in self._previous.items():
             signal.signal(signum, handler)
+        if self in _ACTIVE:
+            _ACTIVE.remove(self)
 
     def _handle(self, signum: int, frame: object) -> None:
         if self.signum is not None:
@@ -73,11 +77,11 @@ class Stopper:
         before it."""
         if self.signum is not None:
             raise Interrupted(self.signum)
-        self._immediate = True
+        self._immediate = self._in_block = True
         try:
             yield
         finally:
-            self._immediate = False
+            self._immediate = self._in_block = False
 
     @property
     def requested(self) -> bool:
@@ -85,9 +89,23 @@ class Stopper:
         return self.signum is not None
 
 
+_ACTIVE: list[Stopper] = []  # the Stoppers whose handlers are installed
+
+
+def check() -> None:
+    """Raise ``Interrupted`` when a stop signal arrived inside an ``immediate()`` block and
+    its exception was lost: Python ignores an exception raised while it runs a weakref
+    callback or a ``__del__`` (it prints "Exception ignored"), which is where a handler's
+    raise lands when the signal comes during garbage collection. The per-run loops of
+    planning and checking call this, so such a signal still stops within one run."""
+    for stopper in _ACTIVE:
+        if stopper._in_block and stopper.signum is not None:
+            raise Interrupted(stopper.signum)
+
+
 def signal_name(signum: int | None) -> str:
     """'SIGINT' for ``signal.SIGINT``; 'a signal' when none is known."""
     return signal.Signals(signum).name if signum else "a signal"
 
 
-__all__ = ["STOP_SIGNALS", "CampaignFailure", "Interrupted", "Stopper", "signal_name"]
+__all__ = ["STOP_SIGNALS", "CampaignFailure", "Interrupted", "Stopper", "check", "signal_name"]
