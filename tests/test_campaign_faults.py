@@ -16,6 +16,7 @@ import subprocess
 import sys
 import threading
 import time
+import types
 from collections.abc import Callable
 from pathlib import Path
 
@@ -155,6 +156,15 @@ def test_a_stop_signal_whose_exception_python_ignored_still_stops_the_next_run_o
             signal.raise_signal(signal.SIGTERM)
         stop.check()  # the next run of the loop
     stop.check()  # outside the block nothing is raised again
+    # Python's report of the dropped exception ("Exception ignored" and a traceback) is
+    # left out for a stop signal's, kept for any other
+    reported: list = []
+    monkeypatch.setattr(sys, "unraisablehook", reported.append)
+    with stop.Stopper():
+        for exc in (stop.Interrupted(15), ValueError("another")):
+            sys.unraisablehook(types.SimpleNamespace(exc_value=exc))
+    assert [type(r.exc_value) for r in reported] == [ValueError]
+    assert sys.unraisablehook == reported.append  # put back
     swallowed = {"done": False}
     original = campaign_plan.PlannedRun
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import signal
+import sys
 import threading
 from collections.abc import Iterator
 from typing import Any
@@ -54,6 +55,8 @@ class Stopper:
             for signum in STOP_SIGNALS:
                 self._previous[signum] = signal.signal(signum, self._handle)
             _ACTIVE.append(self)
+            self._unraisable = sys.unraisablehook
+            sys.unraisablehook = self._unraisable_hook
         return self
 
     def __exit__(self, *exc: object) -> None:
@@ -61,6 +64,13 @@ class Stopper:
             signal.signal(signum, handler)
         if self in _ACTIVE:
             _ACTIVE.remove(self)
+            sys.unraisablehook = self._unraisable
+
+    def _unraisable_hook(self, unraisable: Any) -> None:
+        """Python's "Exception ignored" report, without the traceback of a stop signal's
+        ``Interrupted`` it dropped (``check`` raises it again): the campaign says one line."""
+        if not isinstance(unraisable.exc_value, Interrupted):
+            self._unraisable(unraisable)
 
     def _handle(self, signum: int, frame: object) -> None:
         if self.signum is not None:
