@@ -34,11 +34,10 @@ from __future__ import annotations
 import numpy as np
 import pinocchio as pin
 
-from mpcism_mj.control.base import check_command
 from mpcism_mj.control.inner_loop import InverseDynamicsLoop
 from mpcism_mj.control.ism import ContinuousISM
 from mpcism_mj.schemes.periodic import HierarchicalController
-from mpcism_mj.schemes.periodic_batch import ism_law
+from mpcism_mj.schemes.periodic_batch import instants, ism_law
 
 VARIANTS = ("sign", "boundary", "filtered")
 
@@ -125,13 +124,8 @@ class ArmISMBatch:
         torques (B, m)."""
         if i % self.mpc_every:
             return self.between(i, X, active)
-        U = self._U
-        for b in active:
-            u = self.instant(b, i, X[b])
-            if i == 0:
-                check_command(u, self.m, f"{type(self.controllers[b]).__name__}.step(i, x)")
-            U[b] = u
-        return U
+        instants(self.instant, i, X, active, self._U, type(self.controllers[0]).__name__)
+        return self._U
 
     def instant(self, b: int, i: int, x: np.ndarray) -> np.ndarray:
         """Run b's own ``step`` at its MPC instant i on x (n,); its torques (m,)."""

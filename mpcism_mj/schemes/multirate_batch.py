@@ -43,9 +43,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from mpcism_mj.control.base import check_command
 from mpcism_mj.control.discrete_ism import DiscreteISM, LinearNominalMap
 from mpcism_mj.schemes.multirate import MultirateController
+from mpcism_mj.schemes.periodic_batch import instants
 
 
 def _layout(ism: DiscreteISM) -> int | None:
@@ -149,11 +149,7 @@ class MultirateISMBatch:
                 self.ism_instant(i, X, active)
             return self._U
         U = self._U
-        for b in active:
-            u = self.instant(b, i, X[b])
-            if i == 0:
-                check_command(u, 1, f"{self._name}.step(i, x)")
-            U[b, 0] = u[0]
+        instants(self.instant, i, X, active, U, self._name)
         if self.on:
             end = i + self.ism_every
             self.rec_u[i:end] = self.u_ism

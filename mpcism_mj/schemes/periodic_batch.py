@@ -74,6 +74,18 @@ def ism_law(
     return u_prev + alpha * (switching - u_prev)
 
 
+def instants(instant, i: int, X: np.ndarray, active: list[int], U: np.ndarray, name: str) -> None:
+    """Each active run's own step at its MPC instant i, ``instant(b, i, X[b])``, its command
+    into row b of U (B, m); at i = 0 each command checked as the single loop checks it
+    (``check_command``, ``name`` the controller's class)."""
+    m = U.shape[1]
+    for b in active:
+        u = instant(b, i, X[b])
+        if i == 0:
+            check_command(u, m, f"{name}.step(i, x)")
+        U[b] = u
+
+
 @dataclass(frozen=True)
 class ScalarISMs:
     """The one-input continuous ISMs of a batch (B runs), stacked from their scalar fast
@@ -146,13 +158,8 @@ class PeriodicISMBatch:
         (``instant``), else the ISM of all runs at once (``between``); the commands (B, 1)."""
         if i % self.mpc_every:
             return self.between(i, X)[:, None]
-        U = self._U
-        for b in active:
-            u = self.instant(b, i, X[b])
-            if i == 0:
-                check_command(u, 1, f"{self._name}.step(i, x)")
-            U[b, 0] = u[0]
-        return U
+        instants(self.instant, i, X, active, self._U, self._name)
+        return self._U
 
     def instant(self, b: int, i: int, x: np.ndarray) -> np.ndarray:
         """Run b's own ``step`` at its MPC instant i on x (n,); its command u (1,)."""
@@ -192,4 +199,12 @@ class PeriodicISMBatch:
         ctrl.trace["sigma"][:samples, 0] = self.rec_s[:samples, b]
 
 
-__all__ = ["PeriodicISMBatch", "ScalarISMs", "batchable", "group_key", "ism_law", "make"]
+__all__ = [
+    "PeriodicISMBatch",
+    "ScalarISMs",
+    "batchable",
+    "group_key",
+    "instants",
+    "ism_law",
+    "make",
+]
